@@ -229,7 +229,14 @@ def explicit_flags(argv: list[str]) -> set[str]:
 
 def env_family(env_id: str) -> str:
     """'maniskill' for ManiSkill ids, 'gymnasium' for everything gymnasium can make."""
-    if ":" in env_id or env_id in gym.registry:
+    if ":" in env_id:
+        return "gymnasium"
+    if "mani_skill" in sys.modules:  # ManiSkill also registers its ids with gymnasium
+        from mani_skill.utils.registration import REGISTERED_ENVS
+
+        if env_id in REGISTERED_ENVS:
+            return "maniskill"
+    if env_id in gym.registry:
         return "gymnasium"
     try:
         import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
@@ -986,6 +993,8 @@ def train(argv: list[str]) -> None:
 
     previous_handler = signal.signal(signal.SIGTERM, handle_signal)
 
+    sps, sps_time, sps_step, eval_time = 0.0, time.time(), run["global_step"], 0.0
+
     # ---- start the game ----
     obs = envs.reset(seed=args.seed + start_step)
     window = ContextWindow(obs, C)
@@ -1000,7 +1009,6 @@ def train(argv: list[str]) -> None:
         if args.stage1_steps > 0 or start_step > 0:
             progress_line(run_evaluation(stage1=False))
     from_scratch = run["stage"] == 2 and run["switch_step"] == 0
-    sps, sps_time, sps_step, eval_time = 0.0, time.time(), run["global_step"], 0.0
     try:
         while True:
             step = run["global_step"]
