@@ -1,0 +1,171 @@
+"""Steady-state SPS of td3_accel_mlp.py against bare TD3 loops, on HalfCheetah-v4.
+
+Each SPS is the difference of two run lengths, (L2 - L1) / (t2 - t1), so that start-up,
+the warm-up phase and the final evaluation cancel. Configurations are interleaved inside
+each repetition, so that the noise of shared cores hits all of them alike.
+
+    python benchmarks/sps.py --repeats 3
+
+Measured (see README, "Speed") with OMP_NUM_THREADS=1 taskset -c 1 on the 2-core CI machine.
+"""
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SCRIPT = os.path.join(os.path.dirname(HERE), "td3_accel_mlp.py")
+WARMUP = 1000  # random steps before updates start, the same in every configuration
+
+
+def bare_td3(steps: int, actor_kind: str, seed: int = 0) -> None:
+    """A plain TD3 loop: no evaluation, no logging, no BC; batch 256, 2x256 critics.
+
+    actor_kind 'mlp': 2x256 MLP actor. 'transformer': the paper's transformer actor
+    (d_model 256, 1 layer, 2 heads, ff 512, context 3) acting on windows stored whole.
+    """
+    import gymnasium as gym
+    import torch
+    import torch.nn as nn
+    import torch.nn.functional as F
+
+    torch.manual_seed(seed)
+    C = 3 if actor_kind == "transformer" else 1
+    env = gym.make("HalfCheetah-v4")
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+
+    def mlp(i, o, out=None):
+        layers = [nn.Linear(i, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, o)]
+        return nn.Sequential(*layers, *([out] if out else []))
+
+    class Transformer(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.embed = nn.Linear(obs_dim, 256)
+            self.pos = nn.Parameter(torch.zeros(1, C, 256))
+            layer = nn.TransformerEncoderLayer(256, 2, 512, 0.05, batch_first=True, norm_first=True)
+            self.enc = nn.TransformerEncoder(layer, 1, enable_nested_tensor=False)
+            self.head = nn.Linear(256, act_dim)
+            self.register_buffer("mask", nn.Transformer.generate_square_subsequent_mask(C))
+
+        def forward(self, w):
+            return torch.tanh(self.head(self.enc(self.embed(w) + self.pos, mask=self.mask, is_causal=True)[:, -1]))
+
+    def make_actor():
+        return Transformer() if actor_kind == "transformer" else mlp(obs_dim, act_dim, nn.Tanh())
+
+    actor, actor_t = make_actor(), make_actor()
+    actor_t.load_state_dict(actor.state_dict())
+    q1, q2, q1_t, q2_t = (mlp(obs_dim + act_dim, 1) for _ in range(4))
+    q1_t.load_state_dict(q1.state_dict())
+    q2_t.load_state_dict(q2.state_dict())
+    a_opt = torch.optim.Adam(actor.parameters(), lr=3e-4)
+    q_opt = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=3e-4)
+    cap = steps
+    W = torch.zeros(cap, C, obs_dim)
+    W2 = torch.zeros(cap, C, obs_dim)
+    A = torch.zeros(cap, act_dim)
+    R = torch.zeros(cap)
+    D = torch.zeros(cap)
+    o, _ = env.reset(seed=seed)
+    w = torch.as_tensor(o, dtype=torch.float32)[None].repeat(C, 1)
+    online = [*q1.parameters(), *q2.parameters(), *actor.parameters()]
+    target = [*q1_t.parameters(), *q2_t.parameters(), *actor_t.parameters()]
+    actor.eval()
+    for t in range(steps):
+        if t < WARMUP:
+            a = torch.rand(act_dim) * 2 - 1
+        else:
+            with torch.no_grad():
+                a = (actor(w[None] if C > 1 else w[-1][None])[0] + 0.1 * torch.randn(act_dim)).clamp(-1, 1)
+        o2, r, term, trunc, _ = env.step(a.numpy())
+        w2 = torch.cat([w[1:], torch.as_tensor(o2, dtype=torch.float32)[None]])
+        W[t], W2[t], A[t], R[t], D[t] = w, w2, a, float(r), float(term)
+        if term or trunc:
+            o2, _ = env.reset()
+            w2 = torch.as_tensor(o2, dtype=torch.float32)[None].repeat(C, 1)
+        w = w2
+        if t >= WARMUP:
+            i = torch.randint(0, t + 1, (256,))
+            bw, bw2, ba, br, bd = W[i], W2[i], A[i], R[i], D[i]
+            with torch.no_grad():
+                noise = (torch.randn_like(ba) * 0.2).clamp(-0.5, 0.5)
+                a2 = (actor_t(bw2 if C > 1 else bw2[:, -1]) + noise).clamp(-1, 1)
+                x2 = torch.cat([bw2[:, -1], a2], 1)
+                y = br + 0.99 * (1 - bd) * torch.min(q1_t(x2), q2_t(x2)).squeeze(1)
+            x = torch.cat([bw[:, -1], ba], 1)
+            q_loss = F.mse_loss(q1(x).squeeze(1), y) + F.mse_loss(q2(x).squeeze(1), y)
+            q_opt.zero_grad()
+            q_loss.backward()
+            q_opt.step()
+            if t % 2 == 0:
+                actor.train()
+                a_loss = -q1(torch.cat([bw[:, -1], actor(bw if C > 1 else bw[:, -1])], 1)).mean()
+                a_opt.zero_grad()
+                a_loss.backward()
+                a_opt.step()
+                actor.eval()
+                with torch.no_grad():
+                    torch._foreach_lerp_(target, online, 0.005)
+
+
+def timed(cmd: list[str]) -> float:
+    start = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd="/tmp")
+    return time.perf_counter() - start
+
+
+def accel_cmd(steps: int, stage: int, bc_epochs: int) -> list[str]:
+    common = ["--env-id", "HalfCheetah-v4", "--learning-starts", str(WARMUP), "--eval-frequency", "1000000000",
+              "--checkpoint-frequency", "1000000000", "--dense-eval-steps", "0", "--eval-episodes", "1",
+              "--exp-name", "bench"]
+    if stage == 1:
+        return [sys.executable, SCRIPT, *common, "--stage1-steps", str(steps), "--stage2-steps", "0",
+                "--bc-epochs", str(bc_epochs)]
+    # The stage-2 loop (transformer acting and updated by TD3), entered after the same warm-up.
+    return [sys.executable, SCRIPT, *common, "--stage1-steps", "0", "--stage2-steps", str(steps)]
+
+
+def bare_cmd(steps: int, kind: str) -> list[str]:
+    return [sys.executable, __file__, "--bare", kind, "--steps", str(steps)]
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--bare", choices=["mlp", "transformer"])
+    p.add_argument("--steps", type=int)
+    p.add_argument("--stage1-lengths", type=int, nargs=2, default=[2000, 5000])
+    p.add_argument("--stage2-lengths", type=int, nargs=2, default=[1500, 3000])
+    a = p.parse_args()
+    if a.bare:
+        bare_td3(a.steps, a.bare)
+        return
+    configs = {
+        "bare MLP TD3": (lambda n: bare_cmd(n, "mlp"), a.stage1_lengths),
+        "stage 1, --bc-epochs 1": (lambda n: accel_cmd(n, 1, 1), a.stage1_lengths),
+        "stage 1, default BC (20)": (lambda n: accel_cmd(n, 1, 20), a.stage1_lengths),
+        "bare transformer TD3": (lambda n: bare_cmd(n, "transformer"), a.stage2_lengths),
+        "stage 2": (lambda n: accel_cmd(n, 2, 0), a.stage2_lengths),
+    }
+    results = {name: [] for name in configs}
+    for rep in range(a.repeats):
+        for name, (cmd, (l1, l2)) in configs.items():
+            sps = (l2 - l1) / (timed(cmd(l2)) - timed(cmd(l1)))
+            results[name].append(sps)
+            print(f"repeat {rep + 1}: {name:28s} {sps:7.1f} SPS", flush=True)
+    print("\nmedian SPS over", a.repeats, "repeats (difference of run lengths)")
+    med = {k: float(np.median(v)) for k, v in results.items()}
+    for k, v in med.items():
+        print(f"  {k:28s} {v:7.1f}   (runs: {', '.join(f'{x:.1f}' for x in results[k])})")
+    print(f"  stage 1 (bc 1) / bare MLP        = {med['stage 1, --bc-epochs 1'] / med['bare MLP TD3']:.3f}")
+    print(f"  stage 1 (bc 20) / bare MLP       = {med['stage 1, default BC (20)'] / med['bare MLP TD3']:.3f}")
+    print(f"  stage 2 / bare transformer       = {med['stage 2'] / med['bare transformer TD3']:.3f}")
+
+
+if __name__ == "__main__":
+    main()
