@@ -5,6 +5,7 @@ the warm-up phase and the final evaluation cancel. Configurations are interleave
 each repetition, so that the noise of shared cores hits all of them alike.
 
     python benchmarks/sps.py --repeats 3
+    ACCEL_SCRIPT=/path/to/td3_accel_mlp.py python benchmarks/sps.py   # measure another copy
 
 Measured (see README, "Speed") with OMP_NUM_THREADS=1 taskset -c 1 on the 2-core CI machine.
 """
@@ -18,7 +19,7 @@ import time
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SCRIPT = os.path.join(os.path.dirname(HERE), "td3_accel_mlp.py")
+SCRIPT = os.environ.get("ACCEL_SCRIPT", os.path.join(os.path.dirname(HERE), "td3_accel_mlp.py"))
 WARMUP = 1000  # random steps before updates start, the same in every configuration
 
 

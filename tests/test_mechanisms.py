@@ -289,10 +289,13 @@ def test_same_seed_same_networks_and_samples(script):
     assert torch.equal(b1.windows, b2.windows) and torch.equal(b1.actions, b2.actions)
 
 
-def test_loss_monitor_flags_first_non_finite_loss(script):
+def test_loss_monitor_flags_non_finite_losses(script):
     monitor = script.LossMonitor(torch.device("cpu"))
     monitor.watch("qf_loss", torch.tensor(1.0))
-    assert monitor.code.item() == 0
+    monitor.watch("actor_loss", torch.tensor(-3.0))
+    assert script.LossMonitor.bad(monitor.sums.numpy()) == []
     monitor.watch("bc_loss", torch.tensor(float("nan")))
+    monitor.watch("bc_loss", torch.tensor(2.0))  # a later finite loss does not hide it
+    assert script.LossMonitor.bad(monitor.sums.numpy()) == ["bc_loss"]
     monitor.watch("qf_loss", torch.tensor(float("inf")))
-    assert script.LossMonitor.NAMES[monitor.code.item()] == "bc_loss"
+    assert script.LossMonitor.bad(monitor.sums.numpy()) == ["qf_loss", "bc_loss"]
