@@ -1018,16 +1018,16 @@ def train(argv: list[str]) -> None:
     window = ContextWindow(obs, C)
     episode_ids = torch.arange(N, device=device)
     episode_steps = torch.zeros(N, dtype=torch.long, device=device)
-    if run["stage"] == 1 and run["global_step"] >= args.stage1_steps:
-        run["stage1_done"] = True  # resumed with a budget already spent
-    if run["stage1_done"] and run["stage"] == 1 and args.stage2_steps > 0:
-        # Stage 1 finished earlier (or is skipped): this run is stage 2.
-        start_stage2("stage 1 skipped (--stage1-steps 0)" if args.stage1_steps == 0 and start_step == 0
-                     else "stage 2 started from a stage-1 checkpoint")
-        if args.stage1_steps > 0 or start_step > 0:
-            progress_line(run_evaluation(stage1=False))
-    from_scratch = run["stage"] == 2 and run["switch_step"] == 0
     try:
+        if run["stage"] == 1 and run["global_step"] >= args.stage1_steps:
+            run["stage1_done"] = True  # resumed with a budget already spent
+        if run["stage1_done"] and run["stage"] == 1 and args.stage2_steps > 0:
+            # Stage 1 finished earlier (or is skipped): this run is stage 2.
+            start_stage2("stage 1 skipped (--stage1-steps 0)" if args.stage1_steps == 0 and start_step == 0
+                         else "stage 2 started from a stage-1 checkpoint")
+            if args.stage1_steps > 0 or start_step > 0:
+                progress_line(run_evaluation(stage1=False))  # the transformer at the switch itself
+        from_scratch = run["stage"] == 2 and run["switch_step"] == 0
         while True:
             step = run["global_step"]
             stage = run["stage"]
