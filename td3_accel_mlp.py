@@ -573,6 +573,9 @@ class Batch:
 class ReplayBuffer:
     """Ring buffer of transitions, preallocated on the device; windows gathered by index.
 
+    Each slot holds one transition (o_t, a_t, r_t, o_{t+1}, terminated, episode id, step in
+    episode), never a C-fold window, so memory does not grow with the context length.
+
     The N envs write N consecutive slots per step, so env j's previous step sits N slots
     back. A slot k steps back belongs to the window only if it holds the same episode id
     and step s-k; otherwise (episode start, or overwritten by the ring) the window is padded
@@ -998,7 +1001,8 @@ def train(argv: list[str]) -> None:
         return stats["success_once"] if family == "maniskill" else stats["return"]
 
     def progress_line(results: dict) -> None:
-        parts = [f"step {run['global_step']:>8}", f"stage {run['stage']}", f"SPS {sps:6.1f}"]
+        parts = [f"step {run['global_step']:>8}", f"stage {run['stage']}",
+                 f"SPS {sps:6.1f}" if sps == sps else "SPS      -"]  # NaN until the first log_frequency
         for policy, stats in results.items():
             text = f"{policy} {stats['return']:9.2f}"
             if "success_once" in stats:
@@ -1011,7 +1015,7 @@ def train(argv: list[str]) -> None:
 
     previous_handler = signal.signal(signal.SIGTERM, handle_signal)
 
-    sps, sps_time, sps_step, eval_time = 0.0, time.time(), run["global_step"], 0.0
+    sps, sps_time, sps_step, eval_time = float("nan"), time.time(), run["global_step"], 0.0
 
     # ---- start the game ----
     obs = envs.reset(seed=args.seed + start_step)
