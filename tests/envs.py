@@ -26,3 +26,33 @@ class ShortPendulum(gym.Wrapper):
 
 gym.register("NanReward-v0", entry_point=NanRewardPendulum)
 gym.register("ShortPendulum-v0", entry_point=ShortPendulum)
+
+
+class CounterEnv(gym.Env):
+    """obs = (episode index, step in episode, 0): lets a test check every window it sees.
+
+    Episodes are truncated after 7 steps; odd episodes terminate at step 5 instead.
+    """
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+    action_space = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+
+    def __init__(self):
+        self.episode, self.t = -1, 0
+
+    def _obs(self):
+        return np.array([self.episode, self.t, 0.0], np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.episode, self.t = self.episode + 1, 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        terminated = self.episode % 2 == 1 and self.t == 5
+        truncated = self.t == 7 and not terminated
+        return self._obs(), -float(abs(action[0])), terminated, truncated, {}
+
+
+gym.register("Counter-v0", entry_point=CounterEnv)

@@ -255,3 +255,60 @@ def test_maniskill_without_vulkan_names_the_fix(tmp_path):
     assert "Traceback" not in result.stderr
     errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
     assert len(errors) == 1 and "Vulkan" in errors[0] and "mesa-vulkan-drivers" in errors[0]
+
+
+def check_counter_windows(windows, next_obs=None):
+    """Windows of CounterEnv observations: one episode, consecutive steps, left padding only."""
+    for b, w in enumerate(windows):
+        episodes, steps = w[:, 0], w[:, 1]
+        assert (episodes == episodes[-1]).all(), f"window crosses episodes: {w.tolist()}"
+        diffs = steps[1:] - steps[:-1]
+        assert ((diffs == 0) | (diffs == 1)).all(), w.tolist()
+        padded = int((diffs == 0).sum())
+        assert (diffs[:padded] == 0).all() and (diffs[padded:] == 1).all(), f"padding not on the left: {w.tolist()}"
+        if next_obs is not None:  # o_{t+1} is the same episode's next (or final) obs, never the reset obs
+            assert next_obs[b, 0] == episodes[-1] and next_obs[b, 1] == steps[-1] + 1
+
+
+def test_windows_in_a_real_run_never_cross_episodes(tmp_path, monkeypatch):
+    """Spy on T (stage 1) and on stage-2 minibatches of a run with 5/7-step episodes and a
+    50-slot stage-2 buffer, so that episode ends, terminations and the ring wrap all occur."""
+    import td3_accel_mlp
+
+    seen = {"T": 0, "replay": 0}
+    original_bc_round, original_sample = td3_accel_mlp.bc_round, td3_accel_mlp.ReplayBuffer.sample
+
+    def spy_bc_round(learner, trajectories, args, monitor):
+        windows = trajectories.windows[:trajectories.size]
+        check_counter_windows(windows)
+        assert (windows[:, -1, 1] == 0).any() and (windows[:, -1, 1] >= 2).any()
+        seen["T"] += len(windows)
+        return original_bc_round(learner, trajectories, args, monitor)
+
+    def spy_sample(self, batch_size, context_len):
+        batch = original_sample(self, batch_size, context_len)
+        if context_len > 1:
+            check_counter_windows(batch.windows, batch.next_obs)
+            assert torch.equal(batch.next_windows[:, -1], batch.next_obs)
+            seen["replay"] += batch_size
+        return batch
+
+    monkeypatch.setattr(td3_accel_mlp, "bc_round", spy_bc_round)
+    monkeypatch.setattr(td3_accel_mlp.ReplayBuffer, "sample", spy_sample)
+    code, _ = run_script(td3_accel_mlp, ["--env-id", "tests.envs:Counter-v0", "--stage1-steps", "300",
+                                         "--stage2-steps", "200", "--stage2-buffer-size", "50", *TINY,
+                                         "--context-len", "4"], tmp_path, monkeypatch)
+    assert code == 0
+    assert seen["T"] == 200 and seen["replay"] > 0
+
+
+def test_ascent_and_bc_state_noise(tmp_path, monkeypatch):
+    import td3_accel_mlp
+
+    code, run_dir = run_script(td3_accel_mlp, ["--env-id", "Pendulum-v1", "--stage1-steps", "300", "--stage2-steps",
+                                               "0", "--ascent", "--bc-state-noise", "0.05", *TINY], tmp_path, monkeypatch)
+    assert code == 0
+    tags = scalars(run_dir)
+    assert len(steps_of(tags, "losses/ascent_loss")) == 2 and len(steps_of(tags, "losses/bc_loss")) == 2
+    final = checkpoint(run_dir, "final")
+    assert "ascent_optimizer" in final["learner"]
