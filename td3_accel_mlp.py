@@ -39,9 +39,12 @@ Choices where the paper is silent, written down here so that a reader can find t
 - Checkpoints hold state dicts only (loaded with weights_only=True), are written
   atomically, and on resume the environments start fresh episodes (the simulator state is
   not saved), so a resumed run continues the learning, not the exact trajectory.
-- Non-finite losses are flagged on the device without a host sync and checked once per
-  env step together with the action transfer; the run then stops without saving the
-  poisoned state (the last periodic checkpoint stays valid).
+- Non-finite losses: every loss is summed into a device tensor (a NaN or inf poisons its
+  sum for good) that travels to the host with the actions, once per env step, so the check
+  adds no sync; the run then stops without saving the poisoned state (the last periodic
+  checkpoint stays valid).
+- Stage-2 defaults for the hand-over dip (`stage2_actor_lr` ...) were measured on
+  HalfCheetah-v4: see the README, "The hand-over dip".
 """
 
 from __future__ import annotations
