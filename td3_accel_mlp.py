@@ -179,8 +179,9 @@ class Args:
     """stage-2 env steps during which the pretrained transformer acts before any update"""
     stage2_critic_warmup: int = 0
     """stage-2 env steps after learning starts with critic updates only"""
-    stage2_actor_lr: float = 3e-4
-    """Adam learning rate of the transformer in stage 2 (fresh optimizer)"""
+    stage2_actor_lr: float = 3e-5
+    """Adam learning rate of the transformer in stage 2 (fresh optimizer); 3e-5 measured to
+    halve the hand-over dip against 3e-4 on HalfCheetah-v4 with no loss of later gain (README)"""
 
     # --- checkpoints ---
     checkpoint: Optional[str] = None
