@@ -935,7 +935,8 @@ def train(argv: list[str]) -> None:
     if checkpoint is not None:
         print(f"  resumed from {args.checkpoint} at step {start_step} (stage {run['stage']}); env and model settings from it")
     print(f"  stage 1: {args.stage1_steps} steps, BC {args.bc_epochs} passes every {args.bc_frequency} steps; "
-          f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}")
+          f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
+          f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}")
 
     def make_buffer(stage: int) -> ReplayBuffer:
         size = args.buffer_size if stage == 1 else args.stage2_buffer_size
