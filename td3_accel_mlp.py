@@ -180,8 +180,9 @@ class Args:
     stage2_critic_warmup: int = 0
     """stage-2 env steps after learning starts with critic updates only"""
     stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the transformer in stage 2 (fresh optimizer); 3e-5 measured to
-    halve the hand-over dip against 3e-4 on HalfCheetah-v4 with no loss of later gain (README)"""
+    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); measured to
+    shrink the hand-over dip against 3e-4 on HalfCheetah-v4 with no loss of later gain (README).
+    The from-scratch baseline (--stage1-steps 0) uses learning_rate instead"""
 
     # --- checkpoints ---
     checkpoint: Optional[str] = None
@@ -687,11 +688,14 @@ class Learner:
                         self.transformer, self.transformer_target):
                 net.compile()
 
-    def hand_over(self, args: Args) -> None:
-        """Alg. 2, line 1: keep the critics, their targets and Adam state; drop pi_phi."""
+    def hand_over(self, actor_lr: float) -> None:
+        """Alg. 2, line 1: keep the critics, their targets and Adam state; drop pi_phi.
+
+        The transformer gets a fresh Adam: BC and policy gradients differ in scale.
+        """
         self.actor = self.actor_target = self.actor_optimizer = self.ascent_optimizer = None
         self.actor_params = self.actor_target_params = None
-        self.transformer_optimizer = adam(self.transformer.parameters(), args.stage2_actor_lr)
+        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     MODULES = ("actor", "actor_target", "qf1", "qf2", "qf1_target", "qf2_target", "transformer", "transformer_target")
     OPTIMIZERS = ("actor_optimizer", "q_optimizer", "transformer_optimizer", "ascent_optimizer")
@@ -869,6 +873,12 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
     return None
 
 
+def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
+    """stage2_actor_lr is tuned for a pretrained transformer (the hand-over dip); the
+    from-scratch baseline trains its random transformer at the usual TD3 learning_rate."""
+    return args.learning_rate if from_scratch else args.stage2_actor_lr
+
+
 def crossed(previous: int, now: int, every: int) -> bool:
     """True if a multiple of `every` lies in (previous, now]."""
     return now // every > previous // every
@@ -916,7 +926,7 @@ def train(argv: list[str]) -> None:
         learner_state = checkpoint["learner"]
         run.update(checkpoint["run"])
         if run["stage"] == 2:
-            learner.hand_over(args)
+            learner.hand_over(stage2_actor_lr(args, from_scratch=run["switch_step"] == 0))
         learner.load_state_dict(learner_state)
         torch.set_rng_state(checkpoint["rng"]["torch"])
         if cuda and "cuda" in checkpoint["rng"]:
@@ -976,7 +986,7 @@ def train(argv: list[str]) -> None:
     def start_stage2(reason: str) -> None:
         nonlocal rb
         run.update(stage=2, stage1_done=True, switch_step=run["global_step"], switch_reason=reason)
-        learner.hand_over(args)
+        learner.hand_over(stage2_actor_lr(args, from_scratch=run["global_step"] == 0))
         rb = make_buffer(2)  # Alg. 2, line 1: a new, small replay buffer
         latest.clear()  # stage-1 losses must not be logged as stage-2 ones
         print(f"== stage 2 at step {run['global_step']}: {reason}")

@@ -131,6 +131,14 @@ def test_transformer_from_scratch_baseline(tmp_path, monkeypatch):
     assert min(steps_of(tags, "losses/actor_loss")) > 100  # random warm-up first
     final = checkpoint(run_dir, "final")
     assert final["run"]["switch_step"] == 0 and "actor" not in final["learner"]
+    # a random transformer trains at the TD3 learning_rate, not at the hand-over's stage2_actor_lr
+    lr = final["learner"]["transformer_optimizer"]["param_groups"][0]["lr"]
+    assert lr == final["args"]["learning_rate"] != final["args"]["stage2_actor_lr"]
+
+
+def test_stage2_actor_lr_applies_after_a_hand_over(cheetah):
+    final = checkpoint(cheetah, "final")
+    assert final["learner"]["transformer_optimizer"]["param_groups"][0]["lr"] == final["args"]["stage2_actor_lr"]
 
 
 def test_accelerator_alone_baseline(tmp_path, monkeypatch):

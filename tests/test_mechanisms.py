@@ -177,7 +177,7 @@ def test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor
                for n in ("qf1", "qf2", "qf1_target", "qf2_target")}
     q_opt_state = {k: v["exp_avg"].clone() for k, v in learner.q_optimizer.state_dict()["state"].items()}
     transformer = {k: v.clone() for k, v in learner.transformer.state_dict().items()}
-    learner.hand_over(args)
+    learner.hand_over(args.stage2_actor_lr)
     assert learner.actor is None and learner.actor_target is None and learner.actor_optimizer is None
     for n, state in critics.items():
         for k, v in getattr(learner, n).state_dict().items():
