@@ -207,11 +207,11 @@ class UsageError(Exception):
 
 
 class NonFiniteLoss(Exception):
-    pass
+    """A loss became NaN or inf: the run stops without saving."""
 
 
 class Interrupted(Exception):
-    pass
+    """SIGTERM arrived: the run saves a checkpoint and says how to resume."""
 
 
 # ---------------------------------------------------------------------------------------
@@ -436,9 +436,7 @@ def make_gymnasium_env(env_id: str, num_envs: int):
         # SAME_STEP autoreset: the step that ends an episode returns the reset observation and
         # puts o_{t+1} in info["final_obs"], so no step is wasted on a reset.
         return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    except gym.error.Error as e:
-        raise UsageError(f"cannot make env '{env_id}': {e}")
-    except (ModuleNotFoundError, ImportError, AttributeError) as e:
+    except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
         raise UsageError(f"cannot make env '{env_id}': {e}")
 
 
@@ -447,7 +445,8 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: to
 
     sim_backend = "physx_cuda" if device.type == "cuda" else "physx_cpu"
     if sim_backend == "physx_cpu" and num_envs != 1:
-        raise UsageError(f"ManiSkill on CPU (physx_cpu) simulates one env per process; got --num-envs {num_envs}")
+        raise UsageError(f"ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 "
+                         f"and --num-eval-envs 1 (got {num_envs})")
     try:
         env = gym.make(env_id, num_envs=num_envs, obs_mode="state", control_mode=control_mode,
                        sim_backend=sim_backend, render_mode=None)
