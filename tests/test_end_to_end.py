@@ -171,16 +171,29 @@ def test_same_seed_same_logged_numbers(tmp_path, monkeypatch):
     assert scalars(run_dir)["losses/qf_loss"] != runs[0]["losses/qf_loss"]
 
 
-def test_non_finite_loss_stops_the_run(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("seed", ["1", "2"])
+def test_non_finite_loss_stops_the_run(seed, tmp_path, monkeypatch, capsys):
+    """Rewards turn NaN after env step 300; the first update whose critic loss is NaN must
+    be the last update of the run (no training on NaN), whenever the sampling first hits one."""
     import td3_accel_mlp
 
+    finite = []
+    original = td3_accel_mlp.td3_critic_update
+
+    def spy(*args, **kwargs):
+        qf_loss, qf1_values = original(*args, **kwargs)
+        finite.append(bool(torch.isfinite(qf_loss)))
+        return qf_loss, qf1_values
+
+    monkeypatch.setattr(td3_accel_mlp, "td3_critic_update", spy)
     code, run_dir = run_script(td3_accel_mlp, ["--env-id", "tests.envs:NanReward-v0", "--stage1-steps", "1000",
-                                               "--stage2-steps", "0", *TINY], tmp_path, monkeypatch)
+                                               "--stage2-steps", "0", "--seed", seed, *TINY], tmp_path, monkeypatch)
     assert code == 1
     err = capsys.readouterr().err
     assert "non-finite qf_loss" in err
+    assert finite.count(False) == 1 and finite[-1] is False  # stopped right after the first NaN loss
     step = int(err.split("by step ")[1].split(";")[0])
-    assert 300 < step <= 302  # stopped right after the first NaN reward reached an update
+    assert 300 < step < 1000
     assert not glob.glob(os.path.join(run_dir, "checkpoints", "*.pt"))
 
 
