@@ -679,7 +679,9 @@ class Learner:
         # Parameter lists for the foreach soft updates, built once.
         self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]
         self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
-        self.actor_params, self.actor_target_params = list(self.actor.parameters()), list(self.actor_target.parameters())
+        # Stage 1 soft-updates the critics and the accelerator actor in one foreach call.
+        self.stage1_params = self.critic_params + list(self.actor.parameters())
+        self.stage1_target_params = self.critic_target_params + list(self.actor_target.parameters())
         self.transformer_params = list(self.transformer.parameters())
         self.transformer_target_params = list(self.transformer_target.parameters())
         if args.compile:
@@ -693,7 +695,7 @@ class Learner:
         The transformer gets a fresh Adam: BC and policy gradients differ in scale.
         """
         self.actor = self.actor_target = self.actor_optimizer = self.ascent_optimizer = None
-        self.actor_params = self.actor_target_params = None
+        self.stage1_params = self.stage1_target_params = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     MODULES = ("actor", "actor_target", "qf1", "qf2", "qf1_target", "qf2_target", "transformer", "transformer_target")
@@ -1114,8 +1116,7 @@ def train(argv: list[str]) -> None:
                         if run["update_count"] % args.policy_frequency == 0:
                             latest["actor_loss"] = td3_actor_update(
                                 learner, learner.actor, learner.actor_optimizer, batch, batch.obs, monitor)
-                            soft_update(learner.critic_target_params + learner.actor_target_params,
-                                        learner.critic_params + learner.actor_params, args.tau)
+                            soft_update(learner.stage1_target_params, learner.stage1_params, args.tau)
                     else:
                         # Alg. 2, lines 5-15: TD3 with the transformer actor on windows.
                         batch = rb.sample(args.stage2_batch_size, C)
