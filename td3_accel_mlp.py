@@ -2,60 +2,54 @@
 
 A small MLP actor-critic learns the task by TD3 and, while it learns, trains a transformer
 actor by behaviour cloning on windows of its own trajectories (stage 1, "acceleration",
-paper Alg. 1 with Alg. 3/4). Then the transformer takes over, keeps the accelerator's
-critics and is fine-tuned online by TD3 with a small replay buffer (stage 2, Alg. 2).
+Alg. 1 with Alg. 3/4). Then the transformer takes over, keeps the accelerator's critics and
+is fine-tuned online by TD3 with a small replay buffer (stage 2, Alg. 2). The algorithm
+numbers refer to the method's paper; docs/method.md states the method and every choice made
+here where the paper is silent or where this script departs from it, with its reason.
 
     python td3_accel_mlp.py --env-id HalfCheetah-v4
     python td3_accel_mlp.py --env-id PushCube-v1              # ManiSkill, state observations
     python td3_accel_mlp.py --stage1-steps 0                   # transformer from scratch
     python td3_accel_mlp.py --stage2-steps 0                   # MLP accelerator alone
 
-Specification: ALGORITHM.md (shared with the team) and the paper's Algorithms 1-4.
-Choices where the paper is silent, written down here so that a reader can find them:
+Reading order: Args, environments, networks, windows and buffers, updates, then the two
+stage loops (`run_stage1`, Alg. 1; `hand_over`, Alg. 2 line 1; `run_stage2`, Alg. 2) and
+`train`, which joins them. Blocks marked `# shared: keep identical across scripts` are the
+same code in every script of the repository (a test checks it).
 
-- Windows w_t = (o_{t-C+1}, ..., o_t) never cross an episode; before step C-1 they are
-  left-padded with the episode's first observation. The same rule holds in T, in the
-  stage-2 replay buffer, when acting and when evaluating. The transformer is trained on
-  padded windows from step 0 (the paper's Alg. 1 line 8 drops the first C steps).
-- T holds (window, noise-free accelerator action) pairs from training interaction, from
-  `learning_starts` on; labels never carry exploration noise.
-- Default BC budget: 20 passes over T every 1000 env steps (about 0.08 BC gradient steps
-  per env step); the paper's single pass leaves the transformer far behind. The target
-  transformer is soft-updated after every BC step (Alg. 3, line 5).
-- Stage 1 ends automatically at an evaluation on the first of: budget spent, transformer
-  eval >= `switch_threshold`, or no improvement by `switch_min_delta` in the last
-  `switch_patience` evaluations (only evaluations after the first BC round count). The
-  metric is the eval return (gymnasium) or the success rate (ManiSkill).
-- Transformer: learned positional embedding, pre-LayerNorm causal encoder, last token ->
-  tanh action head. Critics: Q(o_t, a) MLPs 2x256 on the last observation.
-- Stage 2 keeps the critics, their targets and their Adam state; the transformer gets a
-  fresh Adam (`stage2_actor_lr`). The stage-2 replay buffer holds one transition per slot
-  (o_t, a_t, r_t, o_{t+1}, terminated, episode id, step in episode) and gathers windows by
-  index at sample time, so its memory does not grow with the context length.
-- Actions live in [-1, 1]: the env adapter rescales them to the env's bounds.
-- Time-limit truncation is bootstrapped through. ManiSkill: ignore_terminations=True
-  (fixed-length episodes), always bootstrap, success_once is the success metric.
-- Steps are env steps summed over parallel envs; `utd` is gradient steps per env step.
-- Checkpoints hold state dicts only (loaded with weights_only=True), are written
-  atomically, and on resume the environments start fresh episodes (the simulator state is
-  not saved), so a resumed run continues the learning, not the exact trajectory.
-- Non-finite losses: every loss is summed into a device tensor (a NaN or inf poisons its
-  sum for good) that travels to the host with the actions, once per env step, so the check
-  adds no sync; the run then stops without saving the poisoned state (the last periodic
-  checkpoint stays valid).
-- Stage-2 defaults for the hand-over dip (`stage2_actor_lr` ...) were measured on
-  HalfCheetah-v4: see the README, "The hand-over dip".
+Choices, in short (docs/method.md has the reasons and measurements):
+- Windows w_t = (o_{t-C+1}, ..., o_t) never cross an episode and are left-padded with the
+  episode's first observation, in T, in the stage-2 buffer, when acting and evaluating.
+- T holds (window, noise-free accelerator action) pairs from training interaction; default
+  BC budget 20 passes over T every 1000 env steps; the target transformer is soft-updated
+  after every BC step (Alg. 3, line 5).
+- Stage 1 ends automatically at an evaluation (budget, `switch_threshold`, or a plateau of
+  `switch_patience` evaluations, Keras EarlyStopping's rule).
+- Stage 2 keeps the critics, their targets and Adam state; the transformer gets a fresh Adam
+  at `stage2_actor_lr` (3e-5, measured to shrink the hand-over dip).
+- Actions live in [-1, 1]; time-limit truncation is bootstrapped through.
+- Checkpoints hold state dicts only and are written atomically. SIGINT and SIGTERM are
+  handled at the next safe point (between env steps, after a BC round): the run saves
+  `latest.pt` and prints the resume command. A resume continues the same experiment (run
+  length and every hyperparameter from the checkpoint unless given), but starts fresh
+  episodes, and the windows collected in T since the last BC round (at most bc_frequency)
+  are not saved. Without --save-buffers the replay buffer refills before updates resume.
+- A non-finite loss stops the run before anything trains on it or is saved.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import os
 import signal
 import sys
+import tempfile
 import time
-from dataclasses import asdict, dataclass, fields
-from typing import Optional
+import warnings
+from dataclasses import asdict, dataclass, field, fields
+from typing import Callable, Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -70,15 +64,22 @@ SCRIPT_NAME = "td3_accel_mlp"
 
 @dataclass
 class Args:
+    """TD3 Accelerator: an MLP accelerator trains a transformer actor by behaviour cloning (stage 1),
+    then the transformer is fine-tuned online with the accelerator's critics (stage 2).
+
+    Examples: `python td3_accel_mlp.py --env-id HalfCheetah-v4` (both stages, MuJoCo defaults);
+    `python td3_accel_mlp.py --checkpoint runs/RUN/checkpoints/latest.pt` (resume an interrupted run).
+    """
+
     # --- experiment ---
     exp_name: str = SCRIPT_NAME
     """name of the experiment (part of the run directory under runs/)"""
     seed: int = 1
     """seed of torch and of the environments; the same seed on CPU reproduces the run"""
     torch_deterministic: bool = True
-    """use deterministic torch kernels (cudnn included)"""
-    device: str = "auto"
-    """'auto' (CUDA when present), 'cpu' or 'cuda'"""
+    """set torch.backends.cudnn.deterministic (and cudnn.benchmark off); CPU runs are deterministic either way"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """training device; auto takes CUDA when torch sees it"""
     compile: bool = False
     """torch.compile the networks (meant for GPU machines; it made CPU updates slower)"""
 
@@ -86,19 +87,22 @@ class Args:
     env_id: str = "HalfCheetah-v4"
     """gymnasium id (MuJoCo, 'module:Env-v0', ...) or ManiSkill id (PushCube-v1, PullCube-v1)"""
     num_envs: int = 1
-    """parallel training envs (ManiSkill default: 50 on a GPU, 1 on CPU)"""
+    """parallel training envs (default depends on the env family: 1; ManiSkill 50 on a GPU, 1 on CPU)"""
     control_mode: str = "pd_ee_delta_pos"
     """ManiSkill controller (ignored by gymnasium envs)"""
     eval_episodes: int = 10
-    """episodes per evaluation of each policy (ManiSkill default: 16 on a GPU, 10 on CPU)"""
+    """episodes per evaluation of each policy (default depends on the env family: 10; ManiSkill GPU 16)"""
     num_eval_envs: int = 10
-    """parallel evaluation envs, each runs its share of eval_episodes (ManiSkill CPU: 1)"""
+    """parallel evaluation envs, each runs its share of eval_episodes (default depends on the env family:
+    gymnasium eval_episodes; ManiSkill 16 on a GPU, 1 on CPU)"""
 
     # --- run length and logging ---
     stage1_steps: int = 300_000
-    """stage-1 budget in env steps; 0 skips stage 1 (transformer trained from scratch)"""
+    """stage-1 budget in env steps; 0 skips stage 1 (transformer from scratch) (default depends on the env
+    family: 300_000; ManiSkill 100_000)"""
     stage2_steps: int = 200_000
-    """stage-2 env steps after the switch; 0 runs the accelerator alone (switch rules off)"""
+    """stage-2 env steps after the switch; 0 runs the accelerator alone, switch rules off (default depends
+    on the env family: 200_000; ManiSkill 100_000)"""
     eval_frequency: int = 5_000
     """env steps between evaluations of both policies"""
     dense_eval_steps: int = 10_000
@@ -158,7 +162,7 @@ class Args:
     bc_learning_rate: float = 3e-4
     """Adam learning rate of the transformer during BC"""
     bc_state_noise: float = 0.0
-    """std of Gaussian noise added to pushed windows, labelled on the noised state (paper, Sec. 4.1)"""
+    """std of Gaussian noise added to pushed windows, labelled on the noised state"""
     ascent: bool = False
     """after each BC step, also ascend the accelerator's critic Q1 (Alg. 4)"""
 
@@ -166,9 +170,9 @@ class Args:
     switch_threshold: Optional[float] = None
     """switch once the transformer's eval reaches this (return; ManiSkill: success rate)"""
     switch_patience: Optional[int] = None
-    """switch once the transformer's best eval has not improved for this many evaluations"""
+    """switch once the best of the last switch_patience evals does not beat the best before them"""
     switch_min_delta: float = 0.0
-    """the improvement that counts for switch_patience"""
+    """the improvement over the earlier best that counts for switch_patience (must be exceeded)"""
 
     # --- stage 2: online fine-tuning ---
     stage2_buffer_size: int = 100_000
@@ -180,9 +184,8 @@ class Args:
     stage2_critic_warmup: int = 0
     """stage-2 env steps after learning starts with critic updates only"""
     stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); measured to
-    shrink the hand-over dip against 3e-4 on HalfCheetah-v4 with no loss of later gain (README).
-    The from-scratch baseline (--stage1-steps 0) uses learning_rate instead"""
+    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); measured to shrink the
+    hand-over dip against 3e-4 on HalfCheetah-v4 (README). The from-scratch baseline uses learning_rate"""
 
     # --- checkpoints ---
     checkpoint: Optional[str] = None
@@ -190,33 +193,74 @@ class Args:
     checkpoint_frequency: int = 50_000
     """env steps between periodic checkpoints (also written at the switch and the end)"""
     save_buffers: bool = False
-    """also save the replay buffers in checkpoints (large; without them a resume refills)"""
+    """also save the replay buffer in checkpoints (large; without it a resume refills it)"""
 
 
-# Fields that define the environment or the networks: a checkpoint fixes them.
-LOCKED_FIELDS = (
-    "env_id", "num_envs", "control_mode", "hidden_dim",
-    "context_len", "d_model", "n_layers", "n_heads", "d_ff", "dropout",
+# With --checkpoint, every field comes from the checkpoint unless given on the command line;
+# these define the environment or the networks, so a conflicting flag is refused.
+LOCKED_FIELDS = tuple(
+    """
+    env_id num_envs control_mode hidden_dim context_len d_model n_layers n_heads d_ff dropout
+    """.split()
 )
-# Fields always taken from the command line, never from a checkpoint.
-COMMAND_LINE_FIELDS = ("stage1_steps", "stage2_steps", "checkpoint", "checkpoint_frequency", "save_buffers", "device", "compile")
+# Settings of the machine, not of the experiment: always from the command line.
+MACHINE_FIELDS = ("checkpoint", "device", "compile")
+# Value checks of validate(), by field.
+POSITIVE_FIELDS = tuple(
+    """
+    num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
+    buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency
+    bc_batch_size stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate
+    bc_learning_rate stage2_actor_lr utd
+    """.split()
+)
+NON_NEGATIVE_FIELDS = tuple(
+    """
+    stage1_steps stage2_steps learning_starts bc_epochs dense_eval_steps stage2_learning_starts
+    stage2_critic_warmup policy_noise noise_clip exploration_noise bc_state_noise switch_min_delta
+    """.split()
+)
+LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
 
 
+# shared: keep identical across scripts
 class UsageError(Exception):
     """Bad input: reported as one line on stderr with exit code 2."""
 
 
+# shared: keep identical across scripts
 class NonFiniteLoss(Exception):
     """A loss became NaN or inf: the run stops without saving."""
 
 
+# shared: keep identical across scripts
 class Interrupted(Exception):
-    """SIGTERM arrived: the run saves a checkpoint and says how to resume."""
+    """SIGINT or SIGTERM arrived: at the next safe point the run saves a checkpoint and says how to resume."""
 
 
 # ---------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
+def parse_args(argv: list[str]) -> Args:
+    """tyro's parser, with its boxed error message folded into one UsageError line."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(Args, args=argv)
+    except SystemExit as e:
+        if e.code in (0, None):
+            raise
+        lines = []
+        for line in captured.getvalue().splitlines()[1:]:
+            text = line.strip("│╭╮╰╯─ ")
+            if not text or set(text) <= set("─"):
+                break
+            lines.append(text)
+        raise UsageError(" ".join(lines) or "invalid command line (see --help)")
+
+
+# shared: keep identical across scripts
 def explicit_flags(argv: list[str]) -> set[str]:
     """Names of the Args fields the user typed (so defaults never override a checkpoint)."""
     names = {f.name for f in fields(Args)}
@@ -232,40 +276,61 @@ def explicit_flags(argv: list[str]) -> set[str]:
     return given
 
 
+# shared: keep identical across scripts
+def import_maniskill():
+    """Import ManiSkill (and SAPIEN) only for ids that need it; SAPIEN's fallback to its own Vulkan
+    loader is harmless for an id lookup and would otherwise print two warning lines."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
+        import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
+        from mani_skill.utils.registration import REGISTERED_ENVS
+    return REGISTERED_ENVS
+
+
+# shared: keep identical across scripts
 def env_family(env_id: str) -> str:
     """'maniskill' for ManiSkill ids, 'gymnasium' for everything gymnasium can make."""
     if ":" in env_id:
         return "gymnasium"
-    if "mani_skill" in sys.modules:  # ManiSkill also registers its ids with gymnasium
-        from mani_skill.utils.registration import REGISTERED_ENVS
-
-        if env_id in REGISTERED_ENVS:
-            return "maniskill"
+    if "mani_skill" in sys.modules and env_id in import_maniskill():  # ManiSkill also registers with gymnasium
+        return "maniskill"
     if env_id in gym.registry:
         return "gymnasium"
     try:
-        import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
-        from mani_skill.utils.registration import REGISTERED_ENVS
+        registered = import_maniskill()
     except ImportError:
         raise UsageError(f"unknown env id '{env_id}' (not a gymnasium id; ManiSkill is not installed)")
-    if env_id in REGISTERED_ENVS:
+    if env_id in registered:
         return "maniskill"
     raise UsageError(f"unknown env id '{env_id}'")
 
 
 def family_defaults(family: str, cuda: bool) -> dict:
-    """Per-family defaults (paper appendix tables); applied to fields the user did not give."""
+    """Per-family defaults (the paper's tables); applied to fields the user did not give."""
     if family != "maniskill":
         return {}
     return dict(
-        gamma=0.8, tau=0.01, batch_size=600, buffer_size=50_000, learning_starts=600,
-        stage2_buffer_size=10_000, utd=0.5, stage1_steps=100_000, stage2_steps=100_000,
-        num_envs=50 if cuda else 1, num_eval_envs=16 if cuda else 1, eval_episodes=16 if cuda else 10,
+        gamma=0.8,
+        tau=0.01,
+        batch_size=600,
+        buffer_size=50_000,
+        learning_starts=600,
+        stage2_buffer_size=10_000,
+        utd=0.5,
+        stage1_steps=100_000,
+        stage2_steps=100_000,
+        num_envs=50 if cuda else 1,
+        num_eval_envs=16 if cuda else 1,
+        eval_episodes=16 if cuda else 10,
     )
 
 
-def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool) -> Args:
-    """Fill env-family defaults, or take the checkpoint's settings, then validate."""
+# shared: keep identical across scripts
+def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool) -> tuple[Args, str]:
+    """Take the checkpoint's settings (or fill env-family defaults) where no flag was given, then validate.
+
+    Returns the resolved args and the env family.
+    """
     values = asdict(args)
     if checkpoint_args is not None:
         for name in LOCKED_FIELDS:
@@ -275,37 +340,27 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
                     f"{checkpoint_args[name]}; drop the flag to use the checkpoint's value"
                 )
         for name, value in checkpoint_args.items():
-            if name in values and name not in given and name not in COMMAND_LINE_FIELDS:
+            if name in values and name not in given and name not in MACHINE_FIELDS:
                 values[name] = value
     family = env_family(values["env_id"])
-    for name, value in family_defaults(family, cuda).items():
-        if name not in given and (checkpoint_args is None or name in COMMAND_LINE_FIELDS):
-            values[name] = value
-    if "num_eval_envs" not in given and checkpoint_args is None and family == "gymnasium":
-        values["num_eval_envs"] = values["eval_episodes"]
+    if checkpoint_args is None:
+        for name, value in family_defaults(family, cuda).items():
+            if name not in given:
+                values[name] = value
+        if "num_eval_envs" not in given and family == "gymnasium":
+            values["num_eval_envs"] = values["eval_episodes"]
     args = Args(**values)
     validate(args)
-    return args
+    return args, family
 
 
+# shared: keep identical across scripts
 def validate(a: Args) -> None:
-    positive = [
-        "num_envs", "eval_episodes", "num_eval_envs", "eval_frequency", "dense_eval_frequency",
-        "log_frequency", "batch_size", "buffer_size", "policy_frequency", "hidden_dim",
-        "context_len", "d_model", "n_layers", "n_heads", "d_ff", "bc_frequency", "bc_batch_size",
-        "stage2_buffer_size", "stage2_batch_size", "checkpoint_frequency",
-    ]
-    for name in positive:
-        if getattr(a, name) <= 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be > 0 (got {getattr(a, name)})")
-    for name in ["stage1_steps", "stage2_steps", "learning_starts", "bc_epochs", "dense_eval_steps",
-                 "stage2_learning_starts", "stage2_critic_warmup"]:
-        if getattr(a, name) < 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 0 (got {getattr(a, name)})")
-    for name in ["learning_rate", "bc_learning_rate", "stage2_actor_lr", "utd"]:
+    """Nonsense values get one clear line (a UsageError) instead of a failure deep inside the run."""
+    for name in POSITIVE_FIELDS:
         if not getattr(a, name) > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be > 0 (got {getattr(a, name)})")
-    for name in ["policy_noise", "noise_clip", "exploration_noise", "bc_state_noise", "switch_min_delta"]:
+    for name in NON_NEGATIVE_FIELDS:
         if not getattr(a, name) >= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 0 (got {getattr(a, name)})")
     if not 0 <= a.gamma <= 1:
@@ -330,8 +385,6 @@ def validate(a: Args) -> None:
         raise UsageError(
             f"--bc-batch-size {a.bc_batch_size} is larger than the {a.bc_frequency} windows a BC round collects (--bc-frequency)"
         )
-    if a.device not in ("auto", "cpu", "cuda"):
-        raise UsageError(f"--device must be auto, cpu or cuda (got {a.device})")
     if a.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda, but torch sees no CUDA device")
 
@@ -339,6 +392,7 @@ def validate(a: Args) -> None:
 # ---------------------------------------------------------------------------------------
 # Environments: one adapter gives torch tensors on the training device for both families
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 class VecEnv:
     """Vector env in [-1, 1] action space returning tensors on `device`.
 
@@ -355,7 +409,9 @@ class VecEnv:
             self.envs = make_gymnasium_env(env_id, num_envs)
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         if not isinstance(act_space, gym.spaces.Box):
-            raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")
+            raise UsageError(
+                f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one"
+            )
         if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
             raise UsageError(f"{env_id} must have a flat Box observation space (got {obs_space})")
         low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
@@ -402,8 +458,14 @@ class VecEnv:
         )
         packed = torch.from_numpy(packed).to(self.device)
         d = self.obs_dim
-        return (packed[:, :d], packed[:, d:2 * d], packed[:, 2 * d], packed[:, 2 * d + 1],
-                packed[:, 2 * d + 2].bool(), finished)
+        return (
+            packed[:, :d],
+            packed[:, d : 2 * d],
+            packed[:, 2 * d],
+            packed[:, 2 * d + 1],
+            packed[:, 2 * d + 2].bool(),
+            finished,
+        )
 
     def _step_maniskill(self, env_actions: torch.Tensor):
         obs, reward, terminated, truncated, info = self.envs.step(env_actions)
@@ -414,11 +476,23 @@ class VecEnv:
             final_obs = torch.where(done[:, None], info["final_observation"].to(self.device, torch.float32), obs)
             episode = info["final_info"]["episode"]
             mask = info["_final_info"].cpu().numpy()
-            stats = {k: episode[k].float().cpu().numpy() for k in ("return", "episode_len", "success_once", "success_at_end") if k in episode}
+            stats = {
+                k: episode[k].float().cpu().numpy()
+                for k in ("return", "episode_len", "success_once", "success_at_end")
+                if k in episode
+            }
             for i in np.flatnonzero(mask):
-                finished.append((int(i), {"return": float(stats["return"][i]), "length": int(stats["episode_len"][i]),
-                                          "success_once": float(stats["success_once"][i]),
-                                          "success_at_end": float(stats["success_at_end"][i])}))
+                finished.append(
+                    (
+                        int(i),
+                        {
+                            "return": float(stats["return"][i]),
+                            "length": int(stats["episode_len"][i]),
+                            "success_once": float(stats["success_once"][i]),
+                            "success_at_end": float(stats["success_at_end"][i]),
+                        },
+                    )
+                )
         else:
             final_obs = obs
         # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
@@ -428,6 +502,7 @@ class VecEnv:
         self.envs.close()
 
 
+# shared: keep identical across scripts
 def make_gymnasium_env(env_id: str, num_envs: int):
     def thunk():
         return gym.make(env_id)
@@ -440,16 +515,34 @@ def make_gymnasium_env(env_id: str, num_envs: int):
         raise UsageError(f"cannot make env '{env_id}': {e}")
 
 
+# shared: keep identical across scripts
 def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device):
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
     sim_backend = "physx_cuda" if device.type == "cuda" else "physx_cpu"
     if sim_backend == "physx_cpu" and num_envs != 1:
-        raise UsageError(f"ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 "
-                         f"and --num-eval-envs 1 (got {num_envs})")
+        raise UsageError(
+            f"ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 "
+            f"and --num-eval-envs 1 (got {num_envs})"
+        )
+    import_maniskill()
+    # Without a Vulkan device SAPIEN's renderer logs three lines (from C++, to file descriptor 2) before it
+    # fails, and the UsageError below says it in one: hold them back, and replay them if the env is made.
+    held = tempfile.TemporaryFile()
+    saved_stderr = os.dup(2)
+    sys.stderr.flush()
+    os.dup2(held.fileno(), 2)
     try:
-        env = gym.make(env_id, num_envs=num_envs, obs_mode="state", control_mode=control_mode,
-                       sim_backend=sim_backend, render_mode=None)
+        # render_backend "cpu" without CUDA: the default asks for a CUDA renderer and warns on every env.
+        env = gym.make(
+            env_id,
+            num_envs=num_envs,
+            obs_mode="state",
+            control_mode=control_mode,
+            sim_backend=sim_backend,
+            render_backend="gpu" if device.type == "cuda" else "cpu",
+            render_mode=None,
+        )
     except RuntimeError as e:
         if "vk" in str(e).lower() or "vulkan" in str(e).lower():
             raise UsageError(
@@ -459,6 +552,13 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: to
         raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
     except Exception as e:  # ManiSkill raises assorted types for bad controller names etc.
         raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved_stderr, 2)
+        os.close(saved_stderr)
+    held.seek(0)
+    sys.stderr.write(held.read().decode(errors="replace"))
+    held.close()
     return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
 
 
@@ -471,9 +571,12 @@ class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
         self.net = nn.Sequential(
-            nn.Linear(obs_dim, hidden_dim), nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
-            nn.Linear(hidden_dim, act_dim), nn.Tanh(),
+            nn.Linear(obs_dim, hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, act_dim),
+            nn.Tanh(),
         )
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -486,8 +589,10 @@ class QNetwork(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
         self.net = nn.Sequential(
-            nn.Linear(obs_dim + act_dim, hidden_dim), nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+            nn.Linear(obs_dim + act_dim, hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, hidden_dim),
+            nn.ReLU(),
             nn.Linear(hidden_dim, 1),
         )
 
@@ -498,8 +603,17 @@ class QNetwork(nn.Module):
 class TransformerActor(nn.Module):
     """Transformer actor pi_theta: window [B, C, obs_dim] -> a in [-1, 1] from the last token."""
 
-    def __init__(self, obs_dim: int, out_dim: int, context_len: int, d_model: int, n_layers: int,
-                 n_heads: int, d_ff: int, dropout: float):
+    def __init__(
+        self,
+        obs_dim: int,
+        out_dim: int,
+        context_len: int,
+        d_model: int,
+        n_layers: int,
+        n_heads: int,
+        d_ff: int,
+        dropout: float,
+    ):
         super().__init__()
         self.embed = nn.Linear(obs_dim, d_model)
         self.pos_embed = nn.Parameter(torch.randn(1, context_len, d_model) * 0.02)
@@ -518,14 +632,18 @@ class TransformerActor(nn.Module):
         return torch.tanh(self.head(self.features(windows)))
 
 
+# shared: keep identical across scripts
 @torch.no_grad()
 def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
+    """theta' <- tau * theta + (1 - tau) * theta' for all tensors in one fused foreach kernel
+    (target.lerp_(online, tau) is exactly that), instead of a Python loop over parameters."""
     torch._foreach_lerp_(target, online, tau)
 
 
 # ---------------------------------------------------------------------------------------
 # Windows and buffers
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 class ContextWindow:
     """Rolling windows of the last C observations of each env's current episode.
 
@@ -543,6 +661,7 @@ class ContextWindow:
         self.windows = torch.where(done[:, None, None], restarted, shifted)
 
 
+# shared: keep identical across scripts
 class TrajectoryBuffer:
     """T: (window, label) pairs for behaviour cloning, cleared after each BC round."""
 
@@ -555,25 +674,27 @@ class TrajectoryBuffer:
         n = windows.shape[0]
         if self.size + n > self.windows.shape[0]:
             raise RuntimeError("trajectory buffer overflow: BC rounds must clear T every bc_frequency steps")
-        self.windows[self.size:self.size + n] = windows
-        self.labels[self.size:self.size + n] = labels
+        self.windows[self.size : self.size + n] = windows
+        self.labels[self.size : self.size + n] = labels
         self.size += n
 
     def clear(self) -> None:
         self.size = 0
 
 
+# shared: keep identical across scripts
 @dataclass
 class Batch:
-    obs: torch.Tensor           # o_t                     [B, obs_dim]
-    next_obs: torch.Tensor      # o_{t+1}                 [B, obs_dim]
-    actions: torch.Tensor       # a_t in [-1, 1]          [B, act_dim]
-    rewards: torch.Tensor       # r_t                     [B]
+    obs: torch.Tensor  # o_t                     [B, obs_dim]
+    next_obs: torch.Tensor  # o_{t+1}                 [B, obs_dim]
+    actions: torch.Tensor  # a_t in [-1, 1]          [B, act_dim]
+    rewards: torch.Tensor  # r_t                     [B]
     terminations: torch.Tensor  # 1 if o_{t+1} is terminal [B]
-    windows: torch.Tensor       # w_t                     [B, C, obs_dim]
+    windows: torch.Tensor  # w_t                     [B, C, obs_dim]
     next_windows: torch.Tensor  # w_{t+1}                 [B, C, obs_dim]
 
 
+# shared: keep identical across scripts
 class ReplayBuffer:
     """Ring buffer of transitions, preallocated on the device; windows gathered by index.
 
@@ -634,6 +755,8 @@ class ReplayBuffer:
         return {**{k: getattr(self, k) for k in keys}, "pos": self.pos, "size": self.size}
 
     def load_state_dict(self, state: dict) -> None:
+        if state["obs"].shape != self.obs.shape:
+            raise ValueError(f"saved buffer holds {state['obs'].shape[0]} slots, this one {self.capacity}")
         for k, v in state.items():
             if isinstance(v, torch.Tensor):
                 getattr(self, k).copy_(v)
@@ -646,8 +769,9 @@ class ReplayBuffer:
 # ---------------------------------------------------------------------------------------
 # Learner: all networks and optimizers of both stages
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 def adam(params, lr: float) -> torch.optim.Adam:
-    # The fused kernel: about 10% faster than the default per-parameter loop for these nets on CPU.
+    """The fused kernel: about 10% faster than the default per-parameter loop for these nets on CPU."""
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
@@ -657,15 +781,23 @@ class Learner:
             return QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
 
         def transformer():
-            return TransformerActor(obs_dim, act_dim, args.context_len, args.d_model, args.n_layers,
-                                    args.n_heads, args.d_ff, args.dropout).to(device)
+            return TransformerActor(
+                obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout
+            ).to(device)
 
         # Alg. 1, lines 1-2: accelerator actor and twin critics, transformer, all with targets.
-        self.actor, self.actor_target = Actor(obs_dim, act_dim, args.hidden_dim).to(device), Actor(obs_dim, act_dim, args.hidden_dim).to(device)
+        self.actor, self.actor_target = (
+            Actor(obs_dim, act_dim, args.hidden_dim).to(device),
+            Actor(obs_dim, act_dim, args.hidden_dim).to(device),
+        )
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = critic(), critic(), critic(), critic()
         self.transformer, self.transformer_target = transformer(), transformer()
-        for target, online in [(self.actor_target, self.actor), (self.qf1_target, self.qf1),
-                               (self.qf2_target, self.qf2), (self.transformer_target, self.transformer)]:
+        for target, online in [
+            (self.actor_target, self.actor),
+            (self.qf1_target, self.qf1),
+            (self.qf2_target, self.qf2),
+            (self.transformer_target, self.transformer),
+        ]:
             target.load_state_dict(online.state_dict())
             target.requires_grad_(False)
         # Dropout only inside updates: the transformer acts in eval mode, its target always is.
@@ -685,8 +817,16 @@ class Learner:
         self.transformer_params = list(self.transformer.parameters())
         self.transformer_target_params = list(self.transformer_target.parameters())
         if args.compile:
-            for net in (self.actor, self.actor_target, self.qf1, self.qf2, self.qf1_target, self.qf2_target,
-                        self.transformer, self.transformer_target):
+            for net in (
+                self.actor,
+                self.actor_target,
+                self.qf1,
+                self.qf2,
+                self.qf1_target,
+                self.qf2_target,
+                self.transformer,
+                self.transformer_target,
+            ):
                 net.compile()
 
     def hand_over(self, actor_lr: float) -> None:
@@ -697,6 +837,31 @@ class Learner:
         self.actor = self.actor_target = self.actor_optimizer = self.ascent_optimizer = None
         self.stage1_params = self.stage1_target_params = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
+
+    def policies(self, stage1: bool) -> dict[str, Callable]:
+        """Deterministic policies on windows [N, C, obs_dim]: the transformer and, in stage 1, the
+        accelerator, which reads the window's last observation."""
+        self.transformer.eval()
+        policies = {"transformer": self.transformer}
+        if stage1:
+            actor = self.actor
+            policies["accelerator"] = lambda windows: actor(windows[:, -1])
+        return policies
+
+    def set_learning_rates(self, args: Args, stage: int, from_scratch: bool) -> None:
+        """Adam's load_state_dict restores the saved learning rates: the resolved args win (they equal the
+        checkpoint's unless a flag was given)."""
+        rates = {
+            "actor_optimizer": args.learning_rate,
+            "q_optimizer": args.learning_rate,
+            "transformer_optimizer": args.bc_learning_rate if stage == 1 else stage2_actor_lr(args, from_scratch),
+            "ascent_optimizer": args.bc_learning_rate,
+        }
+        for name, lr in rates.items():
+            optimizer = getattr(self, name)
+            if optimizer is not None:
+                for group in optimizer.param_groups:
+                    group["lr"] = lr
 
     MODULES = ("actor", "actor_target", "qf1", "qf2", "qf1_target", "qf2_target", "transformer", "transformer_target")
     OPTIMIZERS = ("actor_optimizer", "q_optimizer", "transformer_optimizer", "ascent_optimizer")
@@ -712,32 +877,45 @@ class Learner:
                 obj.load_state_dict(state[name])
 
 
+# shared: keep identical across scripts
+def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
+    """stage2_actor_lr is tuned for a pretrained transformer (the hand-over dip); the
+    from-scratch baseline trains its random transformer at the usual learning_rate."""
+    return args.learning_rate if from_scratch else args.stage2_actor_lr
+
+
 # ---------------------------------------------------------------------------------------
-# Updates (shared by both stages: the actor input is o_t in stage 1, w_t in stage 2)
+# Updates
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 class LossMonitor:
     """Running sum of each loss on the device: one NaN or inf makes its sum non-finite for good.
 
     One in-place add per loss and no host sync; the sums travel to the host with the actions,
-    once per env step.
+    once per env step (see env_step).
     """
 
-    NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
-
-    def __init__(self, device: torch.device):
-        self.sums = torch.zeros(len(self.NAMES), device=device)
-        self._slots = {name: self.sums[i] for i, name in enumerate(self.NAMES)}  # views into sums
+    def __init__(self, names: tuple[str, ...], device: torch.device):
+        self.names = names
+        self.sums = torch.zeros(len(names), device=device)
+        self._slots = {name: self.sums[i] for i, name in enumerate(names)}  # views into sums
 
     def watch(self, name: str, loss: torch.Tensor) -> None:
         self._slots[name].add_(loss.detach())
 
-    @classmethod
-    def bad(cls, host_sums: np.ndarray) -> list[str]:
-        return [name for name, value in zip(cls.NAMES, host_sums) if not np.isfinite(value)]
+    def bad(self, host_sums: Optional[np.ndarray] = None) -> list[str]:
+        sums = self.sums.cpu().numpy() if host_sums is None else host_sums
+        return [name for name, value in zip(self.names, sums) if not np.isfinite(value)]
+
+    def check(self, host_sums: Optional[np.ndarray] = None) -> None:
+        bad = self.bad(host_sums)
+        if bad:
+            raise NonFiniteLoss(", ".join(bad))
 
 
-def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, next_actor_input: torch.Tensor,
-                      args: Args, monitor: LossMonitor) -> tuple[torch.Tensor, torch.Tensor]:
+def td3_critic_update(
+    learner: Learner, batch: Batch, target_actor: nn.Module, next_actor_input: torch.Tensor, args: Args, monitor: LossMonitor
+) -> tuple[torch.Tensor, torch.Tensor]:
     # Alg. 1 lines 10-13 / Alg. 2 lines 5-8: clipped double-Q target with policy smoothing.
     with torch.no_grad():
         noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
@@ -754,8 +932,14 @@ def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, n
     return qf_loss.detach(), qf1_values.detach()  # reduced only when logged
 
 
-def td3_actor_update(learner: Learner, actor: nn.Module, optimizer: torch.optim.Optimizer, batch: Batch,
-                     actor_input: torch.Tensor, monitor: LossMonitor) -> torch.Tensor:
+def td3_actor_update(
+    learner: Learner,
+    actor: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: Batch,
+    actor_input: torch.Tensor,
+    monitor: LossMonitor,
+) -> torch.Tensor:
     # Alg. 1 lines 17-18 / Alg. 2 lines 10-11: deterministic policy gradient through Q1.
     actor_loss = -learner.qf1(batch.obs, actor(actor_input)).mean()
     monitor.watch("actor_loss", actor_loss)
@@ -768,7 +952,7 @@ def td3_actor_update(learner: Learner, actor: nn.Module, optimizer: torch.optim.
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args, monitor: LossMonitor) -> dict:
     """Alg. 3 (and optionally Alg. 4): bc_epochs shuffled passes over T, then clear T."""
     transformer = learner.transformer
-    windows, labels = trajectories.windows[:trajectories.size], trajectories.labels[:trajectories.size]
+    windows, labels = trajectories.windows[: trajectories.size], trajectories.labels[: trajectories.size]
     transformer_params, target_params = learner.transformer_params, learner.transformer_target_params
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
         transformer.eval()
@@ -778,7 +962,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args, monit
     for _ in range(args.bc_epochs):
         order = torch.randperm(trajectories.size, device=windows.device)
         for start in range(0, trajectories.size, args.bc_batch_size):
-            idx = order[start:start + args.bc_batch_size]
+            idx = order[start : start + args.bc_batch_size]
             w, y = windows[idx], labels[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free action.
             bc_loss = F.mse_loss(transformer(w), y)
@@ -808,11 +992,12 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args, monit
 # ---------------------------------------------------------------------------------------
 # Evaluation
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 @torch.no_grad()
-def evaluate(policy, envs: VecEnv, num_episodes: int, context_len: int, seed: int) -> dict:
+def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int) -> dict:
     """Deterministic actions; each eval env runs its share of episodes from a seeded reset.
 
-    `policy` maps windows [N, C, obs_dim] to actions; the accelerator reads the last slot.
+    `policy` maps windows [N, C, obs_dim] to actions, padded and reset exactly as in training.
     """
     obs = envs.reset(seed=seed)
     window = ContextWindow(obs, context_len)
@@ -830,9 +1015,16 @@ def evaluate(policy, envs: VecEnv, num_episodes: int, context_len: int, seed: in
     return {k: float(np.mean([e[k] for e in episodes])) for k in episodes[0]}
 
 
+# shared: keep identical across scripts
+def eval_metric(family: str, stats: dict) -> float:
+    """What the switch rules compare: the success rate on ManiSkill, the return elsewhere."""
+    return stats["success_once"] if family == "maniskill" else stats["return"]
+
+
 # ---------------------------------------------------------------------------------------
 # Checkpoints
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 def save_checkpoint(path: str, state: dict) -> None:
     """Atomic write: a crash mid-write never leaves a truncated checkpoint behind."""
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
@@ -841,6 +1033,7 @@ def save_checkpoint(path: str, state: dict) -> None:
     os.replace(tmp, path)
 
 
+# shared: keep identical across scripts
 def load_checkpoint(path: str) -> dict:
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint not found: {path}")
@@ -858,6 +1051,7 @@ def load_checkpoint(path: str) -> dict:
 # ---------------------------------------------------------------------------------------
 # Stage switch
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:
     """Why stage 1 ends at this evaluation, or None. transformer_evals: evals after BC began."""
     if global_step >= args.stage1_steps:
@@ -868,26 +1062,410 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
         return f"transformer eval {transformer_evals[-1]:.3f} reached switch_threshold {args.switch_threshold}"
     p = args.switch_patience
     if p is not None and len(transformer_evals) > p:
+        # Keras EarlyStopping's rule: an eval that only equals the best is no improvement.
         best_before = max(transformer_evals[:-p])
-        if max(transformer_evals[-p:]) < best_before + args.switch_min_delta:
-            return f"transformer eval plateaued: no gain of {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"
+        if max(transformer_evals[-p:]) <= best_before + args.switch_min_delta:
+            return (
+                f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"
+            )
     return None
 
 
-def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
-    """stage2_actor_lr is tuned for a pretrained transformer (the hand-over dip); the
-    from-scratch baseline trains its random transformer at the usual TD3 learning_rate."""
-    return args.learning_rate if from_scratch else args.stage2_actor_lr
-
-
+# shared: keep identical across scripts
 def crossed(previous: int, now: int, every: int) -> bool:
     """True if a multiple of `every` lies in (previous, now]."""
     return now // every > previous // every
 
 
 # ---------------------------------------------------------------------------------------
-# Main
+# Run state and the pieces both stage loops use
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
+@dataclass
+class RunState:
+    """The run's counters: with the networks, optimizers, RNG and (optionally) buffers, all a checkpoint holds."""
+
+    global_step: int = 0
+    stage: int = 1
+    stage1_done: bool = False
+    switch_step: Optional[int] = None
+    switch_reason: Optional[str] = None
+    update_count: int = 0
+    bc_steps: int = 0
+    eval_count: int = 0
+    transformer_evals: list[float] = field(default_factory=list)  # the switch rules' history, after BC began
+    updates_owed: float = 0.0  # fractional gradient steps carried over (utd * num_envs need not be whole)
+    next_episode_id: int = 0  # episode ids stay unique across a resume
+
+    @classmethod
+    def from_dict(cls, state: dict) -> RunState:
+        return cls(**{f.name: state[f.name] for f in fields(cls) if f.name in state})
+
+
+# shared: keep identical across scripts
+class Rollout:
+    """The training envs at step t: o_t, the windows w_t, and each env's episode id and step in episode.
+
+    Env j's k-th episode after a start at id b has id b + j + kN: unique over the run, resumes included,
+    so a replay buffer never joins an old and a new episode into one window.
+    """
+
+    def __init__(self, envs: VecEnv, context_len: int, seed: int, first_episode_id: int):
+        self.obs = envs.reset(seed=seed)
+        self.window = ContextWindow(self.obs, context_len)
+        self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=self.obs.device)
+        self.episode_steps = torch.zeros(envs.num_envs, dtype=torch.long, device=self.obs.device)
+
+    def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:
+        self.window.advance(next_obs, done)
+        self.episode_steps = torch.where(done, 0, self.episode_steps + 1)
+        self.episode_ids = torch.where(done, self.episode_ids + len(self.episode_ids), self.episode_ids)
+        self.obs = next_obs
+
+    def next_episode_id(self) -> int:
+        return int(self.episode_ids.max()) + 1
+
+
+# shared: keep identical across scripts
+class StopRequest:
+    """SIGINT and SIGTERM only set a flag; the stage loops stop at their next safe point (between env
+    steps, after a BC round), so a checkpoint never holds a half-done hand-over or an uncounted transition.
+    A second signal stops at once, without saving."""
+
+    def __init__(self):
+        self.signal_name: Optional[str] = None
+        self.previous = {}
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self.previous[sig] = signal.signal(sig, self._handle)
+
+    def restore(self) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum, frame) -> None:
+        if self.signal_name is not None:
+            raise KeyboardInterrupt
+        self.signal_name = signal.Signals(signum).name
+        print(
+            f"{self.signal_name}: saving at the next safe point (send it again to stop without saving)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def check(self) -> None:
+        if self.signal_name is not None:
+            raise Interrupted(self.signal_name)
+
+
+# shared: keep identical across scripts
+class Speed:
+    """Training env steps per second; evaluation time is excluded."""
+
+    def __init__(self, step: int):
+        self.time, self.step, self.excluded, self.sps = time.time(), step, 0.0, float("nan")
+
+    def measure(self, step: int) -> float:
+        now = time.time()
+        self.sps = (step - self.step) / max(now - self.time - self.excluded, 1e-9)
+        self.time, self.step, self.excluded = now, step, 0.0
+        return self.sps
+
+
+# shared: keep identical across scripts
+@dataclass
+class Session:
+    """What the stage loops share: settings, envs, networks, buffers and logging."""
+
+    args: Args
+    family: str
+    device: torch.device
+    envs: VecEnv
+    eval_envs: VecEnv
+    learner: Learner
+    monitor: LossMonitor
+    run: RunState
+    rollout: Rollout
+    rb: ReplayBuffer
+    trajectories: TrajectoryBuffer
+    min_fill: int  # transitions rb must hold before updates (more than one batch after a resume that refills)
+    writer: object  # torch.utils.tensorboard.SummaryWriter
+    run_dir: str
+    stop: StopRequest
+    speed: Speed
+    latest: dict = field(default_factory=dict)  # the last loss of each kind, logged every log_frequency steps
+
+
+# shared: keep identical across scripts
+def env_step(s: Session, actions: torch.Tensor):
+    """Step the training envs. The step's one device-to-host transfer carries the actions and the loss
+    sums together, so the non-finite check costs no extra sync and no update ever runs on a NaN."""
+    n = actions.numel()
+    host = torch.cat([actions.flatten(), s.monitor.sums]).cpu().numpy()
+    s.monitor.check(host[n:])
+    return s.envs.step(actions, host[:n].reshape(actions.shape))
+
+
+# shared: keep identical across scripts
+def log_episodes(s: Session, finished: list, step: int) -> None:
+    for _, stats in finished:
+        s.writer.add_scalar("charts/episodic_return", stats["return"], step)
+        s.writer.add_scalar("charts/episodic_length", stats["length"], step)
+
+
+# shared: keep identical across scripts
+def updates_due(run: RunState, updates_per_env_step: float):
+    """Yield once per gradient step owed after an env step (utd * num_envs, fractions carried over)."""
+    run.updates_owed += updates_per_env_step
+    while run.updates_owed >= 1:
+        run.updates_owed -= 1
+        run.update_count += 1
+        yield
+
+
+# shared: keep identical across scripts
+def log_losses(s: Session, step: int) -> None:
+    """Every log_frequency steps: SPS, the stage and the latest losses (reduced only here)."""
+    if not crossed(step - s.args.num_envs, step, s.args.log_frequency):
+        return
+    s.writer.add_scalar("charts/SPS", s.speed.measure(step), step)
+    s.writer.add_scalar("charts/stage", s.run.stage, step)
+    for name, value in s.latest.items():
+        value = value.mean().item()
+        s.writer.add_scalar(f"losses/{name}", value / 2 if name == "qf_loss" else value, step)  # qf: mean of the twins
+
+
+# shared: keep identical across scripts
+def run_evaluation(s: Session, stage1: bool) -> dict:
+    """Evaluate the transformer (and in stage 1 the accelerator) on the same seeded episodes; log, print."""
+    start = time.time()
+    args, run = s.args, s.run
+    seed = args.seed + 1_000_000 + run.eval_count * args.num_eval_envs
+    run.eval_count += 1
+    results = {
+        name: evaluate(policy, s.eval_envs, args.eval_episodes, args.context_len, seed)
+        for name, policy in s.learner.policies(stage1).items()
+    }
+    for policy, stats in results.items():
+        s.writer.add_scalar(f"eval/{policy}_return", stats["return"], run.global_step)
+        if "success_once" in stats:
+            s.writer.add_scalar(f"eval/{policy}_success", stats["success_once"], run.global_step)
+            s.writer.add_scalar(f"eval/{policy}_success_at_end", stats["success_at_end"], run.global_step)
+    parts = [
+        f"step {run.global_step:>8}",
+        f"stage {run.stage}",
+        f"SPS {s.speed.sps:6.1f}" if s.speed.sps == s.speed.sps else "SPS      -",
+    ]  # NaN until the first log
+    for policy, stats in results.items():
+        text = f"{policy} {stats['return']:9.2f}"
+        if "success_once" in stats:
+            text += f" (success {stats['success_once']:.2f})"
+        parts.append(text)
+    print(" | ".join(parts), flush=True)
+    s.speed.excluded += time.time() - start
+    return results
+
+
+# shared: keep identical across scripts
+def write_checkpoint(s: Session, name: str) -> str:
+    s.monitor.check()  # never save a poisoned state
+    s.run.next_episode_id = s.rollout.next_episode_id()
+    rng = {"torch": torch.get_rng_state()}
+    if s.device.type == "cuda":
+        rng["cuda"] = torch.cuda.get_rng_state()
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "script": SCRIPT_NAME,
+        "args": asdict(s.args),
+        "run": asdict(s.run),
+        "learner": s.learner.state_dict(),
+        "rng": rng,
+    }
+    if s.args.save_buffers:
+        state["buffers"] = {"replay": s.rb.state_dict(), "stage": s.run.stage}
+    path = os.path.join(s.run_dir, "checkpoints", f"{name}.pt")
+    save_checkpoint(path, state)
+    extra = f" (with replay buffer, {s.rb.nbytes() / 2**20:.1f} MiB)" if s.args.save_buffers else ""
+    print(f"  checkpoint: {path}{extra}")
+    return path
+
+
+# ---------------------------------------------------------------------------------------
+# Stage 1: acceleration (Alg. 1)
+# ---------------------------------------------------------------------------------------
+def run_stage1(s: Session) -> str:
+    """The accelerator learns by TD3 and trains the transformer by BC; returns the switch reason.
+
+    Runs until an evaluation ends stage 1: one is forced once the budget is spent.
+    """
+    args, run, learner, rollout = s.args, s.run, s.learner, s.rollout
+    N = args.num_envs
+    while True:
+        s.stop.check()  # the safe point: the previous step is complete
+        step = run.global_step
+
+        # Alg. 1, lines 5-6: uniform random actions first, then pi_phi(o_t) + exploration noise.
+        random_phase = step < args.learning_starts
+        with torch.no_grad():
+            if random_phase:
+                actions = torch.rand(N, s.envs.act_dim, device=s.device) * 2 - 1
+            else:
+                clean_actions = learner.actor(rollout.obs)
+                actions = (clean_actions + torch.randn_like(clean_actions) * args.exploration_noise).clamp(-1, 1)
+        next_obs, final_obs, rewards, terminations, done, finished = env_step(s, actions)
+
+        # Alg. 1, line 7: store the transition; o_{t+1} is the true final observation at an episode end.
+        s.rb.add(rollout.obs, final_obs, actions, rewards, terminations, rollout.episode_ids, rollout.episode_steps)
+        # Alg. 1, lines 8-9: push (w_t, noise-free label) into T, padded windows from step 0.
+        if not random_phase and args.bc_epochs > 0:
+            if args.bc_state_noise > 0:
+                noised = rollout.window.windows + torch.randn_like(rollout.window.windows) * args.bc_state_noise
+                with torch.no_grad():
+                    s.trajectories.add(noised, learner.actor(noised[:, -1]))
+            else:
+                s.trajectories.add(rollout.window.windows, clean_actions)
+        rollout.advance(next_obs, done)
+        run.global_step = step = step + N
+        log_episodes(s, finished, step)
+
+        # Alg. 1, lines 10-13 and 17-20: the accelerator's TD3 update.
+        if step > args.learning_starts and s.rb.size >= s.min_fill:
+            for _ in updates_due(run, args.utd * N):
+                batch = s.rb.sample(args.batch_size, 1)
+                s.latest["qf_loss"], s.latest["qf1_values"] = td3_critic_update(
+                    learner, batch, learner.actor_target, batch.next_obs, args, s.monitor
+                )
+                if run.update_count % args.policy_frequency == 0:
+                    s.latest["actor_loss"] = td3_actor_update(
+                        learner, learner.actor, learner.actor_optimizer, batch, batch.obs, s.monitor
+                    )
+                    soft_update(learner.stage1_target_params, learner.stage1_params, args.tau)
+
+        # Alg. 1, lines 14-16: a behaviour-cloning round on T (Alg. 3), then T is cleared.
+        if args.bc_epochs > 0 and crossed(step - N, step, args.bc_frequency) and s.trajectories.size > 0:
+            stats = bc_round(learner, s.trajectories, args, s.monitor)
+            run.bc_steps += stats.pop("bc_steps")
+            for k, v in stats.items():
+                s.writer.add_scalar(f"losses/{k}", v.item(), step)
+            s.writer.add_scalar("charts/bc_steps", run.bc_steps, step)
+
+        log_losses(s, step)
+
+        # Evaluation of both policies; the switch rules read the transformer's.
+        if crossed(step - N, step, args.eval_frequency) or step >= args.stage1_steps:
+            results = run_evaluation(s, stage1=True)
+            if run.bc_steps > 0:  # before the first BC round the transformer is still random
+                run.transformer_evals.append(eval_metric(s.family, results["transformer"]))
+            reason = switch_reason(args, step, run.transformer_evals)
+            if reason is not None:
+                run.stage1_done = True
+                return reason
+        if crossed(step - N, step, args.checkpoint_frequency):
+            write_checkpoint(s, "latest")
+
+
+# ---------------------------------------------------------------------------------------
+# The hand-over (Alg. 2, line 1)
+# ---------------------------------------------------------------------------------------
+def hand_over(s: Session, reason: str) -> None:
+    """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new,
+    small replay buffer; the accelerator's actor is dropped."""
+    run, args = s.run, s.args
+    run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
+    s.learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))
+    s.rb = ReplayBuffer(args.stage2_buffer_size, s.envs.obs_dim, s.envs.act_dim, args.num_envs, s.device)
+    s.min_fill = args.stage2_batch_size
+    s.trajectories.clear()
+    s.latest.clear()  # stage-1 losses must not be logged as stage-2 ones
+    print(f"== stage 2 at step {run.global_step}: {reason}")
+    s.writer.add_text("charts/switch_reason", reason, run.global_step)
+    s.writer.add_scalar("charts/switch_step", run.global_step, run.global_step)
+
+
+# ---------------------------------------------------------------------------------------
+# Stage 2: online fine-tuning (Alg. 2)
+# ---------------------------------------------------------------------------------------
+def run_stage2(s: Session) -> None:
+    """The transformer acts and is fine-tuned by TD3 with the accelerator's critics, for stage2_steps.
+
+    The from-scratch baseline (switch at step 0) is this loop alone, with fresh critics and random
+    actions for learning_starts steps.
+    """
+    args, run, learner, rollout = s.args, s.run, s.learner, s.rollout
+    N, C = args.num_envs, args.context_len
+    from_scratch = run.switch_step == 0
+    end = run.switch_step + args.stage2_steps
+    while run.global_step < end:
+        s.stop.check()  # the safe point: the previous step is complete
+        step = run.global_step
+        stage2_step = step - run.switch_step
+
+        # Alg. 2, line 3: the transformer acts on w_t with exploration noise (dropout off).
+        with torch.no_grad():
+            if from_scratch and step < args.learning_starts:
+                actions = torch.rand(N, s.envs.act_dim, device=s.device) * 2 - 1
+            else:
+                actions = learner.transformer(rollout.window.windows)
+                actions = (actions + torch.randn_like(actions) * args.exploration_noise).clamp(-1, 1)
+        next_obs, final_obs, rewards, terminations, done, finished = env_step(s, actions)
+
+        # Alg. 2, line 4: store one transition per slot; windows are gathered by index at sample time.
+        s.rb.add(rollout.obs, final_obs, actions, rewards, terminations, rollout.episode_ids, rollout.episode_steps)
+        rollout.advance(next_obs, done)
+        run.global_step = step = step + N
+        log_episodes(s, finished, step)
+
+        # Alg. 2, lines 5-15: TD3 with the transformer actor on windows.
+        ready = stage2_step >= args.stage2_learning_starts and (not from_scratch or step > args.learning_starts)
+        if ready and s.rb.size >= s.min_fill:
+            for _ in updates_due(run, args.utd * N):
+                batch = s.rb.sample(args.stage2_batch_size, C)
+                s.latest["qf_loss"], s.latest["qf1_values"] = td3_critic_update(
+                    learner, batch, learner.transformer_target, batch.next_windows, args, s.monitor
+                )
+                if run.update_count % args.policy_frequency == 0:
+                    if stage2_step >= args.stage2_learning_starts + args.stage2_critic_warmup:
+                        learner.transformer.train()
+                        s.latest["actor_loss"] = td3_actor_update(
+                            learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows, s.monitor
+                        )
+                        learner.transformer.eval()
+                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)
+                    soft_update(learner.critic_target_params, learner.critic_params, args.tau)
+
+        log_losses(s, step)
+
+        # Evaluation: dense right after the switch, where the hand-over dip happens.
+        dense = stage2_step + N <= args.dense_eval_steps
+        if crossed(step - N, step, args.dense_eval_frequency if dense else args.eval_frequency) or step >= end:
+            run_evaluation(s, stage1=False)
+        if crossed(step - N, step, args.checkpoint_frequency):
+            write_checkpoint(s, "latest")
+
+
+# ---------------------------------------------------------------------------------------
+# Main: set up, resume, then stage 1 -> hand-over -> stage 2
+# ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
+def show_mujoco_warnings_once() -> None:
+    """MuJoCo prints each model-compiler warning for every env it builds (11 copies with 10 eval envs),
+    to stdout and into MUJOCO_LOG.TXT in the working directory: print each distinct one once to stderr."""
+    try:
+        import mujoco
+    except ImportError:
+        return
+    seen = set()
+
+    def warn_once(message: str) -> None:
+        if message not in seen:
+            seen.add(message)
+            print(f"MuJoCo warning (shown once): {message.strip()}", file=sys.stderr)
+
+    mujoco.set_mju_user_warning(warn_once)
+
+
+# shared: keep identical across scripts
 def main(argv: Optional[list[str]] = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -897,16 +1475,46 @@ def main(argv: Optional[list[str]] = None) -> None:
         sys.exit(2)
 
 
+# shared: keep identical across scripts
+def stop_non_finite(error: NonFiniteLoss, step: int, run_dir: str) -> None:
+    print(
+        f"error: non-finite {error} by step {step}; stopping without saving the poisoned state "
+        f"(earlier checkpoints under {run_dir}/checkpoints stay valid)",
+        file=sys.stderr,
+    )
+    sys.exit(1)
+
+
 def train(argv: list[str]) -> None:
     from torch.utils.tensorboard import SummaryWriter
 
-    cli_args = tyro.cli(Args, args=argv)
+    cli_args = parse_args(argv)
     given = explicit_flags(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
-    args = resolve_args(cli_args, given, checkpoint["args"] if checkpoint else None, cuda)
-    family = env_family(args.env_id)
+    args, family = resolve_args(cli_args, given, checkpoint["args"] if checkpoint else None, cuda)
     device = torch.device("cuda" if cuda else "cpu")
+    run = RunState.from_dict(checkpoint["run"]) if checkpoint else RunState(stage1_done=args.stage1_steps == 0)
+    run_name = f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", run_name)
+
+    # The script's own lines come first; third-party start-up notes follow when the envs are made.
+    print(f"{SCRIPT_NAME}: {args.env_id} ({family}) on {device}; run dir {run_dir}", flush=True)
+    filled = {k: v for k, v in family_defaults(family, cuda).items() if k not in given}
+    if filled and checkpoint is None:
+        print("  env-family defaults: " + ", ".join(f"{k}={v}" for k, v in filled.items()))
+    if checkpoint is not None:
+        print(
+            f"  resumed from {args.checkpoint} at step {run.global_step} (stage {run.stage}); "
+            "settings from the checkpoint unless given as flags"
+        )
+    print(
+        f"  stage 1: {args.stage1_steps} steps, BC {args.bc_epochs} passes every {args.bc_frequency} steps; "
+        f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
+        f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}",
+        flush=True,
+    )
+    show_mujoco_warnings_once()
 
     # Seeding: one torch RNG drives every random number of the run (noise, sampling, init).
     torch.manual_seed(args.seed)
@@ -915,294 +1523,106 @@ def train(argv: list[str]) -> None:
 
     envs = VecEnv(args.env_id, family, args.num_envs, args.control_mode, device)
     eval_envs = VecEnv(args.env_id, family, args.num_eval_envs, args.control_mode, device)
-    obs_dim, act_dim, N, C = envs.obs_dim, envs.act_dim, args.num_envs, args.context_len
+    obs_dim, act_dim, N = envs.obs_dim, envs.act_dim, args.num_envs
     learner = Learner(args, obs_dim, act_dim, device)
-    monitor = LossMonitor(device)
-
-    # Run state (everything a checkpoint needs besides networks and buffers).
-    run = dict(global_step=0, stage=1, stage1_done=args.stage1_steps == 0, switch_step=None, switch_reason=None,
-               update_count=0, bc_steps=0, eval_count=0, transformer_evals=[], updates_owed=0.0)
-    buffer_state = None
     if checkpoint is not None:
-        learner_state = checkpoint["learner"]
-        run.update(checkpoint["run"])
-        if run["stage"] == 2:
-            learner.hand_over(stage2_actor_lr(args, from_scratch=run["switch_step"] == 0))
-        learner.load_state_dict(learner_state)
+        from_scratch = run.switch_step == 0
+        if run.stage == 2:
+            learner.hand_over(stage2_actor_lr(args, from_scratch))
+        learner.load_state_dict(checkpoint["learner"])
+        learner.set_learning_rates(args, run.stage, from_scratch)
         torch.set_rng_state(checkpoint["rng"]["torch"])
         if cuda and "cuda" in checkpoint["rng"]:
             torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
-        buffer_state = checkpoint.get("buffers")
-    start_step = run["global_step"]
 
-    run_name = f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join("runs", run_name)
+    # Replay buffer of the current stage: saved, or empty and refilled before updates resume.
+    buffer_size, batch_size, learning_starts = (
+        (args.buffer_size, args.batch_size, args.learning_starts)
+        if run.stage == 1
+        else (args.stage2_buffer_size, args.stage2_batch_size, args.stage2_learning_starts)
+    )
+    rb = ReplayBuffer(buffer_size, obs_dim, act_dim, N, device)
+    min_fill = batch_size
+    mid_stage = checkpoint is not None and not (run.stage == 1 and run.stage1_done)
+    saved = checkpoint.get("buffers") if checkpoint is not None else None
+    loaded = False
+    if mid_stage and saved is not None and saved["stage"] == run.stage:
+        try:
+            rb.load_state_dict(saved["replay"])
+            loaded = True
+        except ValueError as e:
+            print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
+    if mid_stage and not loaded:
+        # The first updates on a few hundred fresh transitions would overfit them.
+        min_fill = min(rb.capacity, max(learning_starts, 10 * batch_size))
+        print(f"  warning: no saved replay buffer; updates resume once it holds {min_fill} fresh transitions")
+
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
-    filled = {k: v for k, v in family_defaults(family, cuda).items() if k not in given}
-    print(f"{SCRIPT_NAME}: {args.env_id} ({family}) on {device}; run dir {run_dir}")
-    if filled and checkpoint is None:
-        print("  env-family defaults: " + ", ".join(f"{k}={v}" for k, v in filled.items()))
-    if checkpoint is not None:
-        print(f"  resumed from {args.checkpoint} at step {start_step} (stage {run['stage']}); env and model settings from it")
-    print(f"  stage 1: {args.stage1_steps} steps, BC {args.bc_epochs} passes every {args.bc_frequency} steps; "
-          f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
-          f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}")
-
-    def make_buffer(stage: int) -> ReplayBuffer:
-        size = args.buffer_size if stage == 1 else args.stage2_buffer_size
-        return ReplayBuffer(size, obs_dim, act_dim, N, device)
-
-    def checkpoint_state() -> dict:
-        rng = {"torch": torch.get_rng_state()}
-        if cuda:
-            rng["cuda"] = torch.cuda.get_rng_state()
-        state = {"format": CHECKPOINT_FORMAT, "script": SCRIPT_NAME, "args": asdict(args),
-                 "run": {**run, "transformer_evals": list(run["transformer_evals"])},
-                 "learner": learner.state_dict(), "rng": rng}
-        if args.save_buffers:
-            state["buffers"] = {"replay": rb.state_dict(), "stage": run["stage"]}
-        return state
-
-    def check_finite(host_sums: Optional[np.ndarray] = None) -> None:
-        bad = LossMonitor.bad(monitor.sums.cpu().numpy() if host_sums is None else host_sums)
-        if bad:
-            raise NonFiniteLoss(", ".join(bad))
-
-    def write_checkpoint(name: str) -> str:
-        check_finite()  # never save a poisoned state
-        path = os.path.join(run_dir, "checkpoints", f"{name}.pt")
-        save_checkpoint(path, checkpoint_state())
-        extra = f" (with replay buffer, {rb.nbytes() / 2**20:.1f} MiB)" if args.save_buffers else ""
-        print(f"  checkpoint: {path}{extra}")
-        return path
-
-    rb = make_buffer(run["stage"])
-    if buffer_state is not None and buffer_state["stage"] == run["stage"]:
-        rb.load_state_dict(buffer_state["replay"])
-    elif checkpoint is not None and not (run["stage"] == 1 and run["stage1_done"]):
-        print("  warning: checkpoint has no replay buffer; it refills from fresh interaction before updates resume")
-    trajectories = TrajectoryBuffer(args.bc_frequency + N, C, obs_dim, act_dim, device)
-
-    def start_stage2(reason: str) -> None:
-        nonlocal rb
-        run.update(stage=2, stage1_done=True, switch_step=run["global_step"], switch_reason=reason)
-        learner.hand_over(stage2_actor_lr(args, from_scratch=run["global_step"] == 0))
-        rb = make_buffer(2)  # Alg. 2, line 1: a new, small replay buffer
-        latest.clear()  # stage-1 losses must not be logged as stage-2 ones
-        print(f"== stage 2 at step {run['global_step']}: {reason}")
-        writer.add_text("charts/switch_reason", reason, run["global_step"])
-        writer.add_scalar("charts/switch_step", run["global_step"], run["global_step"])
-
-    latest = {}  # the last loss of each kind, logged every log_frequency steps
-
-    def run_evaluation(stage1: bool) -> dict:
-        seed = args.seed + 1_000_000 + run["eval_count"] * args.num_eval_envs
-        run["eval_count"] += 1
-        results = {}
-        learner.transformer.eval()
-        results["transformer"] = evaluate(learner.transformer, eval_envs, args.eval_episodes, C, seed)
-        if stage1:
-            actor = learner.actor
-            results["accelerator"] = evaluate(lambda w: actor(w[:, -1]), eval_envs, args.eval_episodes, C, seed)
-        step = run["global_step"]
-        for policy, stats in results.items():
-            writer.add_scalar(f"eval/{policy}_return", stats["return"], step)
-            if "success_once" in stats:
-                writer.add_scalar(f"eval/{policy}_success", stats["success_once"], step)
-                writer.add_scalar(f"eval/{policy}_success_at_end", stats["success_at_end"], step)
-        return results
-
-    def metric(stats: dict) -> float:
-        return stats["success_once"] if family == "maniskill" else stats["return"]
-
-    def progress_line(results: dict) -> None:
-        parts = [f"step {run['global_step']:>8}", f"stage {run['stage']}",
-                 f"SPS {sps:6.1f}" if sps == sps else "SPS      -"]  # NaN until the first log_frequency
-        for policy, stats in results.items():
-            text = f"{policy} {stats['return']:9.2f}"
-            if "success_once" in stats:
-                text += f" (success {stats['success_once']:.2f})"
-            parts.append(text)
-        print(" | ".join(parts), flush=True)
-
-    def handle_signal(signum, frame):
-        raise Interrupted(signal.Signals(signum).name)
-
-    previous_handler = signal.signal(signal.SIGTERM, handle_signal)
-
-    sps, sps_time, sps_step, eval_time = float("nan"), time.time(), run["global_step"], 0.0
-
-    # ---- start the game ----
-    obs = envs.reset(seed=args.seed + start_step)
-    window = ContextWindow(obs, C)
-    episode_ids = torch.arange(N, device=device)
-    episode_steps = torch.zeros(N, dtype=torch.long, device=device)
+    stop = StopRequest()
+    stop.install()
+    s = Session(
+        args=args,
+        family=family,
+        device=device,
+        envs=envs,
+        eval_envs=eval_envs,
+        learner=learner,
+        monitor=LossMonitor(LOSS_NAMES, device),
+        run=run,
+        rollout=Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id),
+        rb=rb,
+        trajectories=TrajectoryBuffer(args.bc_frequency + N, args.context_len, obs_dim, act_dim, device),
+        min_fill=min_fill,
+        writer=writer,
+        run_dir=run_dir,
+        stop=stop,
+        speed=Speed(run.global_step),
+    )
     try:
-        if run["stage"] == 1 and run["global_step"] >= args.stage1_steps:
-            run["stage1_done"] = True  # resumed with a budget already spent
-        if run["stage1_done"] and run["stage"] == 1 and args.stage2_steps > 0:
-            # Stage 1 finished earlier (or is skipped): this run is stage 2.
-            start_stage2("stage 1 skipped (--stage1-steps 0)" if args.stage1_steps == 0 and start_step == 0
-                         else "stage 2 started from a stage-1 checkpoint")
-            if args.stage1_steps > 0 or start_step > 0:
-                progress_line(run_evaluation(stage1=False))  # the transformer at the switch itself
-        from_scratch = run["stage"] == 2 and run["switch_step"] == 0
-        while True:
-            step = run["global_step"]
-            stage = run["stage"]
-            if stage == 1 and step >= args.stage1_steps:
-                break
-            if stage == 2 and step >= run["switch_step"] + args.stage2_steps:
-                break
-            stage2_step = step - run["switch_step"] if stage == 2 else 0
-
-            # ---- act: Alg. 1 lines 5-6 / Alg. 2 line 3 ----
-            with torch.no_grad():
-                if stage == 1:
-                    random_phase = step < args.learning_starts
-                    if random_phase:
-                        actions = torch.rand(N, act_dim, device=device) * 2 - 1
-                    else:
-                        clean_actions = learner.actor(obs)
-                        actions = (clean_actions + torch.randn_like(clean_actions) * args.exploration_noise).clamp(-1, 1)
-                else:
-                    if from_scratch and step < args.learning_starts:
-                        actions = torch.rand(N, act_dim, device=device) * 2 - 1
-                    else:
-                        actions = learner.transformer(window.windows)
-                        actions = (actions + torch.randn_like(actions) * args.exploration_noise).clamp(-1, 1)
-            # The one device-to-host transfer of the step: actions plus the loss sums.
-            host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
-            check_finite(host[N * act_dim:])
-            next_obs, final_obs, rewards, terminations, done, finished = envs.step(
-                actions, host[:N * act_dim].reshape(N, act_dim))
-
-            # ---- store: Alg. 1 line 7 / Alg. 2 line 4 (o_{t+1} is the true final obs) ----
-            rb.add(obs, final_obs, actions, rewards, terminations, episode_ids, episode_steps)
-            if stage == 1 and not random_phase and args.bc_epochs > 0:
-                # Alg. 1 lines 8-9, with noise-free labels and padded windows from step 0.
-                if args.bc_state_noise > 0:
-                    noised = window.windows + torch.randn_like(window.windows) * args.bc_state_noise
-                    with torch.no_grad():
-                        trajectories.add(noised, learner.actor(noised[:, -1]))
-                else:
-                    trajectories.add(window.windows, clean_actions)
-            window.advance(next_obs, done)
-            episode_steps = torch.where(done, 0, episode_steps + 1)
-            episode_ids = torch.where(done, episode_ids + N, episode_ids)
-            obs = next_obs
-            run["global_step"] = step = step + N
-            for _, stats in finished:
-                writer.add_scalar("charts/episodic_return", stats["return"], step)
-                writer.add_scalar("charts/episodic_length", stats["length"], step)
-
-            # ---- update ----
-            if stage == 1:
-                can_update = step > args.learning_starts and rb.size >= args.batch_size
+        if run.stage == 1:
+            resumed_at_switch = run.stage1_done or run.global_step >= args.stage1_steps
+            if not resumed_at_switch:
+                reason = run_stage1(s)
+                if args.stage2_steps > 0:
+                    write_checkpoint(s, "stage1")
             else:
-                ready = stage2_step >= args.stage2_learning_starts and (not from_scratch or step > args.learning_starts)
-                can_update = ready and rb.size >= args.stage2_batch_size
-            if can_update:
-                run["updates_owed"] += args.utd * N
-                while run["updates_owed"] >= 1:
-                    run["updates_owed"] -= 1
-                    run["update_count"] += 1
-                    if stage == 1:
-                        # Alg. 1, lines 10-20: the accelerator's TD3 update.
-                        batch = rb.sample(args.batch_size, 1)
-                        latest["qf_loss"], latest["qf1_values"] = td3_critic_update(
-                            learner, batch, learner.actor_target, batch.next_obs, args, monitor)
-                        if run["update_count"] % args.policy_frequency == 0:
-                            latest["actor_loss"] = td3_actor_update(
-                                learner, learner.actor, learner.actor_optimizer, batch, batch.obs, monitor)
-                            soft_update(learner.stage1_target_params, learner.stage1_params, args.tau)
-                    else:
-                        # Alg. 2, lines 5-15: TD3 with the transformer actor on windows.
-                        batch = rb.sample(args.stage2_batch_size, C)
-                        latest["qf_loss"], latest["qf1_values"] = td3_critic_update(
-                            learner, batch, learner.transformer_target, batch.next_windows, args, monitor)
-                        if run["update_count"] % args.policy_frequency == 0:
-                            if stage2_step >= args.stage2_learning_starts + args.stage2_critic_warmup:
-                                learner.transformer.train()
-                                latest["actor_loss"] = td3_actor_update(
-                                    learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows, monitor)
-                                learner.transformer.eval()
-                                soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)
-                            soft_update(learner.critic_target_params, learner.critic_params, args.tau)
-
-            # ---- stage 1: behaviour cloning round (Alg. 1, lines 14-16) ----
-            if stage == 1 and args.bc_epochs > 0 and crossed(step - N, step, args.bc_frequency) and trajectories.size > 0:
-                stats = bc_round(learner, trajectories, args, monitor)
-                run["bc_steps"] += stats.pop("bc_steps")
-                for k, v in stats.items():
-                    writer.add_scalar(f"losses/{k}", v.item(), step)
-                writer.add_scalar("charts/bc_steps", run["bc_steps"], step)
-
-            # ---- logging ----
-            if crossed(step - N, step, args.log_frequency):
-                now = time.time()
-                sps = (step - sps_step) / max(now - sps_time - eval_time, 1e-9)
-                sps_time, sps_step, eval_time = now, step, 0.0
-                writer.add_scalar("charts/SPS", sps, step)
-                writer.add_scalar("charts/stage", stage, step)
-                if "qf_loss" in latest:
-                    writer.add_scalar("losses/qf_loss", latest["qf_loss"].item() / 2, step)  # mean of the twins
-                    writer.add_scalar("losses/qf1_values", latest["qf1_values"].mean().item(), step)
-                if "actor_loss" in latest:
-                    writer.add_scalar("losses/actor_loss", latest["actor_loss"].item(), step)
-
-            # ---- evaluation, and the stage switch (Alg. 1 -> Alg. 2) ----
-            if stage == 1:
-                due = crossed(step - N, step, args.eval_frequency) or step >= args.stage1_steps
-            else:
-                dense = stage2_step + N <= args.dense_eval_steps
-                due = (crossed(step - N, step, args.dense_eval_frequency if dense else args.eval_frequency)
-                       or step >= run["switch_step"] + args.stage2_steps)
-            if due:
-                t0 = time.time()
-                results = run_evaluation(stage1=stage == 1)
-                eval_time += time.time() - t0
-                progress_line(results)
-                if stage == 1:
-                    if run["bc_steps"] > 0:
-                        run["transformer_evals"].append(metric(results["transformer"]))
-                    reason = switch_reason(args, step, run["transformer_evals"])
-                    if reason is not None:
-                        run["stage1_done"] = True
-                        if args.stage2_steps > 0:
-                            write_checkpoint("stage1")
-                            start_stage2(reason)
-                            trajectories.clear()
-            if crossed(step - N, step, args.checkpoint_frequency):
-                write_checkpoint("latest")
-
-        # ---- end of run ----
-        if run["stage"] == 1:
-            print(f"== stage 1 done at step {run['global_step']} (--stage2-steps 0: accelerator baseline)")
-        path = write_checkpoint("final")
-        print(f"done: {run['global_step']} steps; final checkpoint {path}")
-    except (KeyboardInterrupt, Interrupted) as e:
-        why, code = ("interrupted", 130) if isinstance(e, KeyboardInterrupt) else (f"{e} received", 143)
+                run.stage1_done = True
+                reason = (
+                    "stage 1 skipped (--stage1-steps 0)"
+                    if run.global_step == 0
+                    else "stage 2 started from a stage-1 checkpoint"
+                )
+            if args.stage2_steps > 0:
+                hand_over(s, reason)
+                if resumed_at_switch and run.global_step > 0:
+                    run_evaluation(s, stage1=False)  # the transformer at the switch itself
+        if run.stage == 2:
+            run_stage2(s)
+        else:
+            print(f"== stage 1 done at step {run.global_step} (--stage2-steps 0: accelerator baseline)")
+        path = write_checkpoint(s, "final")
+        print(f"done: {run.global_step} steps; final checkpoint {path}")
+    except Interrupted as e:
         try:
-            path = write_checkpoint("latest")
+            path = write_checkpoint(s, "latest")
         except NonFiniteLoss as bad:
-            stop_non_finite(bad, run["global_step"], run_dir)
-        print(f"{why} at step {run['global_step']}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", file=sys.stderr)
-        sys.exit(code)
+            stop_non_finite(bad, run.global_step, run_dir)
+        print(f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", file=sys.stderr)
+        sys.exit(130 if str(e) == "SIGINT" else 143)
+    except KeyboardInterrupt:
+        print(
+            f"stopped at step {run.global_step} without saving (latest checkpoint under {run_dir}/checkpoints)",
+            file=sys.stderr,
+        )
+        sys.exit(130)
     except NonFiniteLoss as e:
-        stop_non_finite(e, run["global_step"], run_dir)
+        stop_non_finite(e, run.global_step, run_dir)
     finally:
-        signal.signal(signal.SIGTERM, previous_handler)
+        stop.restore()
         writer.close()
         envs.close()
         eval_envs.close()
-
-
-def stop_non_finite(error: NonFiniteLoss, step: int, run_dir: str) -> None:
-    print(f"error: non-finite {error} by step {step}; stopping without saving the poisoned state "
-          f"(earlier checkpoints under {run_dir}/checkpoints stay valid)", file=sys.stderr)
-    sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -121,12 +121,34 @@ def timed(cmd: list[str]) -> float:
 
 
 def accel_cmd(steps: int, stage: int, bc_epochs: int) -> list[str]:
-    common = ["--env-id", "HalfCheetah-v4", "--learning-starts", str(WARMUP), "--eval-frequency", "1000000000",
-              "--checkpoint-frequency", "1000000000", "--dense-eval-steps", "0", "--eval-episodes", "1",
-              "--exp-name", "bench"]
+    common = [
+        "--env-id",
+        "HalfCheetah-v4",
+        "--learning-starts",
+        str(WARMUP),
+        "--eval-frequency",
+        "1000000000",
+        "--checkpoint-frequency",
+        "1000000000",
+        "--dense-eval-steps",
+        "0",
+        "--eval-episodes",
+        "1",
+        "--exp-name",
+        "bench",
+    ]
     if stage == 1:
-        return [sys.executable, SCRIPT, *common, "--stage1-steps", str(steps), "--stage2-steps", "0",
-                "--bc-epochs", str(bc_epochs)]
+        return [
+            sys.executable,
+            SCRIPT,
+            *common,
+            "--stage1-steps",
+            str(steps),
+            "--stage2-steps",
+            "0",
+            "--bc-epochs",
+            str(bc_epochs),
+        ]
     # The stage-2 loop (transformer acting and updated by TD3), entered after the same warm-up.
     return [sys.executable, SCRIPT, *common, "--stage1-steps", "0", "--stage2-steps", str(steps)]
 

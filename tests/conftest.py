@@ -1,4 +1,4 @@
-"""Shared fixtures: the scripts imported as modules, tiny-run helpers, TensorBoard readers."""
+"""Shared fixtures: the scripts imported as modules, the per-script table of tiny runs, TensorBoard readers."""
 
 import glob
 import importlib
@@ -7,18 +7,36 @@ import subprocess
 import sys
 
 import pytest
+import torch
+
+# Tiny networks gain nothing from a second thread, and lose much when the other core is busy.
+torch.set_num_threads(1)
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if REPO not in sys.path:
     sys.path.insert(0, REPO)
 
-# Every script of the project; the shared-mechanism tests run on each.
-SCRIPTS = ["td3_accel_mlp"]
+SMALL_NETS = ["--d-model", "32", "--d-ff", "64", "--hidden-dim", "64"]
+TINY = SMALL_NETS + [
+    "--learning-starts", "100", "--batch-size", "32", "--stage2-batch-size", "32", "--bc-frequency", "100",
+    "--bc-batch-size", "32", "--bc-epochs", "2", "--eval-frequency", "100000", "--eval-episodes", "1",
+    "--num-eval-envs", "1", "--log-frequency", "50", "--dense-eval-steps", "0",
+]  # fmt: skip
+
+# Every script of the project, with what its tiny end-to-end runs need: `gym_env` is a fast gymnasium env
+# (the generic runs), `mujoco_env` and `maniskill_env` the families it supports (None: not supported),
+# `tiny` the flags that make a run take seconds. The shared-mechanism and end-to-end tests run on each.
+SCRIPTS = {"td3_accel_mlp": dict(gym_env="Pendulum-v1", mujoco_env="HalfCheetah-v4", maniskill_env="PushCube-v1", tiny=TINY)}
 
 
-@pytest.fixture(params=SCRIPTS)
+@pytest.fixture(params=list(SCRIPTS))
 def script(request):
     return importlib.import_module(request.param)
+
+
+@pytest.fixture
+def spec(script):
+    return SCRIPTS[script.SCRIPT_NAME]
 
 
 def vulkan_problem():
@@ -41,11 +59,24 @@ def maniskill_ok():
         _VULKAN["problem"] = vulkan_problem()
     problem = _VULKAN["problem"]
     if problem is not None:
-        message = (f"NO VULKAN DEVICE: ManiSkill test not run ({problem}). Install Mesa lavapipe >= 24.3 "
-                   "(see README, 'ManiSkill without a GPU').")
+        message = (
+            f"NO VULKAN DEVICE: ManiSkill test not run ({problem}). Install Mesa lavapipe >= 24.3 "
+            "(see README, 'ManiSkill without a GPU')."
+        )
         if os.environ.get("ACCEL_REQUIRE_MANISKILL") == "1":
             pytest.fail(message)
         pytest.skip(message)
+
+
+def pytest_terminal_summary(terminalreporter):
+    """The skip reason in the default output too (pytest shows it only with -rs)."""
+    skipped = terminalreporter.stats.get("skipped", [])
+    if any("NO VULKAN DEVICE" in str(r.longrepr) for r in skipped):
+        terminalreporter.write_line(
+            f"NO VULKAN DEVICE: {len(skipped)} ManiSkill test(s) skipped; see README, 'ManiSkill without a GPU'.",
+            yellow=True,
+            bold=True,
+        )
 
 
 def run_script(module, argv, tmp_path, monkeypatch):
@@ -68,3 +99,60 @@ def scalars(run_dir):
     acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
     acc.Reload()
     return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def steps_of(tags, tag):
+    return [s for s, _ in tags.get(tag, [])]
+
+
+def load_checkpoint_file(run_dir, name):
+    return torch.load(os.path.join(run_dir, "checkpoints", f"{name}.pt"), weights_only=True)
+
+
+def assert_state_equal(a, b, where=""):
+    """Nested state dicts (networks, optimizers, RNG) equal bit for bit."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), f"{where}: keys {sorted(a)} != {sorted(b)}"
+        for k in a:
+            assert_state_equal(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_state_equal(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, f"{where}: {a} != {b}"
+
+
+class Capture:
+    """Record the session when a script's function is entered (run_stage1, run_stage2, hand_over ...)."""
+
+    def __init__(self, monkeypatch, module, name, snapshot):
+        self.calls = []
+        original = getattr(module, name)
+
+        def wrapper(s, *args, **kwargs):
+            self.calls.append(snapshot(s))
+            return original(s, *args, **kwargs)
+
+        monkeypatch.setattr(module, name, wrapper)
+
+
+def learner_snapshot(s):
+    """Deep copies of everything a resume must restore, taken from a live session."""
+    import copy
+
+    return {
+        "learner": copy.deepcopy(s.learner.state_dict()),
+        "rng": torch.get_rng_state().clone(),
+        "run": copy.deepcopy(vars(s.run)),
+        "rb_size": s.rb.size,
+        "rb_obs": s.rb.obs[: s.rb.size].clone(),
+        "min_fill": s.min_fill,
+        "lrs": {
+            name: getattr(s.learner, name).param_groups[0]["lr"]
+            for name in s.learner.OPTIMIZERS
+            if getattr(s.learner, name) is not None
+        },
+    }

@@ -1,57 +1,76 @@
-"""Tiny end-to-end runs with real gradient updates in both stages, and the CLI's error paths."""
+"""Tiny end-to-end runs with real gradient updates in both stages, resume and signals, and the CLI's error paths.
+
+Every test runs on every script of conftest.SCRIPTS; each asserts the effect of the mechanism it names.
+"""
 
 import glob
+import importlib
 import os
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
 import torch
 
-from tests.conftest import REPO, run_script, scalars
+from tests.conftest import (
+    REPO,
+    SCRIPTS,
+    Capture,
+    assert_state_equal,
+    learner_snapshot,
+    load_checkpoint_file,
+    run_script,
+    scalars,
+    steps_of,
+)
 
-SMALL_NETS = ["--d-model", "32", "--d-ff", "64", "--hidden-dim", "64"]
-TINY = SMALL_NETS + [
-    "--learning-starts", "100", "--batch-size", "32", "--stage2-batch-size", "32", "--bc-frequency", "100",
-    "--bc-batch-size", "32", "--bc-epochs", "2", "--eval-frequency", "100000", "--eval-episodes", "1",
-    "--num-eval-envs", "1", "--log-frequency", "50", "--dense-eval-steps", "0",
-]
-
-
-def steps_of(tags, tag):
-    return [s for s, _ in tags.get(tag, [])]
-
-
-def checkpoint(run_dir, name):
-    return torch.load(os.path.join(run_dir, "checkpoints", f"{name}.pt"), weights_only=True)
+CRITIC_PARTS = ("qf1", "qf2", "qf1_target", "qf2_target", "q_optimizer")
 
 
 def params_differ(a, b):
     return any(not torch.equal(a[k], b[k]) for k in a)
 
 
-@pytest.fixture(scope="module")
-def cheetah(tmp_path_factory):
-    """One tiny HalfCheetah-v4 run through both stages, shared by several tests."""
-    import td3_accel_mlp
-
-    tmp = tmp_path_factory.mktemp("cheetah")
+# ---------------------------------------------------------------------------------------
+# Both stages on the script's MuJoCo env, with the hand-over and every soft update checked
+# ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module", params=list(SCRIPTS))
+def mujoco_run(request, tmp_path_factory):
+    """One tiny run through both stages; records the session at the hand-over and every soft update."""
+    module = importlib.import_module(request.param)
+    spec = SCRIPTS[request.param]
+    tmp = tmp_path_factory.mktemp(request.param)
     mp = pytest.MonkeyPatch()
+    learners, soft_updates = [], []
     try:
-        code, run_dir = run_script(td3_accel_mlp, ["--env-id", "HalfCheetah-v4", "--stage1-steps", "400",
-                                                   "--stage2-steps", "200", *TINY], tmp, mp)
+        stage2_entry = Capture(mp, module, "run_stage2", learner_snapshot)
+        Capture(mp, module, "run_stage1", lambda s: learners.append(s.learner))
+        original = module.soft_update
+
+        def checked_soft_update(target, online, tau):
+            expected = [t + tau * (o - t) for t, o in zip(target, online)]
+            original(target, online, tau)
+            exact = all(torch.allclose(t, e, rtol=0, atol=1e-6) for t, e in zip(target, expected))
+            names = [n for n, v in vars(learners[0]).items() if v is target]
+            soft_updates.append((names[0] if names else "?", exact))
+
+        mp.setattr(module, "soft_update", checked_soft_update)
+        argv = ["--env-id", spec["mujoco_env"], "--stage1-steps", "400", "--stage2-steps", "200", *spec["tiny"]]
+        code, run_dir = run_script(module, argv, tmp, mp)
     finally:
         mp.undo()
     assert code == 0
-    return run_dir
+    return dict(run_dir=run_dir, stage2_entry=stage2_entry.calls, soft_updates=soft_updates)
 
 
-def test_halfcheetah_runs_both_stages_with_updates(cheetah):
-    tags = scalars(cheetah)
-    qf = steps_of(tags, "losses/qf_loss")
-    actor = steps_of(tags, "losses/actor_loss")
+def test_mujoco_runs_both_stages_with_updates(mujoco_run):
+    run_dir = mujoco_run["run_dir"]
+    tags = scalars(run_dir)
+    qf, actor = steps_of(tags, "losses/qf_loss"), steps_of(tags, "losses/actor_loss")
     assert any(s <= 400 for s in qf) and any(s > 400 for s in qf)
     assert any(s <= 400 for s in actor) and any(s > 400 for s in actor)
     assert len(steps_of(tags, "losses/bc_loss")) == 3  # BC rounds at 200, 300, 400 (T filled from step 100)
@@ -59,225 +78,339 @@ def test_halfcheetah_runs_both_stages_with_updates(cheetah):
     assert steps_of(tags, "eval/accelerator_return") == [400]
     assert steps_of(tags, "eval/transformer_return") == [400, 600]  # at the switch and at the end
     assert {v for _, v in tags["charts/stage"]} == {1.0, 2.0}
-    assert all(s <= 400 for s in steps_of(tags, "losses/bc_loss"))
-    stage1, final = checkpoint(cheetah, "stage1"), checkpoint(cheetah, "final")
+    stage1, final = load_checkpoint_file(run_dir, "stage1"), load_checkpoint_file(run_dir, "final")
     assert stage1["run"]["stage"] == 1 and stage1["run"]["bc_steps"] == 3 * 2 * 4
     assert final["run"]["stage"] == 2 and final["run"]["switch_step"] == 400 and final["run"]["global_step"] == 600
-    # stage 2 moved the transformer and the inherited critics
     assert params_differ(stage1["learner"]["transformer"], final["learner"]["transformer"])
     assert params_differ(stage1["learner"]["qf1"], final["learner"]["qf1"])
     assert "actor" in stage1["learner"] and "actor" not in final["learner"]
 
 
-def test_stage2_from_a_stage1_checkpoint(cheetah, tmp_path, monkeypatch, capsys):
-    import td3_accel_mlp
+def test_real_switch_keeps_critics_their_targets_and_adam_state(mujoco_run):
+    """stage1.pt is written just before the hand-over: stage 2 must start from exactly those critics."""
+    (entry,) = mujoco_run["stage2_entry"]
+    stage1 = load_checkpoint_file(mujoco_run["run_dir"], "stage1")
+    assert len(stage1["learner"]["q_optimizer"]["state"]) > 0
+    for part in CRITIC_PARTS + ("transformer", "transformer_target"):
+        assert_state_equal(entry["learner"][part], stage1["learner"][part], part)
+    assert "actor" not in entry["learner"] and "actor_optimizer" not in entry["learner"]
+    assert entry["learner"]["transformer_optimizer"]["state"] == {}  # a fresh Adam for the policy gradient
+    assert entry["lrs"]["transformer_optimizer"] == stage1["args"]["stage2_actor_lr"]
 
-    ck = os.path.join(cheetah, "checkpoints", "stage1.pt")
-    code, run_dir = run_script(td3_accel_mlp, ["--checkpoint", ck, "--stage2-steps", "100"], tmp_path, monkeypatch)
+
+def test_every_target_network_moves_by_tau_per_update(mujoco_run):
+    updates = mujoco_run["soft_updates"]
+    assert all(exact for _, exact in updates), "a soft update did not move its target by exactly tau"
+    counts = {}
+    for name, _ in updates:
+        counts[name] = counts.get(name, 0) + 1
+    stage1 = load_checkpoint_file(mujoco_run["run_dir"], "stage1")
+    final = load_checkpoint_file(mujoco_run["run_dir"], "final")
+    d = stage1["args"]["policy_frequency"]
+    stage1_delayed = stage1["run"]["update_count"] // d
+    stage2_delayed = final["run"]["update_count"] // d - stage1_delayed
+    assert stage1_delayed > 0 and stage2_delayed > 0
+    assert counts["stage1_target_params"] == stage1_delayed  # critics and accelerator actor, stage 1
+    assert counts["critic_target_params"] == stage2_delayed
+    # the target transformer: after every BC step, then with every delayed stage-2 actor update
+    assert counts["transformer_target_params"] == stage1["run"]["bc_steps"] + stage2_delayed
+
+
+def test_stage2_from_a_stage1_checkpoint_restores_it(mujoco_run, script, tmp_path, monkeypatch, capsys):
+    if script.SCRIPT_NAME not in mujoco_run["run_dir"]:
+        pytest.skip("the module-scoped run belongs to another script")
+    ck = os.path.join(mujoco_run["run_dir"], "checkpoints", "stage1.pt")
+    entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
+    code, run_dir = run_script(script, ["--checkpoint", ck, "--stage2-steps", "100"], tmp_path, monkeypatch)
     assert code == 0
-    out = capsys.readouterr().out
-    assert "stage 2 started from a stage-1 checkpoint" in out
-    final = checkpoint(run_dir, "final")
-    assert final["args"]["d_model"] == 32 and final["args"]["env_id"] == "HalfCheetah-v4"  # from the checkpoint
+    assert "stage 2 started from a stage-1 checkpoint" in capsys.readouterr().out
+    saved = torch.load(ck, weights_only=True)
+    (state,) = entry.calls
+    for part in CRITIC_PARTS + ("transformer", "transformer_target"):
+        assert_state_equal(state["learner"][part], saved["learner"][part], part)
+    assert torch.equal(state["rng"], saved["rng"]["torch"])  # the random stream continues
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["args"]["d_model"] == 32 and final["args"]["env_id"] == saved["args"]["env_id"]
     assert final["run"]["switch_step"] == 400 and final["run"]["global_step"] == 500
     tags = scalars(run_dir)
     assert steps_of(tags, "eval/transformer_return") == [400, 500]
     assert any(s > 400 for s in steps_of(tags, "losses/actor_loss"))
-    stage1 = checkpoint(cheetah, "stage1")
-    assert params_differ(stage1["learner"]["transformer"], final["learner"]["transformer"])
 
 
-def test_checkpoint_with_conflicting_architecture_is_refused(cheetah, tmp_path, monkeypatch, capsys):
-    import td3_accel_mlp
-
-    ck = os.path.join(cheetah, "checkpoints", "stage1.pt")
-    code, _ = run_script(td3_accel_mlp, ["--checkpoint", ck, "--context-len", "5"], tmp_path, monkeypatch)
+def test_checkpoint_with_conflicting_architecture_is_refused(mujoco_run, script, tmp_path, monkeypatch, capsys):
+    if script.SCRIPT_NAME not in mujoco_run["run_dir"]:
+        pytest.skip("the module-scoped run belongs to another script")
+    ck = os.path.join(mujoco_run["run_dir"], "checkpoints", "stage1.pt")
+    code, _ = run_script(script, ["--checkpoint", ck, "--context-len", "5"], tmp_path, monkeypatch)
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "conflicts with the checkpoint" in err[0]
-    code, _ = run_script(td3_accel_mlp, ["--checkpoint", ck, "--env-id", "Hopper-v4"], tmp_path, monkeypatch)
+    code, _ = run_script(script, ["--checkpoint", ck, "--env-id", "Hopper-v4"], tmp_path, monkeypatch)
     assert code == 2
 
 
-def test_pushcube_state_cpu_both_stages(maniskill_ok, tmp_path, monkeypatch, capsys):
-    import td3_accel_mlp
-
-    code, run_dir = run_script(td3_accel_mlp, [
-        "--env-id", "PushCube-v1", "--stage1-steps", "300", "--stage2-steps", "150", "--buffer-size", "1000",
-        "--stage2-buffer-size", "500", *TINY, "--batch-size", "64"], tmp_path, monkeypatch)
+# ---------------------------------------------------------------------------------------
+# Resume continues the same experiment
+# ---------------------------------------------------------------------------------------
+def stage1_with_buffers(script, spec, tmp_path, monkeypatch):
+    """An accelerator-only run that leaves latest.pt (with its buffer) at step 200, mid stage 1."""
+    argv = ["--env-id", "tests.envs:ShortPendulum-v0", "--stage1-steps", "400", "--stage2-steps", "0",
+            "--checkpoint-frequency", "200", "--save-buffers", "--buffer-size", "1000", *spec["tiny"]]  # fmt: skip
+    (tmp_path / "first").mkdir()
+    code, run_dir = run_script(script, argv, tmp_path / "first", monkeypatch)
     assert code == 0
-    assert "env-family defaults" in capsys.readouterr().out
-    final = checkpoint(run_dir, "final")
-    assert final["args"]["gamma"] == 0.8 and final["args"]["tau"] == 0.01 and final["args"]["num_envs"] == 1
-    tags = scalars(run_dir)
-    assert steps_of(tags, "eval/accelerator_success") == [300]
-    assert steps_of(tags, "eval/transformer_success") == [300, 450]
-    assert "eval/transformer_success_at_end" in tags
-    assert any(s > 300 for s in steps_of(tags, "losses/actor_loss"))
-    assert len(steps_of(tags, "charts/episodic_return")) == 450 // 50  # fixed 50-step episodes
-    stage1 = checkpoint(run_dir, "stage1")
-    assert params_differ(stage1["learner"]["transformer"], final["learner"]["transformer"])
+    return os.path.join(run_dir, "checkpoints", "latest.pt")
 
 
-def test_transformer_from_scratch_baseline(tmp_path, monkeypatch):
-    import td3_accel_mlp
+def test_resume_restores_networks_optimizers_rng_buffer_and_run_length(script, spec, tmp_path, monkeypatch):
+    ck = stage1_with_buffers(script, spec, tmp_path, monkeypatch)
+    saved = torch.load(ck, weights_only=True)
+    assert saved["run"]["global_step"] == 200 and saved["buffers"]["replay"]["size"] == 200
+    for name in ("actor_optimizer", "q_optimizer", "transformer_optimizer"):
+        assert len(saved["learner"][name]["state"]) > 0, f"{name} saved without its state"
+    entry = Capture(monkeypatch, script, "run_stage1", learner_snapshot)
+    added_ids = []
+    original_add = script.ReplayBuffer.add
 
-    code, run_dir = run_script(td3_accel_mlp, ["--env-id", "Pendulum-v1", "--stage1-steps", "0",
-                                               "--stage2-steps", "400", *TINY], tmp_path, monkeypatch)
+    def spy_add(self, obs, next_obs, actions, rewards, terminations, episode_ids, episode_steps):
+        added_ids.extend(episode_ids.tolist())
+        return original_add(self, obs, next_obs, actions, rewards, terminations, episode_ids, episode_steps)
+
+    monkeypatch.setattr(script.ReplayBuffer, "add", spy_add)
+    (tmp_path / "resume").mkdir()
+    code, run_dir = run_script(script, ["--checkpoint", ck], tmp_path / "resume", monkeypatch)
+    assert code == 0
+    (state,) = entry.calls
+    assert_state_equal(state["learner"], saved["learner"], "learner")  # every network and optimizer
+    assert torch.equal(state["rng"], saved["rng"]["torch"])
+    saved_rb = saved["buffers"]["replay"]
+    assert state["rb_size"] == 200 and torch.equal(state["rb_obs"], saved_rb["obs"][:200])  # the saved buffer
+    assert state["min_fill"] == saved["args"]["batch_size"]  # nothing to refill
+    # Episode ids continue: no new episode can be joined to a saved one in a window.
+    saved_ids = set(saved_rb["episode_ids"][:200].tolist())
+    assert len(saved_ids) > 10 and min(added_ids) > max(saved_ids)
+    # Run length from the checkpoint: the accelerator-only run stays one, to its own budget.
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["run"]["global_step"] == 400 and final["run"]["stage"] == 1 and final["args"]["stage2_steps"] == 0
+
+
+def test_resume_flags_win_and_a_refilled_buffer_waits(script, spec, tmp_path, monkeypatch, capsys):
+    ck = stage1_with_buffers(script, spec, tmp_path, monkeypatch)
+    capsys.readouterr()
+    entry = Capture(monkeypatch, script, "run_stage1", learner_snapshot)
+    sample_sizes = []
+    original_sample = script.ReplayBuffer.sample
+
+    def spy_sample(self, batch_size, context_len):
+        sample_sizes.append(self.size)
+        return original_sample(self, batch_size, context_len)
+
+    monkeypatch.setattr(script.ReplayBuffer, "sample", spy_sample)
+    argv = ["--checkpoint", ck, "--stage1-steps", "800", "--buffer-size", "5000", "--learning-rate", "1e-3",
+            "--bc-learning-rate", "2e-4"]  # fmt: skip
+    (tmp_path / "resume").mkdir()
+    code, _ = run_script(script, argv, tmp_path / "resume", monkeypatch)
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "saved buffer holds 1000 slots, this one 5000" in out and "starting a fresh buffer" in out
+    (state,) = entry.calls
+    assert state["lrs"]["actor_optimizer"] == 1e-3 and state["lrs"]["q_optimizer"] == 1e-3
+    assert state["lrs"]["transformer_optimizer"] == 2e-4
+    refill = max(100, 10 * 32)  # max(learning_starts, ten batches) of the tiny settings
+    assert state["min_fill"] == refill and f"updates resume once it holds {refill}" in out
+    assert sample_sizes and min(sample_sizes) >= refill
+
+
+def test_stage2_resume_takes_a_new_actor_lr(script, spec, tmp_path, monkeypatch):
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "400",
+            "--checkpoint-frequency", "400", *spec["tiny"]]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 0
+    ck = os.path.join(run_dir, "checkpoints", "latest.pt")
+    assert torch.load(ck, weights_only=True)["run"]["stage"] == 2
+    entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
+    for flags in ([], ["--stage2-actor-lr", "1e-5"]):
+        (tmp_path / str(len(flags))).mkdir()
+        code, _ = run_script(script, ["--checkpoint", ck, *flags], tmp_path / str(len(flags)), monkeypatch)
+        assert code == 0
+    assert [c["lrs"]["transformer_optimizer"] for c in entry.calls] == [3e-5, 1e-5]
+
+
+# ---------------------------------------------------------------------------------------
+# Signals: handled at a safe point, saved, and resumable with the printed command
+# ---------------------------------------------------------------------------------------
+def read_lines(stream, lines):
+    for line in stream:
+        lines.put(line)
+    lines.put(None)
+
+
+def test_sigterm_saves_and_the_printed_command_continues_the_same_run(script, spec, tmp_path):
+    cmd = [sys.executable, os.path.join(REPO, f"{script.SCRIPT_NAME}.py"), "--env-id", spec["gym_env"],
+           "--stage1-steps", "1200", "--stage2-steps", "0", *spec["tiny"], "--eval-frequency", "200"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+    lines = queue.Queue()
+    threading.Thread(target=read_lines, args=(proc.stdout, lines), daemon=True).start()
+    deadline = time.time() + 240
+    try:
+        while True:
+            line = lines.get(timeout=max(deadline - time.time(), 0.1))  # a silent hang fails here (queue.Empty)
+            assert line is not None, "the run ended before step 400"
+            if line.startswith("step") and int(line.split()[1]) >= 400:
+                break
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
+        err = proc.stderr.read()
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err
+    resume = f"resume with: python {script.SCRIPT_NAME}.py --checkpoint "
+    assert resume in err
+    path = err.split("--checkpoint ")[1].split()[0]
+    saved = torch.load(os.path.join(tmp_path, path), weights_only=True)
+    step = saved["run"]["global_step"]
+    assert 400 <= step < 1200 and saved["run"]["stage"] == 1
+    # Exactly the printed command: the accelerator-only run of 1200 steps goes on, nothing else.
+    result = subprocess.run([sys.executable, os.path.join(REPO, f"{script.SCRIPT_NAME}.py"), "--checkpoint", path],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert f"resumed from {path} at step {step}" in result.stdout
+    assert "== stage 2" not in result.stdout and "done: 1200 steps" in result.stdout
+
+
+def test_a_signal_during_a_bc_round_is_handled_after_it(script, spec, tmp_path, monkeypatch):
+    original = script.bc_round
+
+    def signalling_bc_round(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(script, "bc_round", signalling_bc_round)
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "1000", "--stage2-steps", "100", *spec["tiny"]]
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 143
+    saved = load_checkpoint_file(run_dir, "latest")
+    # The first round (at step 200) completed and counts; nothing after it ran.
+    assert saved["run"]["global_step"] == 200 and saved["run"]["bc_steps"] == 2 * 4
+
+
+def test_a_signal_during_the_hand_over_saves_a_complete_stage2_start(script, spec, tmp_path, monkeypatch):
+    original = script.hand_over
+
+    def signalling_hand_over(s, reason):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return original(s, reason)
+
+    monkeypatch.setattr(script, "hand_over", signalling_hand_over)
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "300", *spec["tiny"]]
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 143
+    saved = load_checkpoint_file(run_dir, "latest")
+    assert saved["run"]["stage"] == 2 and saved["run"]["switch_step"] == 300 and saved["run"]["global_step"] == 300
+    assert "actor" not in saved["learner"] and saved["learner"]["transformer_optimizer"]["state"] == {}
+
+
+# ---------------------------------------------------------------------------------------
+# Switch rules through a real run
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("flags, switch_step, word", [
+    (["--switch-threshold", "-1e9"], 200, "threshold"),  # any eval reaches it, but only after BC began
+    (["--switch-patience", "1", "--switch-min-delta", "1e9"], 300, "plateau"),  # needs two counted evals
+])  # fmt: skip
+def test_switch_rules_in_a_real_run(flags, switch_step, word, script, spec, tmp_path, monkeypatch, capsys):
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "1000", "--stage2-steps", "100", *spec["tiny"],
+            "--eval-frequency", "100", *flags]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 0
+    stage1 = load_checkpoint_file(run_dir, "stage1")
+    assert stage1["run"]["global_step"] == switch_step and stage1["run"]["bc_steps"] > 0
+    # evaluations at 100 (before the first BC round at 200) never count
+    assert len(stage1["run"]["transformer_evals"]) == (switch_step - 100) // 100
+    assert f"== stage 2 at step {switch_step}" in capsys.readouterr().out
+    final = load_checkpoint_file(run_dir, "final")
+    assert word in final["run"]["switch_reason"] and final["run"]["global_step"] == switch_step + 100
+
+
+# ---------------------------------------------------------------------------------------
+# Baselines
+# ---------------------------------------------------------------------------------------
+def test_transformer_from_scratch_baseline(script, spec, tmp_path, monkeypatch):
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "0", "--stage2-steps", "400", *spec["tiny"]]
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
     assert code == 0
     tags = scalars(run_dir)
     assert {v for _, v in tags["charts/stage"]} == {2.0}
     assert "eval/accelerator_return" not in tags and "losses/bc_loss" not in tags
     assert min(steps_of(tags, "losses/actor_loss")) > 100  # random warm-up first
-    final = checkpoint(run_dir, "final")
+    final = load_checkpoint_file(run_dir, "final")
     assert final["run"]["switch_step"] == 0 and "actor" not in final["learner"]
-    # a random transformer trains at the TD3 learning_rate, not at the hand-over's stage2_actor_lr
+    # a random transformer trains at the usual learning_rate, not at the hand-over's stage2_actor_lr
     lr = final["learner"]["transformer_optimizer"]["param_groups"][0]["lr"]
     assert lr == final["args"]["learning_rate"] != final["args"]["stage2_actor_lr"]
 
 
-def test_stage2_actor_lr_applies_after_a_hand_over(cheetah):
-    final = checkpoint(cheetah, "final")
-    assert final["learner"]["transformer_optimizer"]["param_groups"][0]["lr"] == final["args"]["stage2_actor_lr"]
-
-
-def test_accelerator_alone_baseline(tmp_path, monkeypatch):
-    import td3_accel_mlp
-
-    code, run_dir = run_script(td3_accel_mlp, ["--env-id", "Pendulum-v1", "--stage1-steps", "300",
-                                               "--stage2-steps", "0", *TINY], tmp_path, monkeypatch)
+def test_accelerator_alone_baseline(script, spec, tmp_path, monkeypatch):
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "0", *spec["tiny"],
+            "--eval-frequency", "100", "--switch-threshold", "-1e9"]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
     assert code == 0
     tags = scalars(run_dir)
     assert {v for _, v in tags["charts/stage"]} == {1.0}
-    final = checkpoint(run_dir, "final")
-    assert final["run"]["stage"] == 1 and final["run"]["stage1_done"]
+    assert steps_of(tags, "eval/accelerator_return") == [100, 200, 300]  # the whole budget; switch rules off
+    assert "charts/switch_step" not in tags and max(steps_of(tags, "losses/actor_loss")) == 300
+    assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == ["final.pt"]  # no stage1.pt
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["run"]["stage"] == 1 and final["run"]["stage1_done"] and "actor" in final["learner"]
 
 
-def test_same_seed_same_logged_numbers(tmp_path, monkeypatch):
-    import td3_accel_mlp
-
-    argv = ["--env-id", "Pendulum-v1", "--stage1-steps", "300", "--stage2-steps", "200", "--seed", "7", *TINY]
+# ---------------------------------------------------------------------------------------
+# Determinism, non-finite losses
+# ---------------------------------------------------------------------------------------
+def test_same_seed_same_logged_numbers(script, spec, tmp_path, monkeypatch):
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "200", *spec["tiny"]]
     runs = []
-    for name in ("a", "b"):
+    for name, seed in (("a", "7"), ("b", "7"), ("c", "8")):
         (tmp_path / name).mkdir()
-        code, run_dir = run_script(td3_accel_mlp, argv, tmp_path / name, monkeypatch)
+        code, run_dir = run_script(script, [*argv, "--seed", seed], tmp_path / name, monkeypatch)
         assert code == 0
         runs.append({k: v for k, v in scalars(run_dir).items() if k != "charts/SPS"})
     assert runs[0].keys() == runs[1].keys() and "losses/qf_loss" in runs[0]
     assert runs[0] == runs[1]
-    # a different seed gives different numbers (the comparison above can fail)
-    (tmp_path / "c").mkdir()
-    _, run_dir = run_script(td3_accel_mlp, argv[:-len(TINY) - 1] + ["8", *TINY], tmp_path / "c", monkeypatch)
-    assert scalars(run_dir)["losses/qf_loss"] != runs[0]["losses/qf_loss"]
+    assert runs[2]["losses/qf_loss"] != runs[0]["losses/qf_loss"]  # the comparison above can fail
 
 
 @pytest.mark.parametrize("seed", ["1", "2"])
-def test_non_finite_loss_stops_the_run(seed, tmp_path, monkeypatch, capsys):
-    """Rewards turn NaN after env step 300; the first update whose critic loss is NaN must
-    be the last update of the run (no training on NaN), whenever the sampling first hits one."""
-    import td3_accel_mlp
-
+def test_non_finite_loss_stops_the_run(seed, script, spec, tmp_path, monkeypatch, capsys):
+    """Rewards turn NaN after env step 300; the first critic loss that is NaN must be the last one
+    of the run (no training on NaN), whenever the sampling first hits one, and nothing is saved."""
     finite = []
-    original = td3_accel_mlp.td3_critic_update
+    original = script.LossMonitor.watch
 
-    def spy(*args, **kwargs):
-        qf_loss, qf1_values = original(*args, **kwargs)
-        finite.append(bool(torch.isfinite(qf_loss)))
-        return qf_loss, qf1_values
+    def spy(self, name, loss):
+        if name == "qf_loss":
+            finite.append(bool(torch.isfinite(loss)))
+        return original(self, name, loss)
 
-    monkeypatch.setattr(td3_accel_mlp, "td3_critic_update", spy)
-    code, run_dir = run_script(td3_accel_mlp, ["--env-id", "tests.envs:NanReward-v0", "--stage1-steps", "1000",
-                                               "--stage2-steps", "0", "--seed", seed, *TINY], tmp_path, monkeypatch)
+    monkeypatch.setattr(script.LossMonitor, "watch", spy)
+    argv = ["--env-id", "tests.envs:NanReward-v0", "--stage1-steps", "1000", "--stage2-steps", "0", "--seed", seed,
+            *spec["tiny"], "--checkpoint-frequency", "1"]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
     assert code == 1
     err = capsys.readouterr().err
     assert "non-finite qf_loss" in err
     assert finite.count(False) == 1 and finite[-1] is False  # stopped right after the first NaN loss
     step = int(err.split("by step ")[1].split(";")[0])
     assert 300 < step < 1000
-    assert not glob.glob(os.path.join(run_dir, "checkpoints", "*.pt"))
-
-
-def test_sigterm_saves_checkpoint_and_resume_continues(tmp_path):
-    cmd = [sys.executable, os.path.join(REPO, "td3_accel_mlp.py"), "--env-id", "Pendulum-v1",
-           "--stage1-steps", "100000", "--stage2-steps", "0", *TINY, "--eval-frequency", "200"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    deadline = time.time() + 240
-    for line in proc.stdout:
-        if line.startswith("step") and "stage 1" in line and int(line.split()[1]) >= 400:
-            break
-        assert time.time() < deadline, "run never reached step 400"
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 143, err
-    assert "resume with: python td3_accel_mlp.py --checkpoint" in err
-    path = err.split("--checkpoint ")[1].split()[0]
-    saved = torch.load(os.path.join(tmp_path, path), weights_only=True)
-    step = saved["run"]["global_step"]
-    assert step >= 400 and saved["run"]["stage"] == 1
-    # resume: the run continues from the saved step into stage 2
-    resume = subprocess.run([sys.executable, os.path.join(REPO, "td3_accel_mlp.py"), "--checkpoint", path,
-                             "--stage1-steps", str(step + 100), "--stage2-steps", "100"],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert resume.returncode == 0, resume.stderr
-    assert f"resumed from {path} at step {step}" in resume.stdout
-    assert "checkpoint has no replay buffer" in resume.stdout
-    assert f"== stage 2 at step {step + 100}" in resume.stdout
-
-
-def test_save_buffers_round_trip(tmp_path, monkeypatch, capsys):
-    import td3_accel_mlp
-
-    code, run_dir = run_script(td3_accel_mlp, ["--env-id", "Pendulum-v1", "--stage1-steps", "300",
-                                               "--stage2-steps", "0", "--save-buffers", *TINY], tmp_path, monkeypatch)
-    assert code == 0
-    assert "with replay buffer" in capsys.readouterr().out
-    final = checkpoint(run_dir, "final")
-    assert final["buffers"]["replay"]["size"] == 300
+    # a checkpoint every step: the last one holds the state before the NaN update
+    saved = load_checkpoint_file(run_dir, "latest")
+    assert saved["run"]["global_step"] == step - 1
+    assert all(torch.isfinite(v).all() for v in saved["learner"]["qf1"].values())
 
 
 # ---------------------------------------------------------------------------------------
-# Bad input: one line on stderr, exit code 2, no traceback
+# What the training loop stores: windows, final observations, truncation, state noise
 # ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("argv, message", [
-    (["--env-id", "NoSuchEnv-v9"], "unknown env id"),
-    (["--env-id", "CartPole-v1"], "continuous"),
-    (["--context-len", "0"], "--context-len must be > 0"),
-    (["--batch-size", "1000", "--buffer-size", "100"], "can ever hold"),
-    (["--stage2-batch-size", "512", "--stage2-buffer-size", "100"], "can ever hold"),
-    (["--bc-frequency", "-5"], "--bc-frequency must be > 0"),
-    (["--stage1-steps", "-1"], "--stage1-steps must be >= 0"),
-    (["--d-model", "33"], "divisible"),
-    (["--checkpoint", "nowhere.pt"], "checkpoint not found"),
-    (["--stage1-steps", "0", "--stage2-steps", "0"], "nothing to run"),
-])
-def test_bad_input_one_line_exit_2(argv, message, tmp_path, monkeypatch, capsys):
-    import td3_accel_mlp
-
-    code, _ = run_script(td3_accel_mlp, argv, tmp_path, monkeypatch)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2
-    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
-
-
-def test_bad_input_from_the_real_command_line(tmp_path):
-    result = subprocess.run([sys.executable, os.path.join(REPO, "td3_accel_mlp.py"), "--env-id", "NoSuchEnv-v9"],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2
-    assert "Traceback" not in result.stderr
-    assert result.stderr.strip().splitlines() == ["error: unknown env id 'NoSuchEnv-v9'"]
-
-
-def test_maniskill_without_vulkan_names_the_fix(tmp_path):
-    env = {**os.environ, "VK_ICD_FILENAMES": "/nonexistent/icd.json", "VK_DRIVER_FILES": "/nonexistent/icd.json"}
-    result = subprocess.run([sys.executable, os.path.join(REPO, "td3_accel_mlp.py"), "--env-id", "PushCube-v1"],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=300, env=env)
-    assert result.returncode == 2
-    assert "Traceback" not in result.stderr
-    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
-    assert len(errors) == 1 and "Vulkan" in errors[0] and "mesa-vulkan-drivers" in errors[0]
-
-
 def check_counter_windows(windows, next_obs=None):
     """Windows of CounterEnv observations: one episode, consecutive steps, left padding only."""
     for b, w in enumerate(windows):
@@ -291,16 +424,15 @@ def check_counter_windows(windows, next_obs=None):
             assert next_obs[b, 0] == episodes[-1] and next_obs[b, 1] == steps[-1] + 1
 
 
-def test_windows_in_a_real_run_never_cross_episodes(tmp_path, monkeypatch):
-    """Spy on T (stage 1) and on stage-2 minibatches of a run with 5/7-step episodes and a
-    50-slot stage-2 buffer, so that episode ends, terminations and the ring wrap all occur."""
-    import td3_accel_mlp
-
+def test_windows_and_episode_ends_in_a_real_run(script, spec, tmp_path, monkeypatch):
+    """CounterEnv (truncated at step 7, odd episodes terminated at step 5) and a 50-slot stage-2 buffer:
+    episode ends, terminations, truncations and the ring wrap all occur in both stages."""
     seen = {"T": 0, "replay": 0}
-    original_bc_round, original_sample = td3_accel_mlp.bc_round, td3_accel_mlp.ReplayBuffer.sample
+    ends = {1: set(), 2: set()}  # (kind, stored termination) per stage
+    original_bc_round, original_sample, original_add = script.bc_round, script.ReplayBuffer.sample, script.ReplayBuffer.add
 
     def spy_bc_round(learner, trajectories, args, monitor):
-        windows = trajectories.windows[:trajectories.size]
+        windows = trajectories.windows[: trajectories.size]
         check_counter_windows(windows)
         assert (windows[:, -1, 1] == 0).any() and (windows[:, -1, 1] >= 2).any()
         seen["T"] += len(windows)
@@ -314,22 +446,142 @@ def test_windows_in_a_real_run_never_cross_episodes(tmp_path, monkeypatch):
             seen["replay"] += batch_size
         return batch
 
-    monkeypatch.setattr(td3_accel_mlp, "bc_round", spy_bc_round)
-    monkeypatch.setattr(td3_accel_mlp.ReplayBuffer, "sample", spy_sample)
-    code, _ = run_script(td3_accel_mlp, ["--env-id", "tests.envs:Counter-v0", "--stage1-steps", "300",
-                                         "--stage2-steps", "200", "--stage2-buffer-size", "50", *TINY,
-                                         "--context-len", "4"], tmp_path, monkeypatch)
+    def spy_add(self, obs, next_obs, actions, rewards, terminations, episode_ids, episode_steps):
+        stage = 1 if self.capacity > 50 else 2
+        for o, term in zip(next_obs.tolist(), terminations.tolist()):
+            episode, t = int(o[0]), int(o[1])
+            if t == 7:
+                ends[stage].add(("truncated", term))
+            elif t == 5 and episode % 2 == 1:
+                ends[stage].add(("terminated", term))
+        return original_add(self, obs, next_obs, actions, rewards, terminations, episode_ids, episode_steps)
+
+    monkeypatch.setattr(script, "bc_round", spy_bc_round)
+    monkeypatch.setattr(script.ReplayBuffer, "sample", spy_sample)
+    monkeypatch.setattr(script.ReplayBuffer, "add", spy_add)
+    argv = ["--env-id", "tests.envs:Counter-v0", "--stage1-steps", "300", "--stage2-steps", "200",
+            "--stage2-buffer-size", "50", *spec["tiny"], "--context-len", "4"]  # fmt: skip
+    code, _ = run_script(script, argv, tmp_path, monkeypatch)
     assert code == 0
     assert seen["T"] == 200 and seen["replay"] > 0
+    # truncation is stored as not terminated (bootstrap through it), termination as terminated
+    assert ends[1] == ends[2] == {("truncated", 0.0), ("terminated", 1.0)}
 
 
-def test_ascent_and_bc_state_noise(tmp_path, monkeypatch):
-    import td3_accel_mlp
+def test_bc_state_noise_and_ascent(script, spec, tmp_path, monkeypatch):
+    """CounterEnv's third observation is always 0: in T it must carry exactly the requested noise."""
+    noise = []
+    original = script.bc_round
 
-    code, run_dir = run_script(td3_accel_mlp, ["--env-id", "Pendulum-v1", "--stage1-steps", "300", "--stage2-steps",
-                                               "0", "--ascent", "--bc-state-noise", "0.05", *TINY], tmp_path, monkeypatch)
+    def spy_bc_round(learner, trajectories, args, monitor):
+        windows = trajectories.windows[: trajectories.size]
+        noise.append(windows[:, :, 2].flatten())
+        assert (windows[:, :, :2] - windows[:, :, :2].round()).abs().max() < 0.3  # small noise on the counters too
+        return original(learner, trajectories, args, monitor)
+
+    monkeypatch.setattr(script, "bc_round", spy_bc_round)
+    argv = ["--env-id", "tests.envs:Counter-v0", "--stage1-steps", "300", "--stage2-steps", "0", "--ascent",
+            "--bc-state-noise", "0.05", *spec["tiny"]]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
     assert code == 0
+    noise = torch.cat(noise)
+    assert len(noise) == 200 * 3 and abs(noise.std().item() - 0.05) < 0.0075 and abs(noise.mean().item()) < 0.01
     tags = scalars(run_dir)
     assert len(steps_of(tags, "losses/ascent_loss")) == 2 and len(steps_of(tags, "losses/bc_loss")) == 2
-    final = checkpoint(run_dir, "final")
-    assert "ascent_optimizer" in final["learner"]
+    assert len(load_checkpoint_file(run_dir, "final")["learner"]["ascent_optimizer"]["state"]) > 0
+
+
+# ---------------------------------------------------------------------------------------
+# ManiSkill on CPU
+# ---------------------------------------------------------------------------------------
+def test_maniskill_state_cpu_both_stages(maniskill_ok, script, spec, tmp_path, monkeypatch, capsys):
+    argv = ["--env-id", spec["maniskill_env"], "--stage1-steps", "300", "--stage2-steps", "150",
+            "--buffer-size", "1000", "--stage2-buffer-size", "500", *spec["tiny"], "--batch-size", "64"]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 0
+    assert "env-family defaults" in capsys.readouterr().out
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["args"]["gamma"] == 0.8 and final["args"]["tau"] == 0.01 and final["args"]["num_envs"] == 1
+    tags = scalars(run_dir)
+    assert steps_of(tags, "eval/accelerator_success") == [300]
+    assert steps_of(tags, "eval/transformer_success") == [300, 450]
+    assert "eval/transformer_success_at_end" in tags
+    assert any(s > 300 for s in steps_of(tags, "losses/actor_loss"))
+    assert len(steps_of(tags, "charts/episodic_return")) == 450 // 50  # fixed 50-step episodes
+    stage1 = load_checkpoint_file(run_dir, "stage1")
+    assert params_differ(stage1["learner"]["transformer"], final["learner"]["transformer"])
+
+
+# ---------------------------------------------------------------------------------------
+# The command line: a quiet start, --help, and bad input as one line on stderr with exit code 2
+# ---------------------------------------------------------------------------------------
+def test_quiet_start_own_lines_first(script, spec, tmp_path):
+    argv = [sys.executable, os.path.join(REPO, f"{script.SCRIPT_NAME}.py"), "--env-id", spec["mujoco_env"],
+            "--stage1-steps", "10", "--stage2-steps", "0", *spec["tiny"]]  # fmt: skip
+    result = subprocess.run(argv, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith(f"{script.SCRIPT_NAME}: {spec['mujoco_env']}")
+    assert result.stdout.count("settotalmass") + result.stderr.count("settotalmass") <= 1
+    assert not os.path.exists(tmp_path / "MUJOCO_LOG.TXT")
+
+
+def test_help_describes_the_run(script, capsys):
+    with pytest.raises(SystemExit) as e:
+        script.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "Examples" in out and "{auto,cpu,cuda}" in out and "default depends on the env family" in out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env-id", "NoSuchEnv-v9"], "unknown env id"),
+    (["--env-id", "CartPole-v1"], "continuous"),
+    (["--context-len", "0"], "--context-len must be > 0"),
+    (["--batch-size", "1000", "--buffer-size", "100"], "can ever hold"),
+    (["--stage2-batch-size", "512", "--stage2-buffer-size", "100"], "can ever hold"),
+    (["--bc-frequency", "-5"], "--bc-frequency must be > 0"),
+    (["--stage1-steps", "-1"], "--stage1-steps must be >= 0"),
+    (["--learning-rate", "0"], "--learning-rate must be > 0"),
+    (["--d-model", "33"], "divisible"),
+    (["--checkpoint", "nowhere.pt"], "checkpoint not found"),
+    (["--stage1-steps", "0", "--stage2-steps", "0"], "nothing to run"),
+    (["--seed", "abc"], "Error parsing --seed"),
+    (["--device", "gpu"], "invalid choice"),
+])  # fmt: skip
+def test_bad_input_one_line_exit_2(argv, message, script, tmp_path, monkeypatch, capsys):
+    code, _ = run_script(script, argv, tmp_path, monkeypatch)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+
+
+HIDE_SYSTEM_LIBVULKAN = """
+import os.path, runpy, sys
+real_isfile = os.path.isfile
+os.path.isfile = lambda p: False if str(p).endswith("libvulkan.so.1") else real_isfile(p)  # SAPIEN's loader search
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+@pytest.mark.parametrize("hide_libvulkan", [False, True])
+def test_bad_input_from_the_real_command_line(hide_libvulkan, script, tmp_path):
+    """One line whatever is installed: also where SAPIEN finds no system libvulkan (it then warns on import)."""
+    path = os.path.join(REPO, f"{script.SCRIPT_NAME}.py")
+    prefix = [sys.executable, "-c", HIDE_SYSTEM_LIBVULKAN] if hide_libvulkan else [sys.executable]
+    result = subprocess.run([*prefix, path, "--env-id", "NoSuchEnv-v9"], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=120)  # fmt: skip
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == ["error: unknown env id 'NoSuchEnv-v9'"]
+
+
+def test_maniskill_without_vulkan_is_one_line_naming_the_fix(script, spec, tmp_path):
+    env = {**os.environ, "VK_ICD_FILENAMES": "/nonexistent/icd.json", "VK_DRIVER_FILES": "/nonexistent/icd.json"}
+    result = subprocess.run([sys.executable, "-c", HIDE_SYSTEM_LIBVULKAN, os.path.join(REPO, f"{script.SCRIPT_NAME}.py"),
+                             "--env-id", spec["maniskill_env"]], cwd=tmp_path, capture_output=True, text=True,
+                            timeout=300, env=env)  # fmt: skip
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Vulkan" in lines[0], lines
+    assert "mesa-vulkan-drivers" in lines[0]
+    assert not glob.glob(os.path.join(tmp_path, "runs", "*"))  # nothing left behind

@@ -1,16 +1,29 @@
 """Unit tests of the shared mechanisms, run on every script (imported as a module)."""
 
-import glob
+import copy
 import os
+import types
 
 import numpy as np
 import pytest
 import torch
 
+from tests.conftest import assert_state_equal
+
 
 def tiny_args(script, **overrides):
-    values = dict(context_len=3, d_model=16, n_layers=1, n_heads=2, d_ff=32, hidden_dim=32, bc_epochs=2,
-                  bc_batch_size=4, bc_frequency=10, tau=0.5)
+    values = dict(
+        context_len=3,
+        d_model=16,
+        n_layers=1,
+        n_heads=2,
+        d_ff=32,
+        hidden_dim=32,
+        bc_epochs=2,
+        bc_batch_size=4,
+        bc_frequency=10,
+        tau=0.5,
+    )
     values.update(overrides)
     return script.Args(**values)
 
@@ -124,19 +137,32 @@ def test_episode_end_stores_true_final_obs_not_reset_obs(script, tmp_path):
 # ---------------------------------------------------------------------------------------
 # Trajectory buffer and behaviour cloning
 # ---------------------------------------------------------------------------------------
-def test_bc_round_trains_transformer_updates_target_per_step_and_clears_T(script):
+def test_bc_round_trains_transformer_updates_target_per_step_and_clears_T(script, monkeypatch):
     torch.manual_seed(0)
     args = tiny_args(script, bc_epochs=3, bc_batch_size=4)
     learner = script.Learner(args, obs_dim=5, act_dim=2, device=torch.device("cpu"))
     T = script.TrajectoryBuffer(args.bc_frequency + 1, args.context_len, 5, 2, torch.device("cpu"))
     T.add(torch.randn(10, 3, 5), torch.rand(10, 2) * 2 - 1)
     before = [p.clone() for p in learner.transformer.parameters()]
-    target_before = [p.clone() for p in learner.transformer_target.parameters()]
-    stats = script.bc_round(learner, T, args, script.LossMonitor(torch.device("cpu")))
+    # Every soft update of the target transformer moves it by exactly tau toward the online one.
+    target_updates = []
+    original = script.soft_update
+
+    def checked_soft_update(target, online, tau):
+        expected = [t + tau * (o - t) for t, o in zip(target, online)]
+        original(target, online, tau)
+        if target is learner.transformer_target_params:
+            assert tau == args.tau
+            for t, e in zip(target, expected):
+                torch.testing.assert_close(t, e, rtol=0, atol=1e-6)
+            target_updates.append(1)
+
+    monkeypatch.setattr(script, "soft_update", checked_soft_update)
+    stats = script.bc_round(learner, T, args, script.LossMonitor(script.LOSS_NAMES, torch.device("cpu")))
     assert stats["bc_steps"] == 3 * 3  # 3 passes of ceil(10 / 4) minibatches
+    assert len(target_updates) == stats["bc_steps"]  # Alg. 3, line 5: after every BC step
     assert T.size == 0
     assert any(not torch.equal(a, b) for a, b in zip(before, learner.transformer.parameters()))
-    assert any(not torch.equal(a, b) for a, b in zip(target_before, learner.transformer_target.parameters()))
     assert torch.isfinite(stats["bc_loss_fresh"]) and torch.isfinite(stats["bc_loss"])
     assert not learner.transformer.training  # back in eval mode for acting
 
@@ -151,7 +177,11 @@ def test_bc_reduces_loss_on_fixed_data(script):
     for _ in range(3):
         T = script.TrajectoryBuffer(65, 3, 4, 2, torch.device("cpu"))
         T.add(windows, labels)
-        losses.append(script.bc_round(learner, T, args, script.LossMonitor(torch.device("cpu")))["bc_loss_fresh"].item())
+        losses.append(
+            script.bc_round(learner, T, args, script.LossMonitor(script.LOSS_NAMES, torch.device("cpu")))[
+                "bc_loss_fresh"
+            ].item()
+        )
     assert losses[-1] < 0.5 * losses[0]
 
 
@@ -170,20 +200,26 @@ def test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor
     args = tiny_args(script, stage2_actor_lr=1.234e-4)
     learner = script.Learner(args, obs_dim=5, act_dim=2, device=torch.device("cpu"))
     # give the critic optimizer some state
-    loss = learner.qf1(torch.randn(8, 5), torch.randn(8, 2)).pow(2).mean()
+    loss = (
+        (learner.qf1(torch.randn(8, 5), torch.randn(8, 2)) + learner.qf2(torch.randn(8, 5), torch.randn(8, 2))).pow(2).mean()
+    )
     loss.backward()
     learner.q_optimizer.step()
-    critics = {n: {k: v.clone() for k, v in getattr(learner, n).state_dict().items()}
-               for n in ("qf1", "qf2", "qf1_target", "qf2_target")}
-    q_opt_state = {k: v["exp_avg"].clone() for k, v in learner.q_optimizer.state_dict()["state"].items()}
+    critics = {
+        n: {k: v.clone() for k, v in getattr(learner, n).state_dict().items()}
+        for n in ("qf1", "qf2", "qf1_target", "qf2_target")
+    }
+    q_optimizer = learner.q_optimizer
+    q_opt_state = copy.deepcopy(q_optimizer.state_dict())
+    assert len(q_opt_state["state"]) == 2 * len(list(learner.qf1.parameters()))  # Adam state exists to keep
     transformer = {k: v.clone() for k, v in learner.transformer.state_dict().items()}
     learner.hand_over(args.stage2_actor_lr)
     assert learner.actor is None and learner.actor_target is None and learner.actor_optimizer is None
     for n, state in critics.items():
         for k, v in getattr(learner, n).state_dict().items():
             assert torch.equal(v, state[k]), f"{n}.{k} changed at hand-over"
-    for k, v in learner.q_optimizer.state_dict()["state"].items():
-        assert torch.equal(v["exp_avg"], q_opt_state[k])
+    assert learner.q_optimizer is q_optimizer
+    assert_state_equal(learner.q_optimizer.state_dict(), q_opt_state, "q_optimizer")
     for k, v in learner.transformer.state_dict().items():
         assert torch.equal(v, transformer[k])
     assert learner.transformer_optimizer.state_dict()["state"] == {}  # fresh Adam
@@ -193,33 +229,74 @@ def test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor
 # ---------------------------------------------------------------------------------------
 # Checkpoints
 # ---------------------------------------------------------------------------------------
-def test_checkpoint_round_trip_restores_everything(script, tmp_path):
-    torch.manual_seed(0)
-    args = tiny_args(script)
-    learner = script.Learner(args, obs_dim=5, act_dim=2, device=torch.device("cpu"))
-    loss = learner.qf1(torch.randn(8, 5), torch.randn(8, 2)).pow(2).mean()
-    loss.backward()
-    learner.q_optimizer.step()
-    rb = fill_buffer(script, capacity=30, episode_lengths=[5, 7])
+def test_save_checkpoint_is_atomic_and_loads_weights_only(script, tmp_path):
     path = str(tmp_path / "ck" / "a.pt")
-    from dataclasses import asdict
-
-    state = {"format": script.CHECKPOINT_FORMAT, "script": script.SCRIPT_NAME, "args": asdict(args),
-             "run": {"global_step": 7}, "learner": learner.state_dict(), "rng": {"torch": torch.get_rng_state()},
-             "buffers": {"replay": rb.state_dict(), "stage": 1}}
+    state = {"format": script.CHECKPOINT_FORMAT, "script": script.SCRIPT_NAME, "x": torch.arange(3)}
     script.save_checkpoint(path, state)
     assert os.listdir(tmp_path / "ck") == ["a.pt"]  # no temp file left behind
-    loaded = script.load_checkpoint(path)  # weights_only=True inside
-    other = script.Learner(args, obs_dim=5, act_dim=2, device=torch.device("cpu"))
-    other.load_state_dict(loaded["learner"])
-    for name in script.Learner.MODULES:
-        for (k, v), (_, w) in zip(getattr(learner, name).state_dict().items(), getattr(other, name).state_dict().items()):
-            assert torch.equal(v, w), f"{name}.{k}"
-    assert other.q_optimizer.state_dict()["state"].keys() == learner.q_optimizer.state_dict()["state"].keys()
-    rb2 = script.ReplayBuffer(30, 3, 1, 2, torch.device("cpu"))
-    rb2.load_state_dict(loaded["buffers"]["replay"])
-    assert rb2.pos == rb.pos and rb2.size == rb.size and torch.equal(rb2.obs, rb.obs)
-    assert loaded["run"]["global_step"] == 7
+    assert torch.equal(script.load_checkpoint(path)["x"], torch.arange(3))
+    torch.save({**state, "evil": types.SimpleNamespace()}, tmp_path / "pickled.pt")
+    with pytest.raises(script.UsageError, match="cannot read"):  # weights_only refuses arbitrary objects
+        script.load_checkpoint(str(tmp_path / "pickled.pt"))
+
+
+def fake_session(script, tmp_path, args):
+    """The parts of a Session that write_checkpoint reads."""
+    device = torch.device("cpu")
+    envs = types.SimpleNamespace(reset=lambda seed: torch.zeros(1, 5), num_envs=1)
+    return types.SimpleNamespace(
+        args=args, run=script.RunState(), device=device, run_dir=str(tmp_path),
+        learner=script.Learner(args, obs_dim=5, act_dim=2, device=device),
+        monitor=script.LossMonitor(script.LOSS_NAMES, device), rb=script.ReplayBuffer(10, 5, 2, 1, device),
+        rollout=script.Rollout(envs, args.context_len, seed=0, first_episode_id=0),
+    )  # fmt: skip
+
+
+def test_write_checkpoint_refuses_a_non_finite_state(script, tmp_path):
+    s = fake_session(script, tmp_path, tiny_args(script))
+    assert os.path.isfile(script.write_checkpoint(s, "ok"))
+    s.monitor.watch("qf_loss", torch.tensor(float("nan")))
+    with pytest.raises(script.NonFiniteLoss):
+        script.write_checkpoint(s, "poisoned")
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["ok.pt"]
+
+
+def test_replay_buffer_refuses_a_saved_buffer_of_another_size(script):
+    small = fill_buffer(script, capacity=10, episode_lengths=[5, 7])
+    other = script.ReplayBuffer(20, 3, 1, 2, torch.device("cpu"))
+    with pytest.raises(ValueError, match="saved buffer holds 10 slots, this one 20"):
+        other.load_state_dict(small.state_dict())
+    same = script.ReplayBuffer(10, 3, 1, 2, torch.device("cpu"))
+    same.load_state_dict(small.state_dict())
+    assert same.size == small.size and torch.equal(same.obs, small.obs)
+
+
+def test_rollout_episode_ids_stay_unique_across_a_restart(script):
+    import tests.envs  # noqa: F401
+
+    envs = script.VecEnv("tests.envs:ShortPendulum-v0", "gymnasium", 2, "", torch.device("cpu"))
+    seen = set()
+    rollout = script.Rollout(envs, 3, seed=0, first_episode_id=0)
+    for restart in range(2):
+        for _ in range(20):
+            seen_now = set(rollout.episode_ids.tolist())
+            _, _, _, _, done, _ = envs.step(torch.zeros(2, 1))
+            rollout.advance(torch.zeros(2, 3), done)
+            seen |= seen_now
+        first = rollout.next_episode_id()
+        assert first > max(seen)
+        rollout = script.Rollout(envs, 3, seed=1, first_episode_id=first)  # what a resume does
+        assert not set(rollout.episode_ids.tolist()) & seen
+    envs.close()
+
+
+def test_run_state_round_trips_and_reads_older_checkpoints(script):
+    from dataclasses import asdict
+
+    run = script.RunState(global_step=7, stage=2, transformer_evals=[1.0], next_episode_id=12)
+    assert script.RunState.from_dict(asdict(run)) == run
+    older = {k: v for k, v in asdict(run).items() if k != "next_episode_id"}
+    assert script.RunState.from_dict(older).next_episode_id == 0
 
 
 def test_load_checkpoint_rejects_missing_and_foreign_files(script, tmp_path):
@@ -240,10 +317,14 @@ def test_resolve_args_takes_checkpoint_settings_and_refuses_conflicts(script):
     from dataclasses import asdict
 
     saved = asdict(script.Args(context_len=5, d_model=64, learning_rate=1e-3, stage1_steps=10))
-    args = script.resolve_args(script.Args(), set(), saved, cuda=False)
+    args, _ = script.resolve_args(script.Args(), set(), saved, cuda=False)
     assert args.context_len == 5 and args.d_model == 64 and args.learning_rate == 1e-3
-    assert args.stage1_steps == script.Args().stage1_steps  # run length from the command line
-    args = script.resolve_args(script.Args(stage2_actor_lr=1e-5), {"stage2_actor_lr"}, saved, cuda=False)
+    assert args.stage1_steps == 10  # run length from the checkpoint too, unless given
+    args, _ = script.resolve_args(script.Args(stage1_steps=99), {"stage1_steps"}, saved, cuda=False)
+    assert args.stage1_steps == 99
+    args, _ = script.resolve_args(script.Args(device="cpu"), {"device"}, {**saved, "device": "cuda"}, cuda=False)
+    assert args.device == "cpu"  # machine settings always from the command line
+    args, _ = script.resolve_args(script.Args(stage2_actor_lr=1e-5), {"stage2_actor_lr"}, saved, cuda=False)
     assert args.stage2_actor_lr == 1e-5
     with pytest.raises(script.UsageError, match="context-len 3 conflicts"):
         script.resolve_args(script.Args(context_len=3), {"context_len"}, saved, cuda=False)
@@ -266,36 +347,36 @@ def test_switch_rules(script):
     assert "threshold" in script.switch_reason(A(stage1_steps=100, switch_threshold=5.0), 50, [1.0, 5.0])
     # no switch rule fires while stage 2 is off: stage 1 runs its whole budget
     assert script.switch_reason(A(stage1_steps=100, stage2_steps=0, switch_threshold=5.0), 50, [9.0]) is None
+    # A flat plateau switches: an eval that only equals the best is no improvement (Keras EarlyStopping).
+    flat = A(stage1_steps=100, switch_patience=2, switch_min_delta=0.0)
+    assert "plateau" in script.switch_reason(flat, 50, [0.5, 1.0, 1.0, 1.0])
+    assert script.switch_reason(flat, 50, [0.5, 1.0, 1.0, 1.01]) is None
     plateau = A(stage1_steps=100, switch_patience=2, switch_min_delta=0.5)
     assert script.switch_reason(plateau, 50, [1.0, 3.0, 3.2, 3.4]) is not None  # best 3.0, no gain of 0.5 in 2
     assert script.switch_reason(plateau, 50, [1.0, 3.0, 3.2, 3.6]) is None
     assert script.switch_reason(plateau, 50, [1.0, 3.0]) is None  # not enough evaluations yet
 
 
-# ---------------------------------------------------------------------------------------
-# Seeding
-# ---------------------------------------------------------------------------------------
-def test_same_seed_same_networks_and_samples(script):
-    def build():
-        torch.manual_seed(123)
-        learner = script.Learner(tiny_args(script), obs_dim=5, act_dim=2, device=torch.device("cpu"))
-        rb = fill_buffer(script, capacity=100, episode_lengths=[5, 7])
-        return learner, rb.sample(16, 3)
-
-    (l1, b1), (l2, b2) = build(), build()
-    for name in script.Learner.MODULES:
-        for v, w in zip(getattr(l1, name).state_dict().values(), getattr(l2, name).state_dict().values()):
-            assert torch.equal(v, w)
-    assert torch.equal(b1.windows, b2.windows) and torch.equal(b1.actions, b2.actions)
-
-
 def test_loss_monitor_flags_non_finite_losses(script):
-    monitor = script.LossMonitor(torch.device("cpu"))
+    monitor = script.LossMonitor(script.LOSS_NAMES, torch.device("cpu"))
     monitor.watch("qf_loss", torch.tensor(1.0))
     monitor.watch("actor_loss", torch.tensor(-3.0))
-    assert script.LossMonitor.bad(monitor.sums.numpy()) == []
+    assert monitor.bad() == []
+    monitor.check()
     monitor.watch("bc_loss", torch.tensor(float("nan")))
     monitor.watch("bc_loss", torch.tensor(2.0))  # a later finite loss does not hide it
-    assert script.LossMonitor.bad(monitor.sums.numpy()) == ["bc_loss"]
+    assert monitor.bad(monitor.sums.numpy()) == ["bc_loss"]
     monitor.watch("qf_loss", torch.tensor(float("inf")))
-    assert script.LossMonitor.bad(monitor.sums.numpy()) == ["qf_loss", "bc_loss"]
+    assert monitor.bad() == ["qf_loss", "bc_loss"]
+    with pytest.raises(script.NonFiniteLoss, match="qf_loss, bc_loss"):
+        monitor.check()
+
+
+def test_parse_args_folds_tyro_errors_into_one_line(script):
+    with pytest.raises(script.UsageError, match=r"^Error parsing --seed: invalid literal for int\(\)"):
+        script.parse_args(["--seed", "abc"])
+    with pytest.raises(script.UsageError, match="invalid choice 'gpu' for argument '--device'"):
+        script.parse_args(["--device", "gpu"])
+    with pytest.raises(script.UsageError, match="Unrecognized options: --no-such-flag"):
+        script.parse_args(["--no-such-flag", "1"])
+    assert script.parse_args(["--seed", "3"]).seed == 3

@@ -1,0 +1,244 @@
+"""benchmarks/plot.py on event files written here with known values, and on two tiny real runs."""
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.tensorboard import SummaryWriter
+
+from benchmarks import plot
+from tests.conftest import run_script, scalars
+
+BASE = 1_700_000_000.0  # wall_time of a run's first scalar; events below give seconds after it
+ACC, TR = "eval/accelerator_return", "eval/transformer_return"
+
+
+def write_run(root, name, events):
+    """A run directory `root/name` whose scalars are {tag: [(step, value, seconds after BASE), ...]}."""
+    writer = SummaryWriter(str(root / name))
+    for tag, points in events.items():
+        for step, value, seconds in points:
+            writer.add_scalar(tag, value, step, walltime=BASE + seconds)
+    writer.close()
+    return str(root / name)
+
+
+def evals(values, steps=(100, 200, 300, 400, 500), seconds=(60, 120, 180, 240, 300)):
+    return list(zip(steps, values, seconds))
+
+
+@pytest.fixture
+def pendulum(tmp_path):
+    """Configuration td3_accel_mlp: seed 1 in two pieces (a resume after 90000 s), seed 2 whole; configuration scratch."""
+    runs = tmp_path / "runs"
+    common = {"charts/SPS": [(50, 100.0, 0)], "charts/switch_step": [(300, 300.0, 180)]}
+    write_run(
+        runs,
+        "Pendulum-v1__td3_accel_mlp__1__1700000000",
+        {**common, ACC: evals([-900, -700, -500]), TR: evals([-1500, -1100, -999])},
+    )
+    # The resumed piece logs the transformer at the switch again: its value replaces the -999 above.
+    write_run(
+        runs,
+        "Pendulum-v1__td3_accel_mlp__1__1700090000",
+        {"charts/SPS": [(350, 90.0, 90000)], TR: evals([-600, -400, -200], (300, 400, 500), (90000, 90060, 90120))},
+    )
+    write_run(
+        runs,
+        "Pendulum-v1__td3_accel_mlp__2__1700000001",
+        {**common, ACC: evals([-1000, -800, -300]), TR: evals([-1300, -1200, -800, -500, -300])},
+    )
+    write_run(
+        runs,
+        "Pendulum-v1__scratch__1__1700000002",
+        {"charts/switch_step": [(0, 0.0, 0)], TR: evals([-1400, -1300, -1200, -1100, -1000])},
+    )
+    return runs
+
+
+def by_label(ax):
+    return {line.get_label(): line for line in ax.lines}
+
+
+def band(ax, index):
+    """(x, lower edge, upper edge) of the index-th min-max band of an axes."""
+    vertices = ax.collections[index].get_paths()[0].vertices
+    xs = np.unique(vertices[:, 0])
+    lower = [vertices[vertices[:, 0] == x, 1].min() for x in xs]
+    upper = [vertices[vertices[:, 0] == x, 1].max() for x in xs]
+    return xs.tolist(), lower, upper
+
+
+def test_step_curves_mean_band_merge_and_switch(pendulum):
+    fig = plot.make_figure([str(p) for p in sorted(pendulum.iterdir())])
+    (ax,) = fig.axes
+    assert ax.get_title() == "Pendulum-v1" and ax.get_xlabel() == "environment steps" and ax.get_ylabel() == "eval return"
+    lines = by_label(ax)
+    # accelerator + transformer + one switch marker (both seeds at 300); scratch: transformer, its switch at 0 unmarked
+    assert len(ax.lines) == 4
+    assert sorted(lines) == [
+        "scratch: transformer (n=1)",
+        "td3_accel_mlp: accelerator (n=2)",
+        "td3_accel_mlp: switch",
+        "td3_accel_mlp: transformer (n=2)",
+    ]
+    accel, transformer = lines["td3_accel_mlp: accelerator (n=2)"], lines["td3_accel_mlp: transformer (n=2)"]
+    assert accel.get_xdata().tolist() == [100, 200, 300]
+    assert accel.get_ydata().tolist() == [-950, -750, -400]
+    # seed 1's two pieces are one curve over the union of their steps (n=2, not 3), the resume's value at 300
+    assert transformer.get_xdata().tolist() == [100, 200, 300, 400, 500]
+    assert transformer.get_ydata().tolist() == [-1400, -1150, -700, -450, -250]
+    assert lines["scratch: transformer (n=1)"].get_ydata().tolist() == [-1400, -1300, -1200, -1100, -1000]
+    assert list(lines["td3_accel_mlp: switch"].get_xdata()) == [300, 300]
+    assert lines["td3_accel_mlp: switch"].get_linestyle() == "--"
+    assert len(ax.collections) == 2  # bands of the two-seed configuration only
+    assert band(ax, 0) == ([100, 200, 300], [-1000, -800, -500], [-900, -700, -300])
+    xs, lower, upper = band(ax, 1)
+    assert xs == [100, 200, 300, 400, 500]
+    assert lower == [-1500, -1200, -800, -500, -300] and upper == [-1300, -1100, -600, -400, -200]
+
+
+def test_wall_clock_adds_up_the_pieces_not_the_gap(pendulum):
+    fig = plot.make_figure([str(pendulum)], x="wall")  # the parent folder works too
+    (ax,) = fig.axes
+    assert ax.get_xlabel() == "wall-clock time (minutes)"
+    lines = by_label(ax)
+    assert len(ax.lines) == 4
+    # seed 1: 180 s in the first piece, then 0, 60, 120 s into the resumed one (not 90000 s later)
+    assert lines["td3_accel_mlp: transformer (n=2)"].get_xdata().tolist() == [1, 2, 3, 4, 5]
+    assert lines["td3_accel_mlp: transformer (n=2)"].get_ydata().tolist() == [-1400, -1150, -700, -450, -250]
+    assert lines["td3_accel_mlp: accelerator (n=2)"].get_xdata().tolist() == [1, 2, 3]
+    assert list(lines["td3_accel_mlp: switch"].get_xdata()) == [3, 3]
+
+
+def test_merge_pieces_later_piece_wins():
+    early = {TR: [(100, 1.0, 10.0), (200, 2.0, 20.0)], "charts/SPS": [(50, 0.0, 1.0)]}  # (step, wall_time, value)
+    late = {TR: [(200, 50.0, 21.0), (300, 53.0, 30.0)]}
+    merged = plot.merge_pieces([late, early])  # given in any order: sorted by when they ran
+    steps, elapsed, values = merged[TR]
+    assert steps.tolist() == [100, 200, 300] and values.tolist() == [10, 21, 30]
+    assert elapsed.tolist() == [1, 2, 5]  # the first piece lasted 2 s; the late one is 0 and 3 s in
+
+
+def test_seeds_at_different_steps_align_on_the_common_range():
+    a = (np.array([0.0, 100, 200]), np.array([0.0, 10, 20]))
+    b = (np.array([50.0, 150, 250]), np.array([1.0, 3, 5]))
+    grid, mean, lo, hi = plot.aggregate([a, b])
+    assert grid.tolist() == [50, 100, 150, 200]  # outside [50, 200] one seed has no data
+    assert mean.tolist() == [3, 6, 9, 12]  # a at 50 and 150 (5, 15), b at 100 and 200 (2, 4): interpolated
+    assert lo.tolist() == [1, 2, 3, 4] and hi.tolist() == [5, 10, 15, 20]
+
+
+def test_each_distinct_switch_step_is_marked(tmp_path):
+    runs = tmp_path / "runs"
+    for seed, switch in [(1, 300), (2, 400), (3, 400)]:
+        write_run(
+            runs,
+            f"Hopper-v4__adaptive__{seed}__1700000000",
+            {"charts/switch_step": [(switch, float(switch), 0)], TR: evals([1.0, 2, 3, 4, 5])},
+        )
+    (ax,) = plot.make_figure([str(runs)]).axes
+    marks = [line for line in ax.lines if "transformer" not in line.get_label()]
+    assert [line.get_xdata()[0] for line in marks] == [300, 400]
+    assert [line.get_label() for line in marks] == ["adaptive: switch", "_switch"]  # one legend entry
+
+
+def test_maniskill_success_in_auto_mode_one_axes_per_env(pendulum):
+    name = "PushCube-v1__td3_accel_mlp__1__1700000000"
+    write_run(
+        pendulum,
+        name,
+        {
+            ACC: evals([5.0, 6, 7], (100, 200, 300)),
+            "eval/accelerator_success": evals([0.1, 0.5, 0.9], (100, 200, 300)),
+            "eval/accelerator_success_at_end": evals([0.0, 0.4, 0.8], (100, 200, 300)),
+            TR: evals([1.0, 2, 3], (100, 200, 300)),
+            "eval/transformer_success": evals([0.0, 0.25, 0.75], (100, 200, 300)),
+            "eval/transformer_success_at_end": evals([0.0, 0.0, 0.5], (100, 200, 300)),
+        },
+    )
+    fig = plot.make_figure([str(p) for p in pendulum.iterdir()])
+    pendulum_ax, cube = fig.axes  # envs side by side, sorted by id
+    assert cube.get_title() == "PushCube-v1" and pendulum_ax.get_title() == "Pendulum-v1"
+    assert cube.get_ylabel() == "eval success rate" and pendulum_ax.get_ylabel() == "eval return"
+    lines = by_label(cube)
+    assert lines["td3_accel_mlp: accelerator (n=1)"].get_ydata().tolist() == pytest.approx([0.1, 0.5, 0.9])
+    assert lines["td3_accel_mlp: transformer (n=1)"].get_ydata().tolist() == [0, 0.25, 0.75]
+    ret = by_label(plot.make_figure([str(pendulum / name)], metric="return").axes[0])
+    assert ret["td3_accel_mlp: accelerator (n=1)"].get_ydata().tolist() == [5, 6, 7]
+
+
+def test_cli_writes_a_png(pendulum, tmp_path, capsys):
+    out = tmp_path / "figures" / "curves.png"
+    plot.main([str(p) for p in pendulum.iterdir()] + ["--out", str(out)])
+    data = out.read_bytes()
+    assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 20_000
+    assert capsys.readouterr().out.strip() == f"wrote {out}"
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("none", "error: no run directories given"),
+        ("empty", "error: no TensorBoard event files in"),
+        ("no_eval", "error: no eval/*_return or eval/*_success tags"),
+        ("no_success", "error: no eval/*_success tags"),
+    ],
+)
+def test_cli_errors_are_one_line(tmp_path, capsys, case, message):
+    (tmp_path / "empty").mkdir()
+    write_run(tmp_path, "Pendulum-v1__td3_accel_mlp__1__1700000000", {"charts/SPS": [(50, 100.0, 0)]})
+    write_run(tmp_path, "Pendulum-v1__other__1__1700000000", {TR: evals([1.0])})
+    argv = {
+        "none": [],
+        "empty": [str(tmp_path / "empty")],
+        "no_eval": [str(tmp_path / "Pendulum-v1__td3_accel_mlp__1__1700000000")],
+        "no_success": [str(tmp_path / "Pendulum-v1__other__1__1700000000"), "--metric", "success"],
+    }[case]
+    with pytest.raises(SystemExit) as e:
+        plot.main(argv + ["--out", str(tmp_path / "never.png")])
+    assert e.value.code == 2
+    captured = capsys.readouterr()
+    assert captured.err.startswith(message) and captured.err.count("\n") == 1 and captured.out == ""
+    assert not (tmp_path / "never.png").exists()
+
+
+# Every stage runs; evaluations at 100, 200, 300 (the switch), 400 and 500 (Pendulum episodes are 200 steps).
+TINY = [
+    "--d-model", "32", "--d-ff", "64", "--hidden-dim", "64", "--learning-starts", "100", "--batch-size", "32",
+    "--stage2-batch-size", "32", "--bc-frequency", "100", "--bc-batch-size", "32", "--bc-epochs", "2",
+    "--eval-frequency", "100", "--eval-episodes", "1", "--num-eval-envs", "1", "--log-frequency", "50",
+    "--dense-eval-steps", "0",
+]  # fmt: skip
+
+
+def test_plots_two_real_tiny_runs(tmp_path, monkeypatch):
+    import td3_accel_mlp
+
+    run_dirs, logged = [], []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # nets this small run faster on one thread, and never stall on a core shared with another job
+    try:
+        for seed in ["1", "2"]:
+            argv = ["--env-id", "Pendulum-v1", "--stage1-steps", "300", "--stage2-steps", "200", "--seed", seed, *TINY]
+            code, run_dir = run_script(td3_accel_mlp, argv, tmp_path, monkeypatch)
+            assert code == 0
+            run_dirs.append(run_dir)
+            logged.append(scalars(run_dir))
+    finally:
+        torch.set_num_threads(threads)
+    for tags in logged:
+        assert [s for s, _ in tags[ACC]] == [100, 200, 300]  # the accelerator is evaluated in stage 1 only
+        assert [s for s, _ in tags[TR]] == [100, 200, 300, 400, 500]
+        assert tags["charts/switch_step"] == [(300, 300.0)]
+
+    out = tmp_path / "curves.png"
+    plot.main([str(tmp_path / "runs"), "--out", str(out)])
+    assert out.read_bytes().startswith(b"\x89PNG")
+    (ax,) = plot.make_figure(run_dirs).axes
+    lines = by_label(ax)
+    assert len(ax.lines) == 3 and len(ax.collections) == 2
+    for tag, label in [(ACC, "td3_accel_mlp: accelerator (n=2)"), (TR, "td3_accel_mlp: transformer (n=2)")]:
+        values = np.array([[v for _, v in tags[tag]] for tags in logged])
+        assert lines[label].get_xdata().tolist() == [s for s, _ in logged[0][tag]]
+        assert lines[label].get_ydata().tolist() == pytest.approx(values.mean(axis=0).tolist())
+    assert list(lines["td3_accel_mlp: switch"].get_xdata()) == [300, 300]
