@@ -195,6 +195,15 @@ class Args:
     save_buffers: bool = False
     """also save the replay buffer in checkpoints (large; without it a resume refills it)"""
 
+    # --- watching what was learned ---
+    capture_video: bool = False
+    """record one evaluation episode of each policy every video_frequency evaluations to runs/RUN/videos/"""
+    video_frequency: int = 1
+    """evaluations between recorded videos (with --capture-video)"""
+    evaluate: bool = False
+    """with --checkpoint: evaluate its policies on eval_episodes deterministic episodes and print the result;
+    trains nothing and writes no checkpoint"""
+
 
 # With --checkpoint, every field comes from the checkpoint unless given on the command line;
 # these define the environment or the networks, so a conflicting flag is refused.
@@ -203,15 +212,15 @@ LOCKED_FIELDS = tuple(
     env_id num_envs control_mode hidden_dim context_len d_model n_layers n_heads d_ff dropout
     """.split()
 )
-# Settings of the machine, not of the experiment: always from the command line.
-MACHINE_FIELDS = ("checkpoint", "device", "compile")
+# Settings of this command and machine, not of the experiment: always from the command line.
+COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video", "video_frequency")
 # Value checks of validate(), by field.
 POSITIVE_FIELDS = tuple(
     """
     num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency
     bc_batch_size stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate
-    bc_learning_rate stage2_actor_lr utd
+    bc_learning_rate stage2_actor_lr utd video_frequency
     """.split()
 )
 NON_NEGATIVE_FIELDS = tuple(
@@ -340,7 +349,7 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
                     f"{checkpoint_args[name]}; drop the flag to use the checkpoint's value"
                 )
         for name, value in checkpoint_args.items():
-            if name in values and name not in given and name not in MACHINE_FIELDS:
+            if name in values and name not in given and name not in COMMAND_FIELDS:
                 values[name] = value
     family = env_family(values["env_id"])
     if checkpoint_args is None:
@@ -385,6 +394,8 @@ def validate(a: Args) -> None:
         raise UsageError(
             f"--bc-batch-size {a.bc_batch_size} is larger than the {a.bc_frequency} windows a BC round collects (--bc-frequency)"
         )
+    if a.evaluate and a.checkpoint is None:
+        raise UsageError("--evaluate needs --checkpoint PATH (the policies to evaluate)")
     if a.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda, but torch sees no CUDA device")
 
@@ -401,12 +412,12 @@ class VecEnv:
     last observation o_{t+1}, and finished a host-side list of (env index, episode stats).
     """
 
-    def __init__(self, env_id: str, family: str, num_envs: int, control_mode: str, device: torch.device):
+    def __init__(self, env_id: str, family: str, num_envs: int, control_mode: str, device: torch.device, render: bool = False):
         self.family, self.num_envs, self.device = family, num_envs, device
         if family == "maniskill":
-            self.envs = make_maniskill_env(env_id, num_envs, control_mode, device)
+            self.envs = make_maniskill_env(env_id, num_envs, control_mode, device, render)
         else:
-            self.envs = make_gymnasium_env(env_id, num_envs)
+            self.envs = make_gymnasium_env(env_id, num_envs, render)
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         if not isinstance(act_space, gym.spaces.Box):
             raise UsageError(
@@ -498,14 +509,24 @@ class VecEnv:
         # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
         return obs, final_obs, reward.to(self.device, torch.float32), terminated.to(self.device, torch.float32), done, finished
 
+    def render_first(self) -> np.ndarray:
+        """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
+        if self.family == "maniskill":
+            return self.envs.render()[0].cpu().numpy()
+        return self.envs.envs[0].render()
+
+    def render_fps(self) -> float:
+        metadata = self.envs.metadata if self.family == "maniskill" else self.envs.envs[0].metadata
+        return float(metadata.get("render_fps") or 30)
+
     def close(self):
         self.envs.close()
 
 
 # shared: keep identical across scripts
-def make_gymnasium_env(env_id: str, num_envs: int):
+def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False):
     def thunk():
-        return gym.make(env_id)
+        return gym.make(env_id, render_mode="rgb_array" if render else None)
 
     try:
         # SAME_STEP autoreset: the step that ends an episode returns the reset observation and
@@ -516,7 +537,7 @@ def make_gymnasium_env(env_id: str, num_envs: int):
 
 
 # shared: keep identical across scripts
-def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device):
+def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device, render: bool = False):
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
     sim_backend = "physx_cuda" if device.type == "cuda" else "physx_cpu"
@@ -541,7 +562,7 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: to
             control_mode=control_mode,
             sim_backend=sim_backend,
             render_backend="gpu" if device.type == "cuda" else "cpu",
-            render_mode=None,
+            render_mode="rgb_array" if render else None,
         )
     except RuntimeError as e:
         if "vk" in str(e).lower() or "vulkan" in str(e).lower():
@@ -994,24 +1015,49 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args, monit
 # ---------------------------------------------------------------------------------------
 # shared: keep identical across scripts
 @torch.no_grad()
-def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int) -> dict:
-    """Deterministic actions; each eval env runs its share of episodes from a seeded reset.
+def evaluate(
+    policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video: Optional[str] = None
+) -> list[dict]:
+    """Deterministic actions; each eval env runs its share of episodes from a seeded reset. Returns the
+    episodes' stats (return, length, and on ManiSkill success_once, success_at_end).
 
-    `policy` maps windows [N, C, obs_dim] to actions, padded and reset exactly as in training.
+    `policy` maps windows [N, C, obs_dim] to actions, padded and reset exactly as in training. With `video`
+    (a path), the first env's first episode is recorded there: rendering reads the simulator, never
+    changes it, so the episodes are the same with and without a video.
     """
     obs = envs.reset(seed=seed)
     window = ContextWindow(obs, context_len)
     quota = math.ceil(num_episodes / envs.num_envs)
     counts = np.zeros(envs.num_envs, dtype=np.int64)
     episodes = []
+    frames = [envs.render_first()] if video else None
     while len(episodes) < num_episodes:
         next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
+        if frames is not None:
+            if done[0]:  # the env has already reset: its final frame is gone, the episode is complete
+                write_video(video, frames, envs.render_fps())
+                frames = None
+            else:
+                frames.append(envs.render_first())
         for i, stats in finished:
             if counts[i] < quota:
                 counts[i] += 1
                 episodes.append(stats)
         window.advance(next_obs, done)
-    episodes = episodes[:num_episodes]
+    return episodes[:num_episodes]
+
+
+# shared: keep identical across scripts
+def write_video(path: str, frames: list[np.ndarray], fps: float) -> None:
+    import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
+
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    # macro_block_size 1: keep the frame size as rendered (no resizing to multiples of 16)
+    imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)
+
+
+# shared: keep identical across scripts
+def mean_stats(episodes: list[dict]) -> dict:
     return {k: float(np.mean([e[k] for e in episodes])) for k in episodes[0]}
 
 
@@ -1242,11 +1288,12 @@ def run_evaluation(s: Session, stage1: bool) -> dict:
     start = time.time()
     args, run = s.args, s.run
     seed = args.seed + 1_000_000 + run.eval_count * args.num_eval_envs
+    record = args.capture_video and run.eval_count % args.video_frequency == 0
     run.eval_count += 1
-    results = {
-        name: evaluate(policy, s.eval_envs, args.eval_episodes, args.context_len, seed)
-        for name, policy in s.learner.policies(stage1).items()
-    }
+    results = {}
+    for name, policy in s.learner.policies(stage1).items():
+        video = os.path.join(s.run_dir, "videos", f"{name}_step{run.global_step}.mp4") if record else None
+        results[name] = mean_stats(evaluate(policy, s.eval_envs, args.eval_episodes, args.context_len, seed, video))
     for policy, stats in results.items():
         s.writer.add_scalar(f"eval/{policy}_return", stats["return"], run.global_step)
         if "success_once" in stats:
@@ -1466,6 +1513,50 @@ def show_mujoco_warnings_once() -> None:
 
 
 # shared: keep identical across scripts
+def use_headless_gl() -> None:
+    """Videos of MuJoCo envs: render offscreen through EGL on a Linux machine without a display (Mesa's EGL
+    renders on the CPU, no GPU needed), unless the user chose MUJOCO_GL."""
+    if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+# shared: keep identical across scripts
+def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:
+    try:
+        learner.load_state_dict(checkpoint["learner"])
+    except (RuntimeError, KeyError, ValueError) as e:
+        raise UsageError(f"{path} does not match this script's networks ({str(e).splitlines()[0]})")
+
+
+# shared: keep identical across scripts
+def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:
+    """--evaluate: the checkpoint's policies on eval_episodes deterministic episodes, one line each; trains
+    nothing and writes nothing but the videos asked for."""
+    run = RunState.from_dict(checkpoint["run"])
+    print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
+    eval_envs = VecEnv(args.env_id, family, args.num_eval_envs, args.control_mode, device, render=args.capture_video)
+    try:
+        learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
+        if run.stage == 2:
+            learner.hand_over(args.stage2_actor_lr)
+        restore_learner(learner, checkpoint, args.checkpoint)
+        for name, policy in learner.policies(stage1=run.stage == 1).items():
+            video = os.path.join(run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
+            episodes = evaluate(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
+            returns = np.array([e["return"] for e in episodes])
+            line = (
+                f"{name}: return mean {returns.mean():.2f} std {returns.std():.2f} min {returns.min():.2f} "
+                f"max {returns.max():.2f} over {len(episodes)} episodes"
+            )
+            if "success_once" in episodes[0]:
+                stats = mean_stats(episodes)
+                line += f"; success_once {stats['success_once']:.2f}, success_at_end {stats['success_at_end']:.2f}"
+            print(line + (f"; video {video}" if video else ""), flush=True)
+    finally:
+        eval_envs.close()
+
+
+# shared: keep identical across scripts
 def main(argv: Optional[list[str]] = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -1498,6 +1589,13 @@ def train(argv: list[str]) -> None:
     run_name = f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", run_name)
 
+    if args.capture_video:
+        use_headless_gl()
+    if args.evaluate:
+        show_mujoco_warnings_once()
+        evaluate_checkpoint(args, family, device, checkpoint, run_dir)
+        return
+
     # The script's own lines come first; third-party start-up notes follow when the envs are made.
     print(f"{SCRIPT_NAME}: {args.env_id} ({family}) on {device}; run dir {run_dir}", flush=True)
     filled = {k: v for k, v in family_defaults(family, cuda).items() if k not in given}
@@ -1522,14 +1620,14 @@ def train(argv: list[str]) -> None:
     torch.backends.cudnn.benchmark = not args.torch_deterministic
 
     envs = VecEnv(args.env_id, family, args.num_envs, args.control_mode, device)
-    eval_envs = VecEnv(args.env_id, family, args.num_eval_envs, args.control_mode, device)
+    eval_envs = VecEnv(args.env_id, family, args.num_eval_envs, args.control_mode, device, render=args.capture_video)
     obs_dim, act_dim, N = envs.obs_dim, envs.act_dim, args.num_envs
     learner = Learner(args, obs_dim, act_dim, device)
     if checkpoint is not None:
         from_scratch = run.switch_step == 0
         if run.stage == 2:
             learner.hand_over(stage2_actor_lr(args, from_scratch))
-        learner.load_state_dict(checkpoint["learner"])
+        restore_learner(learner, checkpoint, args.checkpoint)
         learner.set_learning_rates(args, run.stage, from_scratch)
         torch.set_rng_state(checkpoint["rng"]["torch"])
         if cuda and "cuda" in checkpoint["rng"]:

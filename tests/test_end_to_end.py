@@ -585,3 +585,74 @@ def test_maniskill_without_vulkan_is_one_line_naming_the_fix(script, spec, tmp_p
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Vulkan" in lines[0], lines
     assert "mesa-vulkan-drivers" in lines[0]
     assert not glob.glob(os.path.join(tmp_path, "runs", "*"))  # nothing left behind
+
+
+# ---------------------------------------------------------------------------------------
+# Watching what was learned: videos and --evaluate
+# ---------------------------------------------------------------------------------------
+def video_frames(path):
+    import imageio.v2 as imageio
+
+    reader = imageio.get_reader(path)
+    frames = [frame for frame in reader]
+    reader.close()
+    return frames
+
+
+def record_and_compare(script, spec, env_id, tmp_path, monkeypatch, extra=()):
+    """The same tiny run with and without --capture-video: same evaluation, plus a decodable video."""
+    argv = ["--env-id", env_id, "--stage1-steps", "0", "--stage2-steps", "10", *spec["tiny"], *extra]
+    results = []
+    for name, flags in (("plain", []), ("video", ["--capture-video"])):
+        (tmp_path / name).mkdir()
+        code, run_dir = run_script(script, [*argv, *flags], tmp_path / name, monkeypatch)
+        assert code == 0
+        results.append((run_dir, scalars(run_dir)["eval/transformer_return"]))
+    (plain_dir, plain), (video_dir, recorded) = results
+    assert recorded == plain  # recording never changes what is evaluated
+    assert not os.path.exists(os.path.join(plain_dir, "videos"))
+    assert os.listdir(os.path.join(video_dir, "videos")) == ["transformer_step10.mp4"]
+    return video_frames(os.path.join(video_dir, "videos", "transformer_step10.mp4"))
+
+
+def test_capture_video_mujoco(script, spec, tmp_path, monkeypatch):
+    frames = record_and_compare(script, spec, spec["mujoco_env"], tmp_path, monkeypatch)
+    assert len(frames) == 1000  # HalfCheetah's fixed-length episode: the reset frame and 999 after steps
+    assert frames[0].ndim == 3 and frames[0].shape[2] == 3 and frames[0].std() > 0
+
+
+def test_capture_video_maniskill(maniskill_ok, script, spec, tmp_path, monkeypatch):
+    frames = record_and_compare(script, spec, spec["maniskill_env"], tmp_path, monkeypatch, ["--buffer-size", "1000"])
+    assert len(frames) == 50  # ManiSkill's fixed 50-step episodes
+    assert frames[0].std() > 0
+
+
+def test_evaluate_a_checkpoint_trains_and_writes_nothing(script, spec, tmp_path, monkeypatch, capsys):
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "0", *spec["tiny"]]
+    (tmp_path / "train").mkdir()
+    code, run_dir = run_script(script, [*argv, "--eval-episodes", "2", "--num-eval-envs", "2"], tmp_path / "train",
+                               monkeypatch)  # fmt: skip
+    assert code == 0
+    trained = scalars(run_dir)
+    ck = os.path.join(run_dir, "checkpoints", "final.pt")
+    before = open(ck, "rb").read()
+    capsys.readouterr()
+    (tmp_path / "eval").mkdir()
+    code, _ = run_script(script, ["--checkpoint", ck, "--evaluate"], tmp_path / "eval", monkeypatch)
+    assert code == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if ": return mean" in line]
+    assert [line.split(":")[0] for line in lines] == ["transformer", "accelerator"]
+    # the same seeded episodes as the run's own final evaluation
+    for line, tag in zip(lines, ("eval/transformer_return", "eval/accelerator_return")):
+        assert float(line.split("return mean ")[1].split()[0]) == pytest.approx(trained[tag][-1][1], abs=0.01)
+        assert "over 2 episodes" in line
+    assert open(ck, "rb").read() == before
+    assert not glob.glob(os.path.join(tmp_path, "eval", "runs", "*", "checkpoints"))
+    assert not glob.glob(os.path.join(tmp_path, "eval", "runs", "*", "events*"))
+    # another script's checkpoint, or a damaged file: one line, exit 2
+    torch.save({**torch.load(ck, weights_only=True), "script": "other_script"}, tmp_path / "other.pt")
+    (tmp_path / "bad.pt").write_bytes(before[: len(before) // 2])
+    for path, message in ((tmp_path / "other.pt", "written by other_script.py"), (tmp_path / "bad.pt", "cannot read")):
+        code, _ = run_script(script, ["--checkpoint", str(path), "--evaluate"], tmp_path / "eval", monkeypatch)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and message in err[0], err
