@@ -526,7 +526,8 @@ class VecEnv:
 # shared: keep identical across scripts
 def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False):
     def thunk():
-        return gym.make(env_id, render_mode="rgb_array" if render else None)
+        # render_mode only when recording: many custom envs do not take the keyword at all
+        return gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id)
 
     try:
         # SAME_STEP autoreset: the step that ends an episode returns the reset observation and
