@@ -64,7 +64,7 @@ def mujoco_run(request, tmp_path_factory):
     finally:
         mp.undo()
     assert code == 0
-    return dict(run_dir=run_dir, stage2_entry=stage2_entry.calls, soft_updates=soft_updates)
+    return dict(module=module, run_dir=run_dir, stage2_entry=stage2_entry.calls, soft_updates=soft_updates)
 
 
 def test_mujoco_runs_both_stages_with_updates(mujoco_run):
@@ -116,9 +116,8 @@ def test_every_target_network_moves_by_tau_per_update(mujoco_run):
     assert counts["transformer_target_params"] == stage1["run"]["bc_steps"] + stage2_delayed
 
 
-def test_stage2_from_a_stage1_checkpoint_restores_it(mujoco_run, script, tmp_path, monkeypatch, capsys):
-    if script.SCRIPT_NAME not in mujoco_run["run_dir"]:
-        pytest.skip("the module-scoped run belongs to another script")
+def test_stage2_from_a_stage1_checkpoint_restores_it(mujoco_run, tmp_path, monkeypatch, capsys):
+    script = mujoco_run["module"]
     ck = os.path.join(mujoco_run["run_dir"], "checkpoints", "stage1.pt")
     entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
     code, run_dir = run_script(script, ["--checkpoint", ck, "--stage2-steps", "100"], tmp_path, monkeypatch)
@@ -137,9 +136,8 @@ def test_stage2_from_a_stage1_checkpoint_restores_it(mujoco_run, script, tmp_pat
     assert any(s > 400 for s in steps_of(tags, "losses/actor_loss"))
 
 
-def test_checkpoint_with_conflicting_architecture_is_refused(mujoco_run, script, tmp_path, monkeypatch, capsys):
-    if script.SCRIPT_NAME not in mujoco_run["run_dir"]:
-        pytest.skip("the module-scoped run belongs to another script")
+def test_checkpoint_with_conflicting_architecture_is_refused(mujoco_run, tmp_path, monkeypatch, capsys):
+    script = mujoco_run["module"]
     ck = os.path.join(mujoco_run["run_dir"], "checkpoints", "stage1.pt")
     code, _ = run_script(script, ["--checkpoint", ck, "--context-len", "5"], tmp_path, monkeypatch)
     assert code == 2
