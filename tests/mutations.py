@@ -1,0 +1,647 @@
+"""Mutation check: does the test suite catch the semantic breaks it exists to catch?
+
+Each mutation below is one small, deliberate break of a mechanism (the critics get a fresh Adam at the
+hand-over, a resume forgets the RNG, ...), written as an exact text replacement in a script, with the
+tests that should catch it. For every script of tests.conftest.SCRIPTS and every mutation, the check
+copies the repository's files (tracked and untracked-but-not-ignored, as `git ls-files` lists them) into
+a fresh temporary directory, applies the mutation to the copy of the script, runs the mutation's tests
+there and prints one line:
+
+    caught    the tests failed (pytest exit code 1): the suite guards this mechanism; the failing test is named
+    survived  the tests passed (exit code 0): the suite would let this bug through
+    error     anything else: the mutation's text is not found exactly once in the script (the code changed:
+              update the mutation), the mutated script does not compile, pytest could not run the tests
+              (exit code 2-5: a test id that no longer exists, a collection error) or ran past --timeout
+
+and a total. The exit code is 0 only if every mutation was caught. Before the mutations, a baseline run
+of all their tests on the unmutated copy must pass (a test that fails anyway "catches" every mutation);
+--no-baseline skips it.
+
+    python tests/mutations.py                 # everything: 6 to 9 minutes on 2 CPU cores
+    python tests/mutations.py --only M3 M12   # some mutations
+    python tests/mutations.py --list          # the mutations, and whether each one's text still matches
+    python tests/mutations.py --jobs 2        # mutations in parallel (on a machine with cores to spare)
+
+Measured: 31 mutations plus the baseline in 357 s on 2 CPU cores, 534 s with another test run beside it. Each
+mutation costs pytest's start (about 6 s: torch, gymnasium, tensorboard) plus its tests, so the tests of
+a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
+Vulkan device, so no mutation relies on them.
+
+The replacements match code, not comments, with enough context to match exactly once; when a change to a
+script moves or rewrites the matched code, the mutation reports an error instead of silently testing
+nothing. A mutation of several edits gives tuples for `old` and `new` (each `old` must match once). A
+mutation applies to every script of SCRIPTS unless it names its scripts (code only TD3 has: TD3_ONLY); with
+several scripts, each run selects only the mutated script's runs of its tests (-k SCRIPT).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import contextlib
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RUNNING: set[subprocess.Popen] = set()  # the pytest runs in progress, to stop on Ctrl-C
+MECH = "tests/test_mechanisms.py::"
+E2E = "tests/test_end_to_end.py::"
+# Mutations of code only TD3 has (delayed target updates, a deterministic actor with exploration noise, a target
+# transformer): another algorithm's script needs its own variant of each, with its own text.
+TD3_ONLY = ("td3_accel_mlp",)
+
+Text = str | tuple[str, ...]
+
+
+@dataclass
+class Mutation:
+    id: str
+    description: str
+    old: Text  # exact text in the script (or several), each must occur exactly once
+    new: Text  # its replacement
+    tests: tuple[str, ...]  # pytest node ids (fast ones first: pytest -x stops at the first failure), or "-k EXPR"
+    scripts: tuple[str, ...] | None = None  # the scripts it applies to; None: every script of SCRIPTS
+
+    def edits(self) -> list[tuple[str, str]]:
+        old = (self.old,) if isinstance(self.old, str) else self.old
+        new = (self.new,) if isinstance(self.new, str) else self.new
+        if len(old) != len(new):
+            raise ValueError(f"{self.id}: {len(old)} old texts, {len(new)} new ones")
+        return list(zip(old, new))
+
+
+# ---------------------------------------------------------------------------------------
+# The breaks. M1-M12 survived the suite before it asserted each mechanism's effect; M13-M16 it always caught.
+# ---------------------------------------------------------------------------------------
+MUTATIONS = [
+    Mutation(
+        "M1",
+        "hand_over gives the critics a fresh Adam",
+        old="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)",
+        new="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)\n"
+        '        self.q_optimizer = adam(self.critic_params, self.q_optimizer.param_groups[0]["lr"])',
+        tests=(
+            MECH + "test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor",
+            E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",
+        ),
+    ),
+    Mutation(
+        "M2",
+        "critics re-initialised at the real switch",
+        old="    s.learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))",
+        new="    s.learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))\n"
+        "    for layer in (*s.learner.qf1.net, *s.learner.qf2.net):\n"
+        "        if isinstance(layer, nn.Linear):\n"
+        "            layer.reset_parameters()",
+        tests=(E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",),
+    ),
+    Mutation(
+        # Broken where every load goes through (a resume's and --evaluate's restore_learner): the stable code.
+        "M3",
+        "resume skips loading the learner (its networks and optimizers)",
+        old="                obj.load_state_dict(state[name])",
+        new="                pass",
+        tests=(E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
+    ),
+    Mutation(
+        "M4",
+        "BC target soft-updated once per round instead of per step",
+        old="            learner.transformer_optimizer.step()\n"
+        "            soft_update(target_params, transformer_params, args.tau)",
+        new="            learner.transformer_optimizer.step()\n"
+        "            if _ == args.bc_epochs - 1 and start + args.bc_batch_size >= trajectories.size:  # the last step\n"
+        "                soft_update(target_params, transformer_params, args.tau)",
+        tests=(
+            MECH + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
+            E2E + "test_every_target_network_moves_by_tau_per_update",
+        ),
+        scripts=TD3_ONLY,
+    ),
+    Mutation(
+        "M5",
+        "checkpoint omits the critic and actor optimizers",
+        old="        return {n: m.state_dict() for n, m in items.items() if m is not None}",
+        new="        skipped = ('q_optimizer', 'actor_optimizer')\n"
+        "        return {n: m.state_dict() for n, m in items.items() if m is not None and n not in skipped}",
+        tests=(E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
+    ),
+    Mutation(
+        "M6",
+        "truncation stored as termination",
+        old="np.stack([reward, terminated, done], 1)",
+        new="np.stack([reward, done, done], 1)",
+        tests=(
+            MECH + "test_episode_end_stores_true_final_obs_not_reset_obs",
+            E2E + "test_windows_and_episode_ends_in_a_real_run",
+        ),
+    ),
+    Mutation(
+        "M7",
+        "TD3 target networks never soft-updated in either stage",
+        old=(
+            "soft_update(learner.stage1_target_params, learner.stage1_params, args.tau)",
+            "soft_update(learner.critic_target_params, learner.critic_params, args.tau)",
+        ),
+        new=("pass", "pass"),
+        tests=(E2E + "test_every_target_network_moves_by_tau_per_update",),
+        scripts=TD3_ONLY,
+    ),
+    Mutation(
+        "M8",
+        "--save-buffers buffer ignored on resume",
+        old='rb.load_state_dict(saved["replay"])',
+        new="pass",
+        tests=(E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
+    ),
+    Mutation(
+        "M9",
+        "--bc-state-noise ignored (the noised window equals the clean one)",
+        old="noised = rollout.window.windows + torch.randn_like(rollout.window.windows) * args.bc_state_noise",
+        new="noised = rollout.window.windows.clone()",
+        tests=(E2E + "test_bc_state_noise_and_ascent",),
+    ),
+    Mutation(
+        "M10",
+        "write_checkpoint skips its finite-loss check",
+        old="    s.monitor.check()",
+        new="    pass",
+        tests=(MECH + "test_write_checkpoint_refuses_a_non_finite_state", E2E + "test_non_finite_loss_stops_the_run"),
+    ),
+    Mutation(
+        "M11",
+        "evaluations before the first BC round count toward the switch",
+        old="            if run.bc_steps > 0:",
+        new="            if True:",
+        tests=(E2E + "test_switch_rules_in_a_real_run",),
+    ),
+    Mutation(
+        "M12",
+        "torch RNG not restored on resume",
+        old='        torch.set_rng_state(checkpoint["rng"]["torch"])',
+        new="        pass",
+        tests=(
+            E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",
+            E2E + "test_stage2_from_a_stage1_checkpoint_restores_it",
+        ),
+    ),
+    Mutation(
+        "M13",
+        "windows cross episodes (window_slots drops its episode check)",
+        old="        valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (\n"
+        "            self.episode_steps[candidates] == self.episode_steps[idx, None] - back\n"
+        "        )",
+        new="        valid = torch.ones_like(candidates, dtype=torch.bool)",
+        tests=(
+            MECH + "test_replay_windows_never_cross_episodes_and_pad_at_start",
+            E2E + "test_windows_and_episode_ends_in_a_real_run",
+        ),
+    ),
+    Mutation(
+        "M14",
+        "T not cleared after a BC round",
+        old="\n    trajectories.clear()",
+        new="\n    pass",
+        tests=(MECH + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",),
+    ),
+    Mutation(
+        "M15",
+        "stage 2 never updates the transformer (its loss is computed, never stepped)",
+        old='                        s.latest["actor_loss"] = td3_actor_update(\n'
+        "                            learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows, "
+        "s.monitor\n"
+        "                        )",
+        new='                        s.latest["actor_loss"] = -learner.qf1(batch.obs, learner.transformer(batch.windows))'
+        ".mean().detach()",
+        tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
+        scripts=TD3_ONLY,
+    ),
+    Mutation(
+        "M16",
+        "BC target never soft-updated",
+        old="            learner.transformer_optimizer.step()\n"
+        "            soft_update(target_params, transformer_params, args.tau)",
+        new="            learner.transformer_optimizer.step()",
+        tests=(
+            MECH + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
+            E2E + "test_every_target_network_moves_by_tau_per_update",
+        ),
+        scripts=TD3_ONLY,
+    ),
+    # --- further breaks worth guarding ---
+    Mutation(
+        "M17",
+        "episode ids restart at 0 after a resume (Rollout ignores first_episode_id)",
+        old="self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=self.obs.device)",
+        new="self.episode_ids = torch.arange(envs.num_envs, device=self.obs.device)",
+        tests=(
+            MECH + "test_rollout_episode_ids_stay_unique_across_a_restart",
+            E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",
+        ),
+    ),
+    Mutation(
+        "M18",
+        "resume ignores learning-rate flags (Adam keeps the saved rates)",
+        old="        learner.set_learning_rates(args, run.stage, from_scratch)",
+        new="        pass",
+        tests=(E2E + "test_resume_flags_win_and_a_refilled_buffer_waits", E2E + "test_stage2_resume_takes_a_new_actor_lr"),
+    ),
+    Mutation(
+        "M19",
+        "a refilled buffer does not wait (updates start at one batch)",
+        old="        min_fill=min_fill,",
+        new="        min_fill=batch_size,",
+        tests=(E2E + "test_resume_flags_win_and_a_refilled_buffer_waits",),
+    ),
+    Mutation(
+        "M20",
+        "plateau rule with < instead of <= (an equal eval counts as a gain)",
+        old="if max(transformer_evals[-p:]) <= best_before + args.switch_min_delta:",
+        new="if max(transformer_evals[-p:]) < best_before + args.switch_min_delta:",
+        tests=(MECH + "test_switch_rules",),
+    ),
+    Mutation(
+        "M21",
+        "final observation replaced by the reset observation at an episode end",
+        old='                final_obs[i] = info["final_obs"][i]',
+        new="                pass",
+        tests=(
+            MECH + "test_episode_end_stores_true_final_obs_not_reset_obs",
+            E2E + "test_windows_and_episode_ends_in_a_real_run",
+        ),
+    ),
+    Mutation(
+        "M22",
+        "BC labels carry the exploration noise (actions pushed, not clean_actions)",
+        old="s.trajectories.add(rollout.window.windows, clean_actions)",
+        new="s.trajectories.add(rollout.window.windows, actions)",
+        tests=(E2E + "test_windows_and_episode_ends_in_a_real_run", E2E + "test_bc_state_noise_and_ascent"),
+        scripts=TD3_ONLY,
+    ),
+    Mutation(
+        "M23",
+        "transformer acts in train mode (dropout on) in stage 2",
+        old="                        learner.transformer.eval()\n"
+        "                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)",
+        new="                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)",
+        tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
+        scripts=TD3_ONLY,
+    ),
+    Mutation(
+        "M24",
+        "stage 2 acts without exploration noise",
+        old="actions = (actions + torch.randn_like(actions) * args.exploration_noise).clamp(-1, 1)",
+        new="actions = actions.clamp(-1, 1)",
+        tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
+        scripts=TD3_ONLY,
+    ),
+    Mutation(
+        "M25",
+        "stage2_actor_lr not applied at the hand-over (fresh Adam at the BC rate)",
+        old="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)",
+        new="        self.transformer_optimizer = adam(\n"
+        '            self.transformer.parameters(), self.transformer_optimizer.param_groups[0]["lr"]\n'
+        "        )",
+        tests=(
+            MECH + "test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor",
+            E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",
+        ),
+    ),
+    Mutation(
+        "M26",
+        "a signal is handled at once in the handler, not at the next safe point",
+        old="        self.signal_name = signal.Signals(signum).name",
+        new="        self.signal_name = signal.Signals(signum).name\n        raise Interrupted(self.signal_name)",
+        tests=(
+            E2E + "test_a_signal_during_a_bc_round_is_handled_after_it",
+            E2E + "test_a_signal_during_the_hand_over_saves_a_complete_stage2_start",
+        ),
+    ),
+    Mutation(
+        "M27",
+        "acting windows padded with zeros instead of the episode's first observation",
+        old=(
+            "self.windows = first_obs[:, None].repeat(1, context_len, 1)",
+            "restarted = next_obs[:, None].expand_as(self.windows)",
+        ),
+        new=(
+            (
+                "self.windows = torch.cat([torch.zeros_like(first_obs[:, None]).repeat(1, context_len - 1, 1), "
+                "first_obs[:, None]], 1)"
+            ),
+            "restarted = torch.cat([torch.zeros_like(self.windows[:, 1:]), next_obs[:, None]], 1)",
+        ),
+        tests=(MECH + "test_context_window_pads_with_first_obs_and_restarts_after_reset",),
+    ),
+    Mutation(
+        "M28",
+        "env_step skips the non-finite loss check (training goes on on NaN)",
+        old="    s.monitor.check(host[n:])",
+        new="    pass",
+        tests=(E2E + "test_non_finite_loss_stops_the_run",),
+    ),
+    Mutation(
+        "M29",
+        "the critic target bootstraps through terminal states",
+        old="target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q",
+        new="target_q = batch.rewards + args.gamma * next_q",
+        tests=(E2E + "test_windows_and_episode_ends_in_a_real_run",),
+    ),
+    Mutation(
+        "M30",
+        "stage 2 keeps the stage-1 replay buffer instead of a new small one",
+        old="    s.rb = ReplayBuffer(args.stage2_buffer_size, s.envs.obs_dim, s.envs.act_dim, args.num_envs, s.device)",
+        new="    pass",
+        tests=(E2E + "test_windows_and_episode_ends_in_a_real_run",),
+    ),
+    Mutation(
+        "M31",
+        "window_slots checks the step in the episode but not the episode id",
+        old="valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (",
+        new="valid = torch.ones_like(candidates, dtype=torch.bool) & (",
+        tests=(
+            MECH + "test_replay_wraparound_with_several_envs_keeps_episode_ids",
+            MECH + "test_replay_wraparound_pads_with_earliest_surviving_obs",
+            E2E + "test_windows_and_episode_ends_in_a_real_run",
+        ),
+    ),
+]
+
+
+# ---------------------------------------------------------------------------------------
+# Copies, edits and pytest runs
+# ---------------------------------------------------------------------------------------
+def project_files() -> list[str]:
+    """The repository's files as the tests see them: tracked ones and untracked ones git does not ignore."""
+    try:
+        out = subprocess.run(
+            ["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=REPO, capture_output=True, check=True
+        ).stdout.decode()
+        paths = sorted({p for p in out.split("\0") if p})
+    except (OSError, subprocess.CalledProcessError):  # not a git checkout: the parts the tests need
+        paths = [
+            os.path.relpath(os.path.join(root, name), REPO)
+            for top in ("tests", "benchmarks")
+            for root, _, names in os.walk(os.path.join(REPO, top))
+            for name in names
+            if "__pycache__" not in root
+        ]
+        paths += [n for n in os.listdir(REPO) if n.endswith(".py") or n in ("pyproject.toml", "pytest.ini")]
+    return [p for p in paths if os.path.isfile(os.path.join(REPO, p))]  # a tracked file may be deleted in the tree
+
+
+def snapshot(dest: str) -> None:
+    """One copy of the working tree at the start: every mutation (and the baseline) sees the same code, even if
+    someone edits the scripts while the check runs."""
+    for path in project_files():
+        target = os.path.join(dest, path)
+        os.makedirs(os.path.dirname(target), exist_ok=True)
+        shutil.copy2(os.path.join(REPO, path), target)
+
+
+def apply(mutation: Mutation, source: str) -> tuple[str | None, str | None]:
+    """(mutated source, None), or (None, why the mutation cannot be applied)."""
+    for old, new in mutation.edits():
+        count = source.count(old)
+        if count != 1:
+            first = old.strip().splitlines()[0]
+            return None, f"ERROR pattern found {count} times, must be once: {first[:70]!r}"
+        source = source.replace(old, new)
+    try:
+        compile(source, "<mutated>", "exec")
+    except SyntaxError as e:
+        return None, f"ERROR the mutated script does not compile: {e}"
+    return source, None
+
+
+def pytest_args(tests: tuple[str, ...], script: str | None = None) -> list[str]:
+    """Node ids, or -k expressions run on the whole suite; with `script`, only the tests run on that script
+    (the tests take the script as a parameter, so its name is in their ids)."""
+    node_ids = [t for t in tests if not t.startswith("-k ")]
+    expressions = [t[3:] for t in tests if t.startswith("-k ")]
+    if node_ids and expressions:
+        raise ValueError(f"mix of node ids and -k expressions: {tests} (a -k would filter the node ids)")
+    keyword = " or ".join(f"({e})" for e in expressions)
+    if script is not None:
+        keyword = f"({keyword}) and {script}" if keyword else script
+    return (node_ids or ["tests"]) + (["-k", keyword] if keyword else [])
+
+
+@dataclass
+class PytestResult:
+    code: int | None  # None: timed out
+    seconds: float
+    output: str
+
+
+def run_pytest(
+    workdir: str, tests: tuple[str, ...], timeout: float, script: str | None = None, stop_at_first_failure: bool = True
+) -> PytestResult:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+    env.pop("ACCEL_REQUIRE_MANISKILL", None)  # ManiSkill tests may skip here; none is relied on
+    # The copy's modules first, whatever else PYTHONPATH holds (conftest also puts its repo first).
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (workdir, os.environ.get("PYTHONPATH")) if p)
+    first_failure = ["-x"] if stop_at_first_failure else []
+    cmd = [sys.executable, "-m", "pytest", *first_failure, "-q", "-p", "no:cacheprovider", *pytest_args(tests, script)]
+    start = time.time()
+    # A session of its own: on a timeout the whole group goes, with the runs some tests start as subprocesses.
+    proc = subprocess.Popen(
+        cmd, cwd=workdir, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
+    RUNNING.add(proc)
+    try:
+        output, _ = proc.communicate(timeout=timeout)
+        code = proc.returncode
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        output, _ = proc.communicate()
+        code = None
+    finally:
+        RUNNING.discard(proc)
+    return PytestResult(code, time.time() - start, output)
+
+
+def stop_running() -> None:
+    """Ctrl-C reaches only this process: the pytest runs sit in sessions of their own."""
+    for proc in list(RUNNING):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+
+
+def short(node_id: str) -> str:
+    return node_id.split("::")[-1]
+
+
+def failed_tests(output: str) -> list[str]:
+    """The tests pytest's short summary names as FAILED or ERROR, without their parameters."""
+    names = re.findall(r"^(?:FAILED|ERROR) (\S+)", output, re.MULTILINE)
+    return list(dict.fromkeys(short(n).split("[")[0] for n in names))
+
+
+def summary_line(output: str) -> str:
+    """pytest's last line ("3 passed in 9.1s"), without the '=' rule."""
+    lines = [line.strip("= ") for line in output.strip().splitlines() if line.strip()]
+    return lines[-1] if lines else "(no output)"
+
+
+def tail(output: str, n: int | None) -> str:
+    """The last n lines of pytest's output (all with None), indented under the mutation's line."""
+    lines = output.rstrip().splitlines()
+    return "\n".join("        " + line for line in (lines if n is None else lines[-n:]))
+
+
+@dataclass
+class Outcome:
+    verdict: str  # caught, survived, error
+    detail: str
+    seconds: float = 0.0
+    output: str = ""
+
+
+def check(mutation: Mutation, script: str, template: str, timeout: float, several_scripts: bool) -> Outcome:
+    path = os.path.join(template, f"{script}.py")
+    with open(path) as f:
+        mutated, problem = apply(mutation, f.read())
+    if problem:
+        return Outcome("error", problem)
+    with tempfile.TemporaryDirectory(prefix=f"mutation-{mutation.id}-") as workdir:
+        shutil.copytree(template, workdir, dirs_exist_ok=True)
+        with open(os.path.join(workdir, f"{script}.py"), "w") as f:
+            f.write(mutated)
+        # The other scripts are unmutated: their runs of the same tests would only pass, and cost time.
+        result = run_pytest(workdir, mutation.tests, timeout, script if several_scripts else None)
+    if result.code == 1:
+        return Outcome("caught", "failed " + ", ".join(failed_tests(result.output)), result.seconds, result.output)
+    if result.code == 0:
+        return Outcome("survived", "passed " + ", ".join(map(short, mutation.tests)), result.seconds, result.output)
+    why = f"timed out after {timeout:.0f} s" if result.code is None else f"pytest exit code {result.code}"
+    # pytest's own complaint ("ERROR: not found: ..." for a test id that is gone) says most.
+    complaints = re.findall(r"^ERROR: (.*)$", result.output, re.MULTILINE)
+    detail = complaints[-1] if complaints else summary_line(result.output)
+    return Outcome("error", f"ERROR {why}: {detail}", result.seconds, result.output)
+
+
+# ---------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------
+def selected(only: list[str] | None) -> list[Mutation]:
+    if not only:
+        return MUTATIONS
+    by_id = {m.id.lower(): m for m in MUTATIONS}
+    unknown = [name for name in only if name.lower() not in by_id]
+    if unknown:
+        sys.exit(f"error: unknown mutation(s) {', '.join(unknown)}; --list shows them")
+    return [by_id[name.lower()] for name in dict.fromkeys(only)]
+
+
+def list_mutations(mutations: list[Mutation], scripts: list[str]) -> int:
+    stale = 0
+    width = max(len(m.description) for m in mutations)
+    for script in scripts:
+        with open(os.path.join(REPO, f"{script}.py")) as f:
+            source = f.read()
+        print(f"{script}.py:")
+        for m in mutations:
+            if m.scripts is not None and script not in m.scripts:
+                print(f"  {m.id:<4} {m.description:<{width}}  not applied here (only {', '.join(m.scripts)})")
+                continue
+            _, problem = apply(m, source)
+            stale += problem is not None
+            print(f"  {m.id:<4} {m.description:<{width}}  {problem or 'pattern ok'}")
+            print(f"       tests: {', '.join(map(short, m.tests))}")
+    return 1 if stale else 0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these mutations (M1 M12 ...)")
+    parser.add_argument("--list", action="store_true", help="list the mutations and whether their text matches")
+    parser.add_argument("--jobs", type=int, default=1, help="mutations run in parallel (default 1)")
+    parser.add_argument("--timeout", type=float, default=600, help="seconds per pytest run (default 600)")
+    parser.add_argument(
+        "--baseline",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="first run all selected tests on the unmutated copy, abort if they fail (default on)",
+    )
+    parser.add_argument("--show-output", action="store_true", help="print pytest's whole output for every mutation")
+    options = parser.parse_args()
+
+    sys.path.insert(0, REPO)
+    from tests.conftest import SCRIPTS
+
+    scripts = list(SCRIPTS)
+    mutations = selected(options.only)
+    for m in mutations:  # a malformed mutation fails here, before anything runs
+        m.edits()
+        pytest_args(m.tests)
+        missing = set(m.scripts or ()) - set(scripts)
+        if missing:  # else the mutation would silently run nowhere
+            sys.exit(f"error: {m.id} names {', '.join(sorted(missing))}, not in tests.conftest.SCRIPTS")
+    if len({m.id for m in MUTATIONS}) != len(MUTATIONS):
+        sys.exit("error: two mutations share an id")
+    if options.list:
+        return list_mutations(mutations, scripts)
+
+    try:
+        return run_check(mutations, scripts, options)
+    except KeyboardInterrupt:
+        stop_running()
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+def run_check(mutations: list[Mutation], scripts: list[str], options: argparse.Namespace) -> int:
+    start = time.time()
+    counts = {"caught": 0, "survived": 0, "error": 0}
+    with tempfile.TemporaryDirectory(prefix="mutation-template-") as template:
+        snapshot(template)
+        jobs = [(m, script) for script in scripts for m in mutations if m.scripts is None or script in m.scripts]
+        several = len(scripts) > 1
+        names = ", ".join(s + ".py" for s in scripts)
+        runs = f" ({len(jobs)} runs)" if several else ""
+        print(f"mutation check: {len(mutations)} mutations of {names}{runs}", flush=True)
+        if options.baseline:
+            union = tuple(dict.fromkeys(t for m in mutations for t in m.tests))
+            with tempfile.TemporaryDirectory(prefix="mutation-baseline-") as workdir:
+                shutil.copytree(template, workdir, dirs_exist_ok=True)
+                base = run_pytest(workdir, union, options.timeout, stop_at_first_failure=False)  # on every script
+            print(
+                f"baseline: {summary_line(base.output)} ({len(union)} test ids, unmutated, {base.seconds:.1f} s)", flush=True
+            )
+            if base.code != 0:
+                print(tail(base.output, 40))
+                print("error: the tests fail without any mutation: fix them first (a mutation 'caught' now means nothing)")
+                return 1
+            if "skipped" in summary_line(base.output):
+                print("warning: some tests skipped in the baseline; a mutation only they would catch survives here")
+        width, script_width = max(len(m.description) for m in mutations), max(len(s) for s in scripts) + 1
+        pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(options.jobs, 1))
+        try:
+            outcomes = pool.map(lambda job: check(job[0], job[1], template, options.timeout, several), jobs)
+            for (m, script), outcome in zip(jobs, outcomes):  # in list order, each as soon as it is known
+                counts[outcome.verdict] += 1
+                where = f"{script + ':':<{script_width}} " if several else ""
+                seconds = f", {outcome.seconds:.1f} s" if outcome.seconds else ""
+                print(f"{outcome.verdict:<9}{m.id:<5}{where}{m.description:<{width}}  ({outcome.detail}{seconds})", flush=True)
+                if outcome.output and (options.show_output or outcome.verdict == "error"):
+                    print(tail(outcome.output, None if options.show_output else 15))
+        finally:
+            stop_running()  # nothing left after Ctrl-C: the queued mutations never start, the running ones stop
+            pool.shutdown(cancel_futures=True)
+    total = len(jobs)
+    print(
+        f"caught {counts['caught']}/{total}, survived {counts['survived']}, errors {counts['error']} "
+        f"in {time.time() - start:.0f} s"
+    )
+    return 0 if counts["caught"] == total else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
