@@ -366,9 +366,8 @@ MUTATIONS = [
         old="valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (",
         new="valid = torch.ones_like(candidates, dtype=torch.bool) & (",
         tests=(
+            MECH + "test_replay_wraparound_never_joins_episodes_whose_steps_line_up",
             MECH + "test_replay_wraparound_with_several_envs_keeps_episode_ids",
-            MECH + "test_replay_wraparound_pads_with_earliest_surviving_obs",
-            E2E + "test_windows_and_episode_ends_in_a_real_run",
         ),
     ),
 ]
