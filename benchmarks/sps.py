@@ -1,10 +1,12 @@
-"""Steady-state SPS of td3_accel_mlp.py against bare TD3 loops, on HalfCheetah-v4.
+"""Steady-state SPS of td3_accel_mlp.py (or, with --algo sac, sac_accel_state.py) against bare TD3 (SAC)
+loops, on HalfCheetah-v4.
 
 Each SPS is the difference of two run lengths, (L2 - L1) / (t2 - t1), so that start-up,
 the warm-up phase and the final evaluation cancel. Configurations are interleaved inside
 each repetition, so that the noise of shared cores hits all of them alike.
 
     python benchmarks/sps.py --repeats 3
+    python benchmarks/sps.py --algo sac --repeats 3                   # sac_accel_state.py against bare SAC
     ACCEL_SCRIPT=/path/to/td3_accel_mlp.py python benchmarks/sps.py   # measure another copy
 
 Measured (see README, "Speed") with OMP_NUM_THREADS=1 taskset -c 1 on the 2-core CI machine.
@@ -19,8 +21,12 @@ import time
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SCRIPT = os.environ.get("ACCEL_SCRIPT", os.path.join(os.path.dirname(HERE), "td3_accel_mlp.py"))
+SCRIPTS = {"td3": "td3_accel_mlp.py", "sac": "sac_accel_state.py"}
 WARMUP = 1000  # random steps before updates start, the same in every configuration
+
+
+def script_of(algo: str) -> str:
+    return os.environ.get("ACCEL_SCRIPT", os.path.join(os.path.dirname(HERE), SCRIPTS[algo]))
 
 
 def bare_td3(steps: int, actor_kind: str, seed: int = 0) -> None:
@@ -114,13 +120,129 @@ def bare_td3(steps: int, actor_kind: str, seed: int = 0) -> None:
                     torch._foreach_lerp_(target, online, 0.005)
 
 
+def bare_sac(steps: int, actor_kind: str, seed: int = 0) -> None:
+    """A plain SAC loop: no evaluation, no logging, no BC; batch 256, 2x256 critics, per env step one critic
+    step and one actor-and-temperature step (the temperature step on the actor step's sample), critic targets
+    soft-updated every step.
+
+    actor_kind 'mlp': 2x256 tanh-Gaussian MLP actor. 'transformer': the paper's SAC-size transformer actor
+    (d_model 256, 2 layers, 2 heads, ff 512, context 5) with a Gaussian head, acting on windows stored whole.
+    """
+    import math
+
+    import gymnasium as gym
+    import torch
+    import torch.nn as nn
+    import torch.nn.functional as F
+
+    torch.manual_seed(seed)
+    C = 5 if actor_kind == "transformer" else 1
+    env = gym.make("HalfCheetah-v4")
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+
+    def mlp(i, o):
+        return nn.Sequential(nn.Linear(i, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, o))
+
+    def gaussian(out):
+        mean, log_std = out.chunk(2, -1)
+        return mean, -5.0 + 3.5 * (torch.tanh(log_std) + 1)
+
+    def sample(mean, log_std):
+        eps = torch.randn_like(mean)
+        a = torch.tanh(mean + log_std.exp() * eps)
+        logp = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi) - torch.log(1 - a.pow(2) + 1e-6)
+        return a, logp.sum(1)
+
+    class Transformer(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.embed = nn.Linear(obs_dim, 256)
+            self.pos = nn.Parameter(torch.zeros(1, C, 256))
+            layer = nn.TransformerEncoderLayer(256, 2, 512, 0.05, batch_first=True, norm_first=True)
+            self.enc = nn.TransformerEncoder(layer, 2, enable_nested_tensor=False)
+            self.head = nn.Linear(256, 2 * act_dim)
+            self.register_buffer("mask", nn.Transformer.generate_square_subsequent_mask(C))
+
+        def forward(self, w):
+            return gaussian(self.head(self.enc(self.embed(w) + self.pos, mask=self.mask, is_causal=True)[:, -1]))
+
+    class MLPActor(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = mlp(obs_dim, 2 * act_dim)
+
+        def forward(self, o):
+            return gaussian(self.net(o))
+
+    actor = Transformer() if actor_kind == "transformer" else MLPActor()
+    q1, q2, q1_t, q2_t = (mlp(obs_dim + act_dim, 1) for _ in range(4))
+    q1_t.load_state_dict(q1.state_dict())
+    q2_t.load_state_dict(q2.state_dict())
+    log_alpha = torch.zeros(1, requires_grad=True)
+    a_opt = torch.optim.Adam(actor.parameters(), lr=3e-4)
+    q_opt = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=1e-3)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=3e-4)
+    cap = steps
+    W = torch.zeros(cap, C, obs_dim)
+    W2 = torch.zeros(cap, C, obs_dim)
+    A = torch.zeros(cap, act_dim)
+    R = torch.zeros(cap)
+    D = torch.zeros(cap)
+    o, _ = env.reset(seed=seed)
+    w = torch.as_tensor(o, dtype=torch.float32)[None].repeat(C, 1)
+    online = [*q1.parameters(), *q2.parameters()]
+    target = [*q1_t.parameters(), *q2_t.parameters()]
+    actor.eval()
+    for t in range(steps):
+        if t < WARMUP:
+            a = torch.rand(act_dim) * 2 - 1
+        else:
+            with torch.no_grad():
+                a = sample(*actor(w[None] if C > 1 else w[-1][None]))[0][0]
+        o2, r, term, trunc, _ = env.step(a.numpy())
+        w2 = torch.cat([w[1:], torch.as_tensor(o2, dtype=torch.float32)[None]])
+        W[t], W2[t], A[t], R[t], D[t] = w, w2, a, float(r), float(term)
+        if term or trunc:
+            o2, _ = env.reset()
+            w2 = torch.as_tensor(o2, dtype=torch.float32)[None].repeat(C, 1)
+        w = w2
+        if t >= WARMUP:
+            i = torch.randint(0, t + 1, (256,))
+            bw, bw2, ba, br, bd = W[i], W2[i], A[i], R[i], D[i]
+            alpha = log_alpha.exp().detach()
+            with torch.no_grad():
+                a2, logp2 = sample(*actor(bw2 if C > 1 else bw2[:, -1]))
+                x2 = torch.cat([bw2[:, -1], a2], 1)
+                y = br + 0.99 * (1 - bd) * (torch.min(q1_t(x2), q2_t(x2)).squeeze(1) - alpha * logp2)
+            x = torch.cat([bw[:, -1], ba], 1)
+            q_loss = F.mse_loss(q1(x).squeeze(1), y) + F.mse_loss(q2(x).squeeze(1), y)
+            q_opt.zero_grad()
+            q_loss.backward()
+            q_opt.step()
+            actor.train()
+            pi, logp = sample(*actor(bw if C > 1 else bw[:, -1]))
+            x = torch.cat([bw[:, -1], pi], 1)
+            a_loss = (alpha * logp - torch.min(q1(x), q2(x)).squeeze(1)).mean()
+            a_opt.zero_grad()
+            a_loss.backward()
+            a_opt.step()
+            actor.eval()
+            alpha_loss = (-log_alpha.exp() * (logp.detach() - act_dim)).mean()
+            alpha_opt.zero_grad()
+            alpha_loss.backward()
+            alpha_opt.step()
+            with torch.no_grad():
+                torch._foreach_lerp_(target, online, 0.007)
+
+
 def timed(cmd: list[str]) -> float:
     start = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd="/tmp")
     return time.perf_counter() - start
 
 
-def accel_cmd(steps: int, stage: int, bc_epochs: int) -> list[str]:
+def accel_cmd(steps: int, stage: int, bc_epochs: int, algo: str = "td3") -> list[str]:
+    script = script_of(algo)
     common = [
         "--env-id",
         "HalfCheetah-v4",
@@ -137,10 +259,12 @@ def accel_cmd(steps: int, stage: int, bc_epochs: int) -> list[str]:
         "--exp-name",
         "bench",
     ]
+    if algo == "sac":  # SAC's stage 2 waits stage2_learning_starts (1000) too: updates after the same warm-up
+        common += ["--stage2-learning-starts", "0"]
     if stage == 1:
         return [
             sys.executable,
-            SCRIPT,
+            script,
             *common,
             "--stage1-steps",
             str(steps),
@@ -150,30 +274,32 @@ def accel_cmd(steps: int, stage: int, bc_epochs: int) -> list[str]:
             str(bc_epochs),
         ]
     # The stage-2 loop (transformer acting and updated by TD3), entered after the same warm-up.
-    return [sys.executable, SCRIPT, *common, "--stage1-steps", "0", "--stage2-steps", str(steps)]
+    return [sys.executable, script, *common, "--stage1-steps", "0", "--stage2-steps", str(steps)]
 
 
-def bare_cmd(steps: int, kind: str) -> list[str]:
-    return [sys.executable, __file__, "--bare", kind, "--steps", str(steps)]
+def bare_cmd(steps: int, kind: str, algo: str = "td3") -> list[str]:
+    return [sys.executable, __file__, "--algo", algo, "--bare", kind, "--steps", str(steps)]
 
 
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--algo", choices=["td3", "sac"], default="td3", help="td3_accel_mlp.py or sac_accel_state.py")
     p.add_argument("--bare", choices=["mlp", "transformer"])
     p.add_argument("--steps", type=int)
     p.add_argument("--stage1-lengths", type=int, nargs=2, default=[2000, 5000])
     p.add_argument("--stage2-lengths", type=int, nargs=2, default=[1500, 3000])
     a = p.parse_args()
     if a.bare:
-        bare_td3(a.steps, a.bare)
+        (bare_sac if a.algo == "sac" else bare_td3)(a.steps, a.bare)
         return
+    algo, name = a.algo, a.algo.upper()
     configs = {
-        "bare MLP TD3": (lambda n: bare_cmd(n, "mlp"), a.stage1_lengths),
-        "stage 1, --bc-epochs 1": (lambda n: accel_cmd(n, 1, 1), a.stage1_lengths),
-        "stage 1, default BC (20)": (lambda n: accel_cmd(n, 1, 20), a.stage1_lengths),
-        "bare transformer TD3": (lambda n: bare_cmd(n, "transformer"), a.stage2_lengths),
-        "stage 2": (lambda n: accel_cmd(n, 2, 0), a.stage2_lengths),
+        f"bare MLP {name}": (lambda n: bare_cmd(n, "mlp", algo), a.stage1_lengths),
+        "stage 1, --bc-epochs 1": (lambda n: accel_cmd(n, 1, 1, algo), a.stage1_lengths),
+        "stage 1, default BC (20)": (lambda n: accel_cmd(n, 1, 20, algo), a.stage1_lengths),
+        f"bare transformer {name}": (lambda n: bare_cmd(n, "transformer", algo), a.stage2_lengths),
+        "stage 2": (lambda n: accel_cmd(n, 2, 0, algo), a.stage2_lengths),
     }
     results = {name: [] for name in configs}
     for rep in range(a.repeats):
@@ -185,9 +311,9 @@ def main():
     med = {k: float(np.median(v)) for k, v in results.items()}
     for k, v in med.items():
         print(f"  {k:28s} {v:7.1f}   (runs: {', '.join(f'{x:.1f}' for x in results[k])})")
-    print(f"  stage 1 (bc 1) / bare MLP        = {med['stage 1, --bc-epochs 1'] / med['bare MLP TD3']:.3f}")
-    print(f"  stage 1 (bc 20) / bare MLP       = {med['stage 1, default BC (20)'] / med['bare MLP TD3']:.3f}")
-    print(f"  stage 2 / bare transformer       = {med['stage 2'] / med['bare transformer TD3']:.3f}")
+    print(f"  stage 1 (bc 1) / bare MLP        = {med['stage 1, --bc-epochs 1'] / med[f'bare MLP {name}']:.3f}")
+    print(f"  stage 1 (bc 20) / bare MLP       = {med['stage 1, default BC (20)'] / med[f'bare MLP {name}']:.3f}")
+    print(f"  stage 2 / bare transformer       = {med['stage 2'] / med[f'bare transformer {name}']:.3f}")
 
 
 if __name__ == "__main__":

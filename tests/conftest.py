@@ -23,10 +23,85 @@ TINY = SMALL_NETS + [
     "--num-eval-envs", "1", "--log-frequency", "50", "--dense-eval-steps", "0",
 ]  # fmt: skip
 
+# SAC's stage 2 waits 1000 steps by default (the paper's SAC table): tiny runs update from the first batch.
+SAC_TINY = TINY + ["--stage2-learning-starts", "0"]
+
+CRITIC_PARTS = ("qf1", "qf2", "qf1_target", "qf2_target", "q_optimizer")
+
+
+def td3_soft_updates(stage1, final):
+    """TD3: critics and accelerator actor together with every delayed actor update of stage 1; in stage 2 the
+    critics with every delayed update; the target transformer after every BC step and every delayed stage-2
+    actor update."""
+    d = stage1["args"]["policy_frequency"]
+    stage1_delayed = stage1["run"]["update_count"] // d
+    stage2_delayed = final["run"]["update_count"] // d - stage1_delayed
+    return {
+        "stage1_target_params": stage1_delayed,
+        "critic_target_params": stage2_delayed,
+        "transformer_target_params": stage1["run"]["bc_steps"] + stage2_delayed,
+    }
+
+
+def sac_soft_updates(stage1, final):
+    """SAC: no target actors; the critic targets after every gradient step of both stages."""
+    return {"critic_target_params": final["run"]["update_count"]}
+
+
 # Every script of the project, with what its tiny end-to-end runs need: `gym_env` is a fast gymnasium env
 # (the generic runs), `mujoco_env` and `maniskill_env` the families it supports (None: not supported),
 # `tiny` the flags that make a run take seconds. The shared-mechanism and end-to-end tests run on each.
-SCRIPTS = {"td3_accel_mlp": dict(gym_env="Pendulum-v1", mujoco_env="HalfCheetah-v4", maniskill_env="PushCube-v1", tiny=TINY)}
+# Where the algorithms differ, the entries say what to expect:
+#   label_dim(act_dim)     width of T's labels (TD3: the action; SAC: pre-tanh mean and log-std)
+#   bc_target_updates      whether each BC step soft-updates a target transformer (SAC has no target actor)
+#   kept_at_switch         learner parts that carry into stage 2 bit for bit
+#   soft_update_counts     (stage1.pt, final.pt) -> soft updates expected per target list of the Learner
+#   resume_lr_flags        (flag, value, optimizers it sets): every stage-1 optimizer, each rate a flag
+#   maniskill_defaults     args a ManiSkill run on CPU gets from the env-family defaults
+#   bc_labels(learner, o)  the noise-free label of observations o that stage 1 pushes into T
+#   critic_update(module, learner, batch, args, monitor)   one accelerator critic update (stage 1)
+SCRIPTS = {
+    "td3_accel_mlp": dict(
+        gym_env="Pendulum-v1",
+        mujoco_env="HalfCheetah-v4",
+        maniskill_env="PushCube-v1",
+        tiny=TINY,
+        label_dim=lambda act_dim: act_dim,
+        bc_target_updates=True,
+        kept_at_switch=CRITIC_PARTS + ("transformer", "transformer_target"),
+        soft_update_counts=td3_soft_updates,
+        resume_lr_flags=[
+            ("--learning-rate", "1e-3", ("actor_optimizer", "q_optimizer")),
+            ("--bc-learning-rate", "2e-4", ("transformer_optimizer",)),
+        ],
+        maniskill_defaults=dict(gamma=0.8, tau=0.01, num_envs=1),
+        bc_labels=lambda learner, obs: learner.actor(obs),
+        critic_update=lambda m, learner, batch, args, monitor: m.td3_critic_update(
+            learner, batch, learner.actor_target, batch.next_obs, args, monitor
+        ),
+    ),
+    "sac_accel_state": dict(
+        gym_env="Pendulum-v1",
+        mujoco_env="HalfCheetah-v4",
+        maniskill_env="PullCube-v1",
+        tiny=SAC_TINY,
+        label_dim=lambda act_dim: 2 * act_dim,
+        bc_target_updates=False,
+        kept_at_switch=CRITIC_PARTS + ("transformer", "temperature", "alpha_optimizer"),
+        soft_update_counts=sac_soft_updates,
+        resume_lr_flags=[
+            ("--learning-rate", "1e-3", ("actor_optimizer",)),
+            ("--q-learning-rate", "2e-3", ("q_optimizer",)),
+            ("--alpha-learning-rate", "5e-4", ("alpha_optimizer",)),
+            ("--bc-learning-rate", "2e-4", ("transformer_optimizer",)),
+        ],
+        maniskill_defaults=dict(gamma=0.99, tau=0.005, num_envs=1, utd=0.5),
+        bc_labels=lambda learner, obs: torch.cat(learner.actor(obs), 1),
+        critic_update=lambda m, learner, batch, args, monitor: m.sac_critic_update(
+            learner, batch, learner.actor, batch.next_obs, args, monitor
+        ),
+    ),
+}
 
 
 @pytest.fixture(params=list(SCRIPTS))

@@ -281,7 +281,7 @@ MUTATIONS = [
         "BC labels carry the exploration noise (actions pushed, not clean_actions)",
         old="s.trajectories.add(rollout.window.windows, clean_actions)",
         new="s.trajectories.add(rollout.window.windows, actions)",
-        tests=(E2E + "test_windows_and_episode_ends_in_a_real_run", E2E + "test_bc_state_noise_and_ascent"),
+        tests=(E2E + "test_acting_labels_modes_and_noise",),
         scripts=TD3_ONLY,
     ),
     Mutation(
@@ -290,7 +290,7 @@ MUTATIONS = [
         old="                        learner.transformer.eval()\n"
         "                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)",
         new="                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)",
-        tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
+        tests=(E2E + "test_acting_labels_modes_and_noise",),
         scripts=TD3_ONLY,
     ),
     Mutation(
@@ -298,7 +298,7 @@ MUTATIONS = [
         "stage 2 acts without exploration noise",
         old="actions = (actions + torch.randn_like(actions) * args.exploration_noise).clamp(-1, 1)",
         new="actions = actions.clamp(-1, 1)",
-        tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
+        tests=(E2E + "test_acting_labels_modes_and_noise",),
         scripts=TD3_ONLY,
     ),
     Mutation(
@@ -351,7 +351,7 @@ MUTATIONS = [
         "the critic target bootstraps through terminal states",
         old="target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q",
         new="target_q = batch.rewards + args.gamma * next_q",
-        tests=(E2E + "test_windows_and_episode_ends_in_a_real_run",),
+        tests=(MECH + "test_critic_target_stops_bootstrapping_only_at_terminal_states",),
     ),
     Mutation(
         "M30",

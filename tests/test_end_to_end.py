@@ -28,8 +28,6 @@ from tests.conftest import (
     steps_of,
 )
 
-CRITIC_PARTS = ("qf1", "qf2", "qf1_target", "qf2_target", "q_optimizer")
-
 
 def params_differ(a, b):
     return any(not torch.equal(a[k], b[k]) for k in a)
@@ -91,7 +89,7 @@ def test_real_switch_keeps_critics_their_targets_and_adam_state(mujoco_run):
     (entry,) = mujoco_run["stage2_entry"]
     stage1 = load_checkpoint_file(mujoco_run["run_dir"], "stage1")
     assert len(stage1["learner"]["q_optimizer"]["state"]) > 0
-    for part in CRITIC_PARTS + ("transformer", "transformer_target"):
+    for part in SCRIPTS[mujoco_run["module"].SCRIPT_NAME]["kept_at_switch"]:
         assert_state_equal(entry["learner"][part], stage1["learner"][part], part)
     assert "actor" not in entry["learner"] and "actor_optimizer" not in entry["learner"]
     assert entry["learner"]["transformer_optimizer"]["state"] == {}  # a fresh Adam for the policy gradient
@@ -106,14 +104,11 @@ def test_every_target_network_moves_by_tau_per_update(mujoco_run):
         counts[name] = counts.get(name, 0) + 1
     stage1 = load_checkpoint_file(mujoco_run["run_dir"], "stage1")
     final = load_checkpoint_file(mujoco_run["run_dir"], "final")
-    d = stage1["args"]["policy_frequency"]
-    stage1_delayed = stage1["run"]["update_count"] // d
-    stage2_delayed = final["run"]["update_count"] // d - stage1_delayed
-    assert stage1_delayed > 0 and stage2_delayed > 0
-    assert counts["stage1_target_params"] == stage1_delayed  # critics and accelerator actor, stage 1
-    assert counts["critic_target_params"] == stage2_delayed
-    # the target transformer: after every BC step, then with every delayed stage-2 actor update
-    assert counts["transformer_target_params"] == stage1["run"]["bc_steps"] + stage2_delayed
+    assert 0 < stage1["run"]["update_count"] < final["run"]["update_count"]  # updates in both stages
+    # per target list: TD3's delayed updates and BC steps, SAC's every gradient step (conftest.SCRIPTS)
+    expected = SCRIPTS[mujoco_run["module"].SCRIPT_NAME]["soft_update_counts"](stage1, final)
+    assert all(n > 0 for n in expected.values()), expected
+    assert counts == expected
 
 
 def test_stage2_from_a_stage1_checkpoint_restores_it(mujoco_run, tmp_path, monkeypatch, capsys):
@@ -125,7 +120,7 @@ def test_stage2_from_a_stage1_checkpoint_restores_it(mujoco_run, tmp_path, monke
     assert "stage 2 started from a stage-1 checkpoint" in capsys.readouterr().out
     saved = torch.load(ck, weights_only=True)
     (state,) = entry.calls
-    for part in CRITIC_PARTS + ("transformer", "transformer_target"):
+    for part in SCRIPTS[script.SCRIPT_NAME]["kept_at_switch"]:
         assert_state_equal(state["learner"][part], saved["learner"][part], part)
     assert torch.equal(state["rng"], saved["rng"]["torch"])  # the random stream continues
     final = load_checkpoint_file(run_dir, "final")
@@ -139,7 +134,8 @@ def test_stage2_from_a_stage1_checkpoint_restores_it(mujoco_run, tmp_path, monke
 def test_checkpoint_with_conflicting_architecture_is_refused(mujoco_run, tmp_path, monkeypatch, capsys):
     script = mujoco_run["module"]
     ck = os.path.join(mujoco_run["run_dir"], "checkpoints", "stage1.pt")
-    code, _ = run_script(script, ["--checkpoint", ck, "--context-len", "5"], tmp_path, monkeypatch)
+    other = str(torch.load(ck, weights_only=True)["args"]["context_len"] + 1)
+    code, _ = run_script(script, ["--checkpoint", ck, "--context-len", other], tmp_path, monkeypatch)
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "conflicts with the checkpoint" in err[0]
@@ -164,8 +160,9 @@ def test_resume_restores_networks_optimizers_rng_buffer_and_run_length(script, s
     ck = stage1_with_buffers(script, spec, tmp_path, monkeypatch)
     saved = torch.load(ck, weights_only=True)
     assert saved["run"]["global_step"] == 200 and saved["buffers"]["replay"]["size"] == 200
-    for name in ("actor_optimizer", "q_optimizer", "transformer_optimizer"):
-        assert len(saved["learner"][name]["state"]) > 0, f"{name} saved without its state"
+    for name in script.Learner.OPTIMIZERS:
+        if name != "ascent_optimizer":  # exists only with --ascent
+            assert len(saved["learner"][name]["state"]) > 0, f"{name} saved without its state"
     entry = Capture(monkeypatch, script, "run_stage1", learner_snapshot)
     added_ids = []
     original_add = script.ReplayBuffer.add
@@ -204,16 +201,19 @@ def test_resume_flags_win_and_a_refilled_buffer_waits(script, spec, tmp_path, mo
         return original_sample(self, batch_size, context_len)
 
     monkeypatch.setattr(script.ReplayBuffer, "sample", spy_sample)
-    argv = ["--checkpoint", ck, "--stage1-steps", "800", "--buffer-size", "5000", "--learning-rate", "1e-3",
-            "--bc-learning-rate", "2e-4"]  # fmt: skip
+    lr_flags = spec["resume_lr_flags"]
+    argv = ["--checkpoint", ck, "--stage1-steps", "800", "--buffer-size", "5000",
+            *[token for flag, value, _ in lr_flags for token in (flag, value)]]  # fmt: skip
     (tmp_path / "resume").mkdir()
     code, _ = run_script(script, argv, tmp_path / "resume", monkeypatch)
     assert code == 0
     out = capsys.readouterr().out
     assert "saved buffer holds 1000 slots, this one 5000" in out and "starting a fresh buffer" in out
     (state,) = entry.calls
-    assert state["lrs"]["actor_optimizer"] == 1e-3 and state["lrs"]["q_optimizer"] == 1e-3
-    assert state["lrs"]["transformer_optimizer"] == 2e-4
+    assert {name for *_, names in lr_flags for name in names} == set(state["lrs"])  # every optimizer's rate
+    for flag, value, names in lr_flags:
+        for name in names:
+            assert state["lrs"][name] == float(value), f"{flag} {value} did not reach {name}"
     refill = max(100, 10 * 32)  # max(learning_starts, ten batches) of the tiny settings
     assert state["min_fill"] == refill and f"updates resume once it holds {refill}" in out
     assert sample_sizes and min(sample_sizes) >= refill
@@ -378,8 +378,8 @@ def test_same_seed_same_logged_numbers(script, spec, tmp_path, monkeypatch):
     assert runs[2]["losses/qf_loss"] != runs[0]["losses/qf_loss"]  # the comparison above can fail
 
 
-@pytest.mark.parametrize("seed", ["1", "2"])
-def test_non_finite_loss_stops_the_run(seed, script, spec, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("seed, checkpoint_frequency", [("1", "1"), ("2", "1"), ("1", "100000")])
+def test_non_finite_loss_stops_the_run(seed, checkpoint_frequency, script, spec, tmp_path, monkeypatch, capsys):
     """Rewards turn NaN after env step 300; the first critic loss that is NaN must be the last one
     of the run (no training on NaN), whenever the sampling first hits one, and nothing is saved."""
     finite = []
@@ -392,7 +392,7 @@ def test_non_finite_loss_stops_the_run(seed, script, spec, tmp_path, monkeypatch
 
     monkeypatch.setattr(script.LossMonitor, "watch", spy)
     argv = ["--env-id", "tests.envs:NanReward-v0", "--stage1-steps", "1000", "--stage2-steps", "0", "--seed", seed,
-            *spec["tiny"], "--checkpoint-frequency", "1"]  # fmt: skip
+            *spec["tiny"], "--checkpoint-frequency", checkpoint_frequency]  # fmt: skip
     code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
     assert code == 1
     err = capsys.readouterr().err
@@ -400,10 +400,12 @@ def test_non_finite_loss_stops_the_run(seed, script, spec, tmp_path, monkeypatch
     assert finite.count(False) == 1 and finite[-1] is False  # stopped right after the first NaN loss
     step = int(err.split("by step ")[1].split(";")[0])
     assert 300 < step < 1000
-    # a checkpoint every step: the last one holds the state before the NaN update
-    saved = load_checkpoint_file(run_dir, "latest")
-    assert saved["run"]["global_step"] == step - 1
-    assert all(torch.isfinite(v).all() for v in saved["learner"]["qf1"].values())
+    if checkpoint_frequency == "1":  # a checkpoint every step: the last one holds the state before the NaN update
+        saved = load_checkpoint_file(run_dir, "latest")
+        assert saved["run"]["global_step"] == step - 1
+        assert all(torch.isfinite(v).all() for v in saved["learner"]["qf1"].values())
+    else:  # the check at the next env step stopped it
+        assert not glob.glob(os.path.join(run_dir, "checkpoints", "*.pt"))
 
 
 # ---------------------------------------------------------------------------------------
@@ -483,10 +485,12 @@ def test_bc_state_noise_and_ascent(script, spec, tmp_path, monkeypatch):
     code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
     assert code == 0
     noise = torch.cat(noise)
-    assert len(noise) == 200 * 3 and abs(noise.std().item() - 0.05) < 0.0075 and abs(noise.mean().item()) < 0.01
+    final = load_checkpoint_file(run_dir, "final")
+    assert len(noise) == 200 * final["args"]["context_len"]  # 200 windows of C slots each
+    assert abs(noise.std().item() - 0.05) < 0.0075 and abs(noise.mean().item()) < 0.01
     tags = scalars(run_dir)
     assert len(steps_of(tags, "losses/ascent_loss")) == 2 and len(steps_of(tags, "losses/bc_loss")) == 2
-    assert len(load_checkpoint_file(run_dir, "final")["learner"]["ascent_optimizer"]["state"]) > 0
+    assert len(final["learner"]["ascent_optimizer"]["state"]) > 0
 
 
 # ---------------------------------------------------------------------------------------
@@ -499,7 +503,8 @@ def test_maniskill_state_cpu_both_stages(maniskill_ok, script, spec, tmp_path, m
     assert code == 0
     assert "env-family defaults" in capsys.readouterr().out
     final = load_checkpoint_file(run_dir, "final")
-    assert final["args"]["gamma"] == 0.8 and final["args"]["tau"] == 0.01 and final["args"]["num_envs"] == 1
+    for name, value in spec["maniskill_defaults"].items():
+        assert final["args"][name] == value, name
     tags = scalars(run_dir)
     assert steps_of(tags, "eval/accelerator_success") == [300]
     assert steps_of(tags, "eval/transformer_success") == [300, 450]
@@ -654,3 +659,35 @@ def test_evaluate_a_checkpoint_trains_and_writes_nothing(script, spec, tmp_path,
         code, _ = run_script(script, ["--checkpoint", str(path), "--evaluate"], tmp_path / "eval", monkeypatch)
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_acting_labels_modes_and_noise(script, spec, tmp_path, monkeypatch):
+    """Stage 1 pushes the accelerator's noise-free label of w_t's last observation; stage 2's transformer acts
+    in eval mode (dropout off) and explores (its actions differ from its deterministic ones)."""
+    learners, pushes, stage2_steps = [], [], []
+    Capture(monkeypatch, script, "run_stage1", lambda s: learners.append(s))
+    original_add, original_env_step = script.TrajectoryBuffer.add, script.env_step
+
+    def spy_add(self, windows, labels):
+        with torch.no_grad():
+            expected = spec["bc_labels"](learners[0].learner, windows[:, -1])
+        pushes.append(torch.allclose(labels, expected, rtol=0, atol=1e-6))
+        return original_add(self, windows, labels)
+
+    def spy_env_step(s, actions):
+        if s.run.stage == 2:
+            training = s.learner.transformer.training  # read first: policies() puts it in eval mode
+            with torch.no_grad():
+                deterministic = s.learner.policies(stage1=False)["transformer"](s.rollout.window.windows)
+            stage2_steps.append((training, torch.equal(actions, deterministic)))
+        return original_env_step(s, actions)
+
+    monkeypatch.setattr(script.TrajectoryBuffer, "add", spy_add)
+    monkeypatch.setattr(script, "env_step", spy_env_step)
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "100", *spec["tiny"]]
+    code, _ = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 0
+    assert len(pushes) == 200 and all(pushes)
+    assert len(stage2_steps) == 100
+    assert not any(training for training, _ in stage2_steps)
+    assert not any(same for _, same in stage2_steps)

@@ -137,12 +137,13 @@ def test_episode_end_stores_true_final_obs_not_reset_obs(script, tmp_path):
 # ---------------------------------------------------------------------------------------
 # Trajectory buffer and behaviour cloning
 # ---------------------------------------------------------------------------------------
-def test_bc_round_trains_transformer_updates_target_per_step_and_clears_T(script, monkeypatch):
+def test_bc_round_trains_transformer_updates_target_per_step_and_clears_T(script, spec, monkeypatch):
     torch.manual_seed(0)
     args = tiny_args(script, bc_epochs=3, bc_batch_size=4)
     learner = script.Learner(args, obs_dim=5, act_dim=2, device=torch.device("cpu"))
-    T = script.TrajectoryBuffer(args.bc_frequency + 1, args.context_len, 5, 2, torch.device("cpu"))
-    T.add(torch.randn(10, 3, 5), torch.rand(10, 2) * 2 - 1)
+    label_dim = spec["label_dim"](2)
+    T = script.TrajectoryBuffer(args.bc_frequency + 1, args.context_len, 5, label_dim, torch.device("cpu"))
+    T.add(torch.randn(10, 3, 5), torch.rand(10, label_dim) * 2 - 1)
     before = [p.clone() for p in learner.transformer.parameters()]
     # Every soft update of the target transformer moves it by exactly tau toward the online one.
     target_updates = []
@@ -151,7 +152,7 @@ def test_bc_round_trains_transformer_updates_target_per_step_and_clears_T(script
     def checked_soft_update(target, online, tau):
         expected = [t + tau * (o - t) for t, o in zip(target, online)]
         original(target, online, tau)
-        if target is learner.transformer_target_params:
+        if target is getattr(learner, "transformer_target_params", None):
             assert tau == args.tau
             for t, e in zip(target, expected):
                 torch.testing.assert_close(t, e, rtol=0, atol=1e-6)
@@ -160,22 +161,24 @@ def test_bc_round_trains_transformer_updates_target_per_step_and_clears_T(script
     monkeypatch.setattr(script, "soft_update", checked_soft_update)
     stats = script.bc_round(learner, T, args, script.LossMonitor(script.LOSS_NAMES, torch.device("cpu")))
     assert stats["bc_steps"] == 3 * 3  # 3 passes of ceil(10 / 4) minibatches
-    assert len(target_updates) == stats["bc_steps"]  # Alg. 3, line 5: after every BC step
+    # Alg. 3, line 5: after every BC step (SAC has no target actor: nothing to update)
+    assert len(target_updates) == (stats["bc_steps"] if spec["bc_target_updates"] else 0)
     assert T.size == 0
     assert any(not torch.equal(a, b) for a, b in zip(before, learner.transformer.parameters()))
     assert torch.isfinite(stats["bc_loss_fresh"]) and torch.isfinite(stats["bc_loss"])
     assert not learner.transformer.training  # back in eval mode for acting
 
 
-def test_bc_reduces_loss_on_fixed_data(script):
+def test_bc_reduces_loss_on_fixed_data(script, spec):
     torch.manual_seed(0)
     args = tiny_args(script, bc_epochs=50, bc_batch_size=16, bc_frequency=64)
     learner = script.Learner(args, obs_dim=4, act_dim=2, device=torch.device("cpu"))
     windows = torch.randn(64, 3, 4)
     labels = torch.tanh(windows[:, -1, :2] + 0.5 * windows[:, 0, 2:])
+    labels = labels.repeat(1, spec["label_dim"](2) // 2)  # SAC: the same targets for mean and log-std
     losses = []
     for _ in range(3):
-        T = script.TrajectoryBuffer(65, 3, 4, 2, torch.device("cpu"))
+        T = script.TrajectoryBuffer(65, 3, 4, labels.shape[1], torch.device("cpu"))
         T.add(windows, labels)
         losses.append(
             script.bc_round(learner, T, args, script.LossMonitor(script.LOSS_NAMES, torch.device("cpu")))[
@@ -214,7 +217,8 @@ def test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor
     assert len(q_opt_state["state"]) == 2 * len(list(learner.qf1.parameters()))  # Adam state exists to keep
     transformer = {k: v.clone() for k, v in learner.transformer.state_dict().items()}
     learner.hand_over(args.stage2_actor_lr)
-    assert learner.actor is None and learner.actor_target is None and learner.actor_optimizer is None
+    assert learner.actor is None and learner.actor_optimizer is None
+    assert getattr(learner, "actor_target", None) is None  # TD3's target actor goes too
     for n, state in critics.items():
         for k, v in getattr(learner, n).state_dict().items():
             assert torch.equal(v, state[k]), f"{n}.{k} changed at hand-over"
@@ -380,3 +384,33 @@ def test_parse_args_folds_tyro_errors_into_one_line(script):
     with pytest.raises(script.UsageError, match="Unrecognized options: --no-such-flag"):
         script.parse_args(["--no-such-flag", "1"])
     assert script.parse_args(["--seed", "3"]).seed == 3
+
+
+def test_replay_wraparound_never_joins_episodes_whose_steps_line_up(script):
+    """Short episodes in a small ring: an overwritten slot can hold another episode at the very step a window
+    expects, so only the episode id keeps it out."""
+    for capacity, lengths, num_envs in ((6, [3], 1), (8, [4, 2], 2)):
+        rb = fill_buffer(script, capacity=capacity, episode_lengths=lengths, num_envs=num_envs, steps=33)
+        list(check_windows(rb, torch.arange(rb.size), context_len=4))
+
+
+def test_critic_target_stops_bootstrapping_only_at_terminal_states(script, spec, monkeypatch):
+    """y = r + gamma (1 - terminated) * next value: a terminal transition's target is its reward alone."""
+    torch.manual_seed(0)
+    args = tiny_args(script)
+    learner = script.Learner(args, obs_dim=3, act_dim=1, device=torch.device("cpu"))
+    rb = fill_buffer(script, capacity=100, episode_lengths=[5, 7])
+    rb.rewards[:] = torch.rand(rb.capacity)
+    targets = []
+    real_mse = torch.nn.functional.mse_loss
+    monkeypatch.setattr(script, "F", types.SimpleNamespace(mse_loss=lambda x, y: targets.append(y) or real_mse(x, y)))
+    monitor = script.LossMonitor(script.LOSS_NAMES, torch.device("cpu"))
+    for terminated in (1.0, 0.0):
+        rb.terminations[:] = terminated
+        torch.manual_seed(1)
+        batch = rb.sample(16, 1)
+        spec["critic_update"](script, learner, batch, args, monitor)
+        if terminated:
+            torch.testing.assert_close(targets[-1], batch.rewards, rtol=0, atol=0)
+        else:
+            assert (targets[-1] - batch.rewards).abs().min() > 1e-4  # the bootstrap term is there
