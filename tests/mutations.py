@@ -22,7 +22,8 @@ of all their tests on the unmutated copy must pass (a test that fails anyway "ca
     python tests/mutations.py --list          # the mutations, and whether each one's text still matches
     python tests/mutations.py --jobs 2        # mutations in parallel (on a machine with cores to spare)
 
-Measured: 31 mutations plus the baseline in 357 s on 2 CPU cores, 534 s with another test run beside it. Each
+Measured: 31 mutations plus the baseline in 357 s on 2 CPU cores, 534 s with another test run beside it. There
+are 42 now: M32-M42 (SAC only) took 235 s with their own baseline, so expect about 4 minutes more. Each
 mutation costs pytest's start (about 6 s: torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
@@ -30,8 +31,9 @@ Vulkan device, so no mutation relies on them.
 The replacements match code, not comments, with enough context to match exactly once; when a change to a
 script moves or rewrites the matched code, the mutation reports an error instead of silently testing
 nothing. A mutation of several edits gives tuples for `old` and `new` (each `old` must match once). A
-mutation applies to every script of SCRIPTS unless it names its scripts (code only TD3 has: TD3_ONLY); with
-several scripts, each run selects only the mutated script's runs of its tests (-k SCRIPT).
+mutation applies to every script of SCRIPTS unless it names its scripts (code only TD3 has: TD3_ONLY; code
+only SAC has: SAC_ONLY); with several scripts, each run leaves out the other scripts' runs of its tests
+(-k "not OTHER"), so a test of one script's own file (tests/test_sac.py, not parametrized) still runs.
 """
 
 from __future__ import annotations
@@ -56,6 +58,9 @@ E2E = "tests/test_end_to_end.py::"
 # Mutations of code only TD3 has (delayed target updates, a deterministic actor with exploration noise, a target
 # transformer): another algorithm's script needs its own variant of each, with its own text.
 TD3_ONLY = ("td3_accel_mlp",)
+# SAC's variants of those, and code only SAC has (the learned temperature, Gaussian BC labels and loss, sampling).
+SAC_ONLY = ("sac_accel_state",)
+SAC = "tests/test_sac.py::"
 
 Text = str | tuple[str, ...]
 
@@ -370,6 +375,125 @@ MUTATIONS = [
             MECH + "test_replay_wraparound_with_several_envs_keeps_episode_ids",
         ),
     ),
+    # --- SAC's variants of the TD3_ONLY breaks (M7, M15, M22, M23, M24), then breaks of what only SAC has ---
+    Mutation(
+        "M32",
+        "SAC critic targets never soft-updated in either stage",
+        old=(
+            (
+                "                    s.latest.update(stats)\n"
+                "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)"
+            ),
+            (
+                "                        learner.transformer.eval()\n"
+                "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)"
+            ),
+        ),
+        new=("                    s.latest.update(stats)", "                        learner.transformer.eval()"),
+        tests=(E2E + "test_every_target_network_moves_by_tau_per_update",),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M33",
+        "SAC stage 2 never steps the transformer (its loss is computed, a dummy optimizer steps)",
+        old="                            stats = sac_actor_update(\n"
+        "                                learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows, "
+        "s.monitor\n"
+        "                            )",
+        new="                            stats = sac_actor_update(\n"
+        "                                learner, learner.transformer, torch.optim.SGD([torch.zeros(1, requires_grad=True)], "
+        "lr=0.0), batch, batch.windows, s.monitor\n"
+        "                            )",
+        tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M34",
+        "SAC BC labels carry the sampling noise (pre-tanh sampled action, not the mean)",
+        old="s.trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1))",
+        new="s.trajectories.add(rollout.window.windows, torch.cat([torch.atanh(actions.clamp(-0.999999, 0.999999)), "
+        "log_std], 1))",
+        tests=(E2E + "test_acting_labels_modes_and_noise",),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M35",
+        "SAC transformer acts in train mode (dropout on) in stage 2",
+        old="                        s.latest.update(stats)\n                        learner.transformer.eval()",
+        new="                        s.latest.update(stats)",
+        tests=(E2E + "test_acting_labels_modes_and_noise",),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M36",
+        "SAC stage 2 acts deterministically (tanh of the mean) instead of sampling",
+        old="                actions, _ = sample_action(*learner.transformer(rollout.window.windows))",
+        new="                actions = torch.tanh(learner.transformer(rollout.window.windows)[0])",
+        tests=(E2E + "test_acting_labels_modes_and_noise",),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M37",
+        "hand_over gives the temperature a fresh Adam",
+        old="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)",
+        new="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)\n"
+        '        self.alpha_optimizer = adam(self.temperature.parameters(), self.alpha_optimizer.param_groups[0]["lr"])',
+        tests=(
+            E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",
+            SAC + "test_temperature_and_its_adam_state_carry_into_stage2_and_keep_learning",
+        ),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M38",
+        "hand_over resets log_alpha to 0 (alpha 1)",
+        old="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)",
+        new="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)\n"
+        "        self.temperature.log_alpha.data.zero_()",
+        tests=(
+            E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",
+            SAC + "test_temperature_and_its_adam_state_carry_into_stage2_and_keep_learning",
+        ),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M39",
+        "SAC BC loss trains the mean only (the log-std term dropped)",
+        old="    return F.mse_loss(mean, label_mean) + F.mse_loss(log_std, label_log_std)",
+        new="    return F.mse_loss(mean, label_mean)",
+        tests=(SAC + "test_bc_trains_mean_and_log_std",),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M40",
+        "SAC evaluation samples actions instead of tanh of the mean",
+        old=(
+            'policies = {"transformer": lambda windows: torch.tanh(transformer(windows)[0])}',
+            'policies["accelerator"] = lambda windows: torch.tanh(actor(windows[:, -1])[0])',
+        ),
+        new=(
+            'policies = {"transformer": lambda windows: sample_action(*transformer(windows))[0]}',
+            'policies["accelerator"] = lambda windows: sample_action(*actor(windows[:, -1]))[0]',
+        ),
+        tests=(SAC + "test_evaluation_is_deterministic_tanh_of_the_mean",),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M41",
+        "the temperature is never stepped (alpha optimizer step skipped)",
+        old="    learner.alpha_optimizer.step()",
+        new="    pass",
+        tests=(SAC + "test_temperature_moves_toward_the_target_entropy",),
+        scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M42",
+        "the temperature's target entropy has the wrong sign (+|A|)",
+        old="self.target_entropy = -float(act_dim)",
+        new="self.target_entropy = float(act_dim)",
+        tests=(SAC + "test_temperature_moves_toward_the_target_entropy",),
+        scripts=SAC_ONLY,
+    ),
 ]
 
 
@@ -419,16 +543,18 @@ def apply(mutation: Mutation, source: str) -> tuple[str | None, str | None]:
     return source, None
 
 
-def pytest_args(tests: tuple[str, ...], script: str | None = None) -> list[str]:
-    """Node ids, or -k expressions run on the whole suite; with `script`, only the tests run on that script
-    (the tests take the script as a parameter, so its name is in their ids)."""
+def pytest_args(tests: tuple[str, ...], other_scripts: tuple[str, ...] = ()) -> list[str]:
+    """Node ids, or -k expressions run on the whole suite; without the runs on `other_scripts` (the shared
+    tests take the script as a parameter, so its name is in their ids). A test of one script's own file
+    (tests/test_sac.py) names no script in its id and stays selected."""
     node_ids = [t for t in tests if not t.startswith("-k ")]
     expressions = [t[3:] for t in tests if t.startswith("-k ")]
     if node_ids and expressions:
         raise ValueError(f"mix of node ids and -k expressions: {tests} (a -k would filter the node ids)")
     keyword = " or ".join(f"({e})" for e in expressions)
-    if script is not None:
-        keyword = f"({keyword}) and {script}" if keyword else script
+    if other_scripts:
+        others = "not (" + " or ".join(other_scripts) + ")"
+        keyword = f"({keyword}) and {others}" if keyword else others
     return (node_ids or ["tests"]) + (["-k", keyword] if keyword else [])
 
 
@@ -440,14 +566,18 @@ class PytestResult:
 
 
 def run_pytest(
-    workdir: str, tests: tuple[str, ...], timeout: float, script: str | None = None, stop_at_first_failure: bool = True
+    workdir: str,
+    tests: tuple[str, ...],
+    timeout: float,
+    other_scripts: tuple[str, ...] = (),
+    stop_at_first_failure: bool = True,
 ) -> PytestResult:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
     env.pop("ACCEL_REQUIRE_MANISKILL", None)  # ManiSkill tests may skip here; none is relied on
     # The copy's modules first, whatever else PYTHONPATH holds (conftest also puts its repo first).
     env["PYTHONPATH"] = os.pathsep.join(p for p in (workdir, os.environ.get("PYTHONPATH")) if p)
     first_failure = ["-x"] if stop_at_first_failure else []
-    cmd = [sys.executable, "-m", "pytest", *first_failure, "-q", "-p", "no:cacheprovider", *pytest_args(tests, script)]
+    cmd = [sys.executable, "-m", "pytest", *first_failure, "-q", "-p", "no:cacheprovider", *pytest_args(tests, other_scripts)]
     start = time.time()
     # A session of its own: on a timeout the whole group goes, with the runs some tests start as subprocesses.
     proc = subprocess.Popen(
@@ -503,7 +633,7 @@ class Outcome:
     output: str = ""
 
 
-def check(mutation: Mutation, script: str, template: str, timeout: float, several_scripts: bool) -> Outcome:
+def check(mutation: Mutation, script: str, template: str, timeout: float, scripts: list[str]) -> Outcome:
     path = os.path.join(template, f"{script}.py")
     with open(path) as f:
         mutated, problem = apply(mutation, f.read())
@@ -514,7 +644,7 @@ def check(mutation: Mutation, script: str, template: str, timeout: float, severa
         with open(os.path.join(workdir, f"{script}.py"), "w") as f:
             f.write(mutated)
         # The other scripts are unmutated: their runs of the same tests would only pass, and cost time.
-        result = run_pytest(workdir, mutation.tests, timeout, script if several_scripts else None)
+        result = run_pytest(workdir, mutation.tests, timeout, tuple(s for s in scripts if s != script))
     if result.code == 1:
         return Outcome("caught", "failed " + ", ".join(failed_tests(result.output)), result.seconds, result.output)
     if result.code == 0:
@@ -623,7 +753,7 @@ def run_check(mutations: list[Mutation], scripts: list[str], options: argparse.N
         width, script_width = max(len(m.description) for m in mutations), max(len(s) for s in scripts) + 1
         pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(options.jobs, 1))
         try:
-            outcomes = pool.map(lambda job: check(job[0], job[1], template, options.timeout, several), jobs)
+            outcomes = pool.map(lambda job: check(job[0], job[1], template, options.timeout, scripts), jobs)
             for (m, script), outcome in zip(jobs, outcomes):  # in list order, each as soon as it is known
                 counts[outcome.verdict] += 1
                 where = f"{script + ':':<{script_width}} " if several else ""
