@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import math
 import os
 import signal
@@ -324,8 +325,28 @@ def import_maniskill():
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
         import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
+        from mani_skill import logger as maniskill_logger
         from mani_skill.utils.registration import REGISTERED_ENVS
+    if not any(isinstance(f, OnceFilter) for f in maniskill_logger.filters):
+        maniskill_logger.addFilter(OnceFilter())
     return REGISTERED_ENVS
+
+
+# shared: keep identical across scripts
+class OnceFilter(logging.Filter):
+    """Lets each distinct log message through once: ManiSkill logs its scene warnings (PullCube's "No
+    initial pose set for actor builder of goal_region") again for every env it builds."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen: set[str] = set()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if message in self.seen:
+            return False
+        self.seen.add(message)
+        return True
 
 
 # shared: keep identical across scripts

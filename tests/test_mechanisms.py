@@ -414,3 +414,22 @@ def test_critic_target_stops_bootstrapping_only_at_terminal_states(script, spec,
             torch.testing.assert_close(targets[-1], batch.rewards, rtol=0, atol=0)
         else:
             assert (targets[-1] - batch.rewards).abs().min() > 1e-4  # the bootstrap term is there
+
+
+def test_maniskill_log_messages_show_once(script):
+    """ManiSkill logs its scene warnings again for every env it builds: each distinct one is shown once."""
+    script.import_maniskill()
+    script.import_maniskill()  # idempotent: one filter, not one per call
+    from mani_skill import logger
+
+    assert sum(isinstance(f, script.OnceFilter) for f in logger.filters) == 1
+    records = []
+    handler = __import__("logging").Handler()
+    handler.emit = records.append
+    logger.addHandler(handler)
+    try:
+        for message in ("no initial pose", "no initial pose", "another one"):
+            logger.warning(f"{script.__name__}: {message}")  # the scripts' filters share ManiSkill's logger here
+    finally:
+        logger.removeHandler(handler)
+    assert [r.getMessage() for r in records] == [f"{script.__name__}: no initial pose", f"{script.__name__}: another one"]
