@@ -301,12 +301,12 @@ def main():
         f"bare transformer {name}": (lambda n: bare_cmd(n, "transformer", algo), a.stage2_lengths),
         "stage 2": (lambda n: accel_cmd(n, 2, 0, algo), a.stage2_lengths),
     }
-    results = {name: [] for name in configs}
+    results = {label: [] for label in configs}
     for rep in range(a.repeats):
-        for name, (cmd, (l1, l2)) in configs.items():
+        for label, (cmd, (l1, l2)) in configs.items():
             sps = (l2 - l1) / (timed(cmd(l2)) - timed(cmd(l1)))
-            results[name].append(sps)
-            print(f"repeat {rep + 1}: {name:28s} {sps:7.1f} SPS", flush=True)
+            results[label].append(sps)
+            print(f"repeat {rep + 1}: {label:28s} {sps:7.1f} SPS", flush=True)
     print("\nmedian SPS over", a.repeats, "repeats (difference of run lengths)")
     med = {k: float(np.median(v)) for k, v in results.items()}
     for k, v in med.items():
