@@ -1,5 +1,5 @@
-"""Steady-state SPS of td3_accel_mlp.py (or, with --algo sac, sac_accel_state.py) against bare TD3 (SAC)
-loops, on HalfCheetah-v4.
+"""Steady-state SPS of td3_accel_mlp.py (or, with --algo sac, sac_accel_state.py; with --algo lstm,
+td3_accel_lstm_pomdp.py) against bare TD3 (SAC) loops, on HalfCheetah-v4 (lstm: its POMDP, velocities only).
 
 Each SPS is the difference of two run lengths, (L2 - L1) / (t2 - t1), so that start-up,
 the warm-up phase and the final evaluation cancel. Configurations are interleaved inside
@@ -7,6 +7,7 @@ each repetition, so that the noise of shared cores hits all of them alike.
 
     python benchmarks/sps.py --repeats 3
     python benchmarks/sps.py --algo sac --repeats 3                   # sac_accel_state.py against bare SAC
+    python benchmarks/sps.py --algo lstm --repeats 3                  # td3_accel_lstm_pomdp.py, bare LSTM TD3
     ACCEL_SCRIPT=/path/to/td3_accel_mlp.py python benchmarks/sps.py   # measure another copy
 
 Measured (see README, "Speed") with OMP_NUM_THREADS=1 taskset -c 1 on the 2-core CI machine.
@@ -21,7 +22,7 @@ import time
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SCRIPTS = {"td3": "td3_accel_mlp.py", "sac": "sac_accel_state.py"}
+SCRIPTS = {"td3": "td3_accel_mlp.py", "sac": "sac_accel_state.py", "lstm": "td3_accel_lstm_pomdp.py"}
 WARMUP = 1000  # random steps before updates start, the same in every configuration
 
 
@@ -235,6 +236,124 @@ def bare_sac(steps: int, actor_kind: str, seed: int = 0) -> None:
                 torch._foreach_lerp_(target, online, 0.007)
 
 
+def bare_td3_lstm(steps: int, actor_kind: str, seed: int = 0) -> None:
+    """A plain TD3 loop with the LSTM script's networks on POMDP HalfCheetah-v4 (velocities, entries 8-16): no
+    evaluation, no logging, no BC, no gradient clipping; batch 256, context 5, each transition stored once and
+    its windows gathered by index (left-padded with the episode's first observation), the LSTM table's tau
+    0.007 and noise clip 0.2. Critics: twin 2-layer LSTMs of 256 (dropout 0.05 between the layers, train mode)
+    with a 2x256 MLP on the last step's output and the action.
+
+    actor_kind 'lstm': the LSTM accelerator (2 layers of 256, tanh(Linear) on the last step's output).
+    'transformer': the paper's transformer actor (d_model 256, 1 layer, 2 heads, ff 512, context 5).
+    """
+    import gymnasium as gym
+    import torch
+    import torch.nn as nn
+    import torch.nn.functional as F
+
+    torch.manual_seed(seed)
+    C, kept = 5, list(range(8, 17))
+    env = gym.make("HalfCheetah-v4")
+    obs_dim, act_dim = len(kept), env.action_space.shape[0]
+
+    class LSTMActor(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lstm = nn.LSTM(obs_dim, 256, 2, batch_first=True, dropout=0.05)
+            self.head = nn.Linear(256, act_dim)
+
+        def forward(self, w):
+            return torch.tanh(self.head(self.lstm(w)[0][:, -1]))
+
+    class LSTMCritic(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lstm = nn.LSTM(obs_dim, 256, 2, batch_first=True, dropout=0.05)
+            self.net = nn.Sequential(
+                nn.Linear(256 + act_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1)
+            )
+
+        def forward(self, w, a):
+            return self.net(torch.cat([self.lstm(w)[0][:, -1], a], 1)).squeeze(1)
+
+    class Transformer(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.embed = nn.Linear(obs_dim, 256)
+            self.pos = nn.Parameter(torch.zeros(1, C, 256))
+            layer = nn.TransformerEncoderLayer(256, 2, 512, 0.05, batch_first=True, norm_first=True)
+            self.enc = nn.TransformerEncoder(layer, 1, enable_nested_tensor=False)
+            self.head = nn.Linear(256, act_dim)
+            self.register_buffer("mask", nn.Transformer.generate_square_subsequent_mask(C))
+
+        def forward(self, w):
+            return torch.tanh(self.head(self.enc(self.embed(w) + self.pos, mask=self.mask, is_causal=True)[:, -1]))
+
+    def make_actor():
+        return Transformer() if actor_kind == "transformer" else LSTMActor()
+
+    actor, actor_t = make_actor(), make_actor()
+    actor_t.load_state_dict(actor.state_dict())
+    q1, q2, q1_t, q2_t = (LSTMCritic() for _ in range(4))
+    q1_t.load_state_dict(q1.state_dict())
+    q2_t.load_state_dict(q2.state_dict())
+    for net in (actor, actor_t, q1_t, q2_t):
+        net.eval()
+    a_opt = torch.optim.Adam(actor.parameters(), lr=3e-4)
+    q_opt = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=3e-4)
+    O = torch.zeros(steps, obs_dim)  # o_t, one per transition
+    O2 = torch.zeros(steps, obs_dim)  # o_{t+1}
+    A = torch.zeros(steps, act_dim)
+    R = torch.zeros(steps)
+    D = torch.zeros(steps)
+    start = torch.zeros(steps, dtype=torch.long)  # slot of the episode's first transition
+    back = torch.arange(C - 1, -1, -1)
+    o, _ = env.reset(seed=seed)
+    o = torch.as_tensor(o[kept], dtype=torch.float32)
+    w = o[None].repeat(C, 1)
+    episode_start = 0
+    online = [*q1.parameters(), *q2.parameters(), *actor.parameters()]
+    target = [*q1_t.parameters(), *q2_t.parameters(), *actor_t.parameters()]
+    for t in range(steps):
+        if t < WARMUP:
+            a = torch.rand(act_dim) * 2 - 1
+        else:
+            with torch.no_grad():
+                a = (actor(w[None])[0] + 0.1 * torch.randn(act_dim)).clamp(-1, 1)
+        o2, r, term, trunc, _ = env.step(a.numpy())
+        o2 = torch.as_tensor(o2[kept], dtype=torch.float32)
+        O[t], O2[t], A[t], R[t], D[t], start[t] = o, o2, a, float(r), float(term), episode_start
+        if term or trunc:
+            o2, _ = env.reset()
+            o2 = torch.as_tensor(o2[kept], dtype=torch.float32)
+            w, episode_start = o2[None].repeat(C, 1), t + 1
+        else:
+            w = torch.cat([w[1:], o2[None]])
+        o = o2
+        if t >= WARMUP:
+            i = torch.randint(0, t + 1, (256,))
+            bw = O[torch.maximum(i[:, None] - back, start[i][:, None])]
+            bw2 = torch.cat([bw[:, 1:], O2[i][:, None]], 1)
+            ba, br, bd = A[i], R[i], D[i]
+            with torch.no_grad():
+                noise = (torch.randn_like(ba) * 0.2).clamp(-0.2, 0.2)
+                a2 = (actor_t(bw2) + noise).clamp(-1, 1)
+                y = br + 0.99 * (1 - bd) * torch.min(q1_t(bw2, a2), q2_t(bw2, a2))
+            q_loss = F.mse_loss(q1(bw, ba), y) + F.mse_loss(q2(bw, ba), y)
+            q_opt.zero_grad()
+            q_loss.backward()
+            q_opt.step()
+            if t % 2 == 0:
+                actor.train()
+                a_loss = -q1(bw, actor(bw)).mean()
+                a_opt.zero_grad()
+                a_loss.backward()
+                a_opt.step()
+                actor.eval()
+                with torch.no_grad():
+                    torch._foreach_lerp_(target, online, 0.007)
+
+
 def timed(cmd: list[str]) -> float:
     start = time.perf_counter()
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd="/tmp")
@@ -284,18 +403,21 @@ def bare_cmd(steps: int, kind: str, algo: str = "td3") -> list[str]:
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--algo", choices=["td3", "sac"], default="td3", help="td3_accel_mlp.py or sac_accel_state.py")
-    p.add_argument("--bare", choices=["mlp", "transformer"])
+    p.add_argument("--algo", choices=["td3", "sac", "lstm"], default="td3", help="td3_accel_mlp.py, sac_accel_state.py "
+                   "or td3_accel_lstm_pomdp.py")  # fmt: skip
+    p.add_argument("--bare", choices=["mlp", "lstm", "transformer"])
     p.add_argument("--steps", type=int)
     p.add_argument("--stage1-lengths", type=int, nargs=2, default=[2000, 5000])
     p.add_argument("--stage2-lengths", type=int, nargs=2, default=[1500, 3000])
     a = p.parse_args()
     if a.bare:
-        (bare_sac if a.algo == "sac" else bare_td3)(a.steps, a.bare)
+        {"td3": bare_td3, "sac": bare_sac, "lstm": bare_td3_lstm}[a.algo](a.steps, a.bare)
         return
-    algo, name = a.algo, a.algo.upper()
+    algo, name = a.algo, "SAC" if a.algo == "sac" else "TD3"
+    accelerator = "lstm" if algo == "lstm" else "mlp"  # the bare loop of the script's accelerator
+    bare = f"bare {accelerator.upper()} {name}"
     configs = {
-        f"bare MLP {name}": (lambda n: bare_cmd(n, "mlp", algo), a.stage1_lengths),
+        bare: (lambda n: bare_cmd(n, accelerator, algo), a.stage1_lengths),
         "stage 1, --bc-epochs 1": (lambda n: accel_cmd(n, 1, 1, algo), a.stage1_lengths),
         "stage 1, default BC (20)": (lambda n: accel_cmd(n, 1, 20, algo), a.stage1_lengths),
         f"bare transformer {name}": (lambda n: bare_cmd(n, "transformer", algo), a.stage2_lengths),
@@ -311,8 +433,8 @@ def main():
     med = {k: float(np.median(v)) for k, v in results.items()}
     for k, v in med.items():
         print(f"  {k:28s} {v:7.1f}   (runs: {', '.join(f'{x:.1f}' for x in results[k])})")
-    print(f"  stage 1 (bc 1) / bare MLP        = {med['stage 1, --bc-epochs 1'] / med[f'bare MLP {name}']:.3f}")
-    print(f"  stage 1 (bc 20) / bare MLP       = {med['stage 1, default BC (20)'] / med[f'bare MLP {name}']:.3f}")
+    print(f"  stage 1 (bc 1) / {bare:15s} = {med['stage 1, --bc-epochs 1'] / med[bare]:.3f}")
+    print(f"  stage 1 (bc 20) / {bare:14s} = {med['stage 1, default BC (20)'] / med[bare]:.3f}")
     print(f"  stage 2 / bare transformer       = {med['stage 2'] / med[f'bare transformer {name}']:.3f}")
 
 

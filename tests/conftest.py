@@ -26,6 +26,13 @@ TINY = SMALL_NETS + [
 # SAC's stage 2 waits 1000 steps by default (the paper's SAC table): tiny runs update from the first batch.
 SAC_TINY = TINY + ["--stage2-learning-starts", "0"]
 
+# The LSTM script masks observations by an index table per env id: the test envs (Pendulum, tests.envs) have no
+# entry, so its tiny runs keep entries 0-2 of every env (all of the 3-entry test envs, HalfCheetah's first three
+# positions), which runs the mask everywhere. Small LSTMs, and a gradient step every 4 env steps: on CPU an LSTM
+# update costs about 10 times an MLP one, mostly per call (LSTM width and depth barely matter).
+LSTM_TINY = TINY + ["--obs-indices", "0,1,2", "--hidden-dim", "16", "--utd", "0.25"]
+
+
 CRITIC_PARTS = ("qf1", "qf2", "qf1_target", "qf2_target", "q_optimizer")
 
 
@@ -50,7 +57,8 @@ def sac_soft_updates(stage1, final):
 
 # Every script of the project, with what its tiny end-to-end runs need: `gym_env` is a fast gymnasium env
 # (the generic runs), `mujoco_env` and `maniskill_env` the families it supports (None: not supported),
-# `tiny` the flags that make a run take seconds. The shared-mechanism and end-to-end tests run on each.
+# `tiny` the flags that make a run take seconds. The shared-mechanism and end-to-end tests run on each; the
+# ManiSkill ones (a "maniskill" in the test's name) skip for a script without one.
 # Where the algorithms differ, the entries say what to expect:
 #   label_dim(act_dim)     width of T's labels (TD3: the action; SAC: pre-tanh mean and log-std)
 #   bc_target_updates      whether each BC step soft-updates a target transformer (SAC has no target actor)
@@ -58,7 +66,7 @@ def sac_soft_updates(stage1, final):
 #   soft_update_counts     (stage1.pt, final.pt) -> soft updates expected per target list of the Learner
 #   resume_lr_flags        (flag, value, optimizers it sets): every stage-1 optimizer, each rate a flag
 #   maniskill_defaults     args a ManiSkill run on CPU gets from the env-family defaults
-#   bc_labels(learner, o)  the noise-free label of observations o that stage 1 pushes into T
+#   bc_labels(learner, w)  the noise-free label that stage 1 pushes into T for windows w [N, C, obs_dim]
 #   critic_update(module, learner, batch, args, monitor)   one accelerator critic update (stage 1)
 SCRIPTS = {
     "td3_accel_mlp": dict(
@@ -75,7 +83,7 @@ SCRIPTS = {
             ("--bc-learning-rate", "2e-4", ("transformer_optimizer",)),
         ],
         maniskill_defaults=dict(gamma=0.8, tau=0.01, num_envs=1),
-        bc_labels=lambda learner, obs: learner.actor(obs),
+        bc_labels=lambda learner, windows: learner.actor(windows[:, -1]),
         critic_update=lambda m, learner, batch, args, monitor: m.td3_critic_update(
             learner, batch, learner.actor_target, batch.next_obs, args, monitor
         ),
@@ -96,9 +104,28 @@ SCRIPTS = {
             ("--bc-learning-rate", "2e-4", ("transformer_optimizer",)),
         ],
         maniskill_defaults=dict(gamma=0.99, tau=0.005, num_envs=1, utd=0.5),
-        bc_labels=lambda learner, obs: torch.cat(learner.actor(obs), 1),
+        bc_labels=lambda learner, windows: torch.cat(learner.actor(windows[:, -1]), 1),
         critic_update=lambda m, learner, batch, args, monitor: m.sac_critic_update(
             learner, batch, learner.actor, batch.next_obs, args, monitor
+        ),
+    ),
+    "td3_accel_lstm_pomdp": dict(
+        gym_env="Pendulum-v1",
+        mujoco_env="HalfCheetah-v4",
+        maniskill_env=None,  # gymnasium (MuJoCo) only
+        tiny=LSTM_TINY,
+        label_dim=lambda act_dim: act_dim,
+        bc_target_updates=True,
+        kept_at_switch=CRITIC_PARTS + ("transformer", "transformer_target"),
+        soft_update_counts=td3_soft_updates,
+        resume_lr_flags=[
+            ("--learning-rate", "1e-3", ("actor_optimizer", "q_optimizer")),
+            ("--bc-learning-rate", "2e-4", ("transformer_optimizer",)),
+        ],
+        maniskill_defaults=None,
+        bc_labels=lambda learner, windows: learner.actor(windows),  # the LSTM labels the whole window
+        critic_update=lambda m, learner, batch, args, monitor: m.td3_critic_update(
+            learner, batch, learner.actor_target, batch.next_windows, args, monitor
         ),
     ),
 }
@@ -110,8 +137,11 @@ def script(request):
 
 
 @pytest.fixture
-def spec(script):
-    return SCRIPTS[script.SCRIPT_NAME]
+def spec(request, script):
+    entry = SCRIPTS[script.SCRIPT_NAME]
+    if entry["maniskill_env"] is None and "maniskill" in request.node.originalname:
+        pytest.skip(f"{script.SCRIPT_NAME} runs no ManiSkill env (maniskill_env None in conftest.SCRIPTS)")
+    return entry
 
 
 def vulkan_problem():
@@ -128,8 +158,10 @@ _VULKAN = {}
 
 
 @pytest.fixture
-def maniskill_ok():
+def maniskill_ok(request):
     """Skip ManiSkill tests loudly without Vulkan; CI sets ACCEL_REQUIRE_MANISKILL=1 to fail instead."""
+    if "spec" in request.fixturenames:
+        request.getfixturevalue("spec")  # a script without a ManiSkill env skips first, for that reason
     if "problem" not in _VULKAN:
         _VULKAN["problem"] = vulkan_problem()
     problem = _VULKAN["problem"]
@@ -145,8 +177,8 @@ def maniskill_ok():
 
 def pytest_terminal_summary(terminalreporter):
     """The skip reason in the default output too (pytest shows it only with -rs)."""
-    skipped = terminalreporter.stats.get("skipped", [])
-    if any("NO VULKAN DEVICE" in str(r.longrepr) for r in skipped):
+    skipped = [r for r in terminalreporter.stats.get("skipped", []) if "NO VULKAN DEVICE" in str(r.longrepr)]
+    if skipped:
         terminalreporter.write_line(
             f"NO VULKAN DEVICE: {len(skipped)} ManiSkill test(s) skipped; see README, 'ManiSkill without a GPU'.",
             yellow=True,

@@ -57,7 +57,7 @@ MECH = "tests/test_mechanisms.py::"
 E2E = "tests/test_end_to_end.py::"
 # Mutations of code only TD3 has (delayed target updates, a deterministic actor with exploration noise, a target
 # transformer): another algorithm's script needs its own variant of each, with its own text.
-TD3_ONLY = ("td3_accel_mlp",)
+TD3_ONLY = ("td3_accel_mlp", "td3_accel_lstm_pomdp")
 # SAC's variants of those, and code only SAC has (the learned temperature, Gaussian BC labels and loss, sampling).
 SAC_ONLY = ("sac_accel_state",)
 SAC = "tests/test_sac.py::"

@@ -670,7 +670,7 @@ def test_acting_labels_modes_and_noise(script, spec, tmp_path, monkeypatch):
 
     def spy_add(self, windows, labels):
         with torch.no_grad():
-            expected = spec["bc_labels"](learners[0].learner, windows[:, -1])
+            expected = spec["bc_labels"](learners[0].learner, windows)
         pushes.append(torch.allclose(labels, expected, rtol=0, atol=1e-6))
         return original_add(self, windows, labels)
 

@@ -1,0 +1,308 @@
+"""What only td3_accel_lstm_pomdp.py has: the POMDP observation mask and its index table, the LSTM actor and
+critics on windows (stage 1 samples its replay windows by index too), dropout and train/eval modes, gradient
+clipping, and the mask's bad input."""
+
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import td3_accel_lstm_pomdp as lstm
+from tests.conftest import REPO, SCRIPTS, load_checkpoint_file, run_script, scalars
+
+CPU = torch.device("cpu")
+TINY = [flag for flag in SCRIPTS["td3_accel_lstm_pomdp"]["tiny"]]
+TINY_UNMASKED = TINY[: TINY.index("--obs-indices")] + TINY[TINY.index("--obs-indices") + 2 :]  # the table's mask
+
+
+@pytest.fixture(autouse=True)
+def in_tmp_path(tmp_path, monkeypatch):
+    """MuJoCo writes its model warnings to MUJOCO_LOG.TXT in the working directory: keep them out of the repo."""
+    monkeypatch.chdir(tmp_path)
+
+
+def tiny_args(**overrides):
+    values = dict(context_len=4, d_model=16, n_layers=1, n_heads=2, d_ff=32, hidden_dim=16, lstm_dropout=0.0)
+    values.update(overrides)
+    return lstm.Args(**values)
+
+
+# ---------------------------------------------------------------------------------------
+# The index table, checked against the unmasked observation and the simulator state
+# ---------------------------------------------------------------------------------------
+def state_parts(env_id, env):
+    """What gymnasium puts in the observation, from the simulator: qpos without the root's x (Ant: x and y),
+    then qvel (Hopper and Walker2d clip it to +-10)."""
+    data = env.unwrapped.data
+    positions = data.qpos.flatten()[2 if env_id.startswith("Ant") else 1 :]
+    velocities = data.qvel.flatten()
+    if env_id.startswith(("Hopper", "Walker2d")):
+        velocities = np.clip(velocities, -10, 10)
+    return positions, velocities
+
+
+@pytest.mark.parametrize("keep", ["velocities", "positions"])
+@pytest.mark.parametrize("env_id", list(lstm.POMDP_LAYOUTS))
+def test_mask_keeps_exactly_the_table_entries(env_id, keep):
+    size, positions, velocities = lstm.POMDP_LAYOUTS[env_id]
+    kept = list(velocities if keep == "velocities" else positions)
+    raw, mask = gym.make(env_id), lstm.ObsMask(env_id, keep, None)
+    masked = mask(gym.make(env_id))
+    assert isinstance(masked, lstm.PomdpObservation)
+    assert raw.observation_space.shape == (size,)
+    assert masked.observation_space.shape == (len(kept),)
+    assert np.array_equal(masked.observation_space.low, raw.observation_space.low[kept])
+    assert mask.kept == tuple(kept) and mask.original_dim == size
+    obs, _ = raw.reset(seed=3)
+    masked_obs, _ = masked.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for t in range(6):
+        # the table's parts are the simulator's positions and velocities ...
+        qpos, qvel = state_parts(env_id, raw)
+        np.testing.assert_allclose(obs[list(positions)], qpos)
+        np.testing.assert_allclose(obs[list(velocities)], qvel)
+        if env_id == "Ant-v5":  # ... and what neither holds is Ant-v5's contact forces, which both masks drop
+            np.testing.assert_allclose(obs[27:], raw.unwrapped.contact_forces[1:].flatten())
+            assert size == 27 + 78
+        else:
+            assert sorted([*positions, *velocities]) == list(range(size))
+        # ... and the masked env returns exactly those entries of the unmasked observation, in order
+        assert masked_obs.shape == (len(kept),) and masked_obs.dtype == obs.dtype
+        np.testing.assert_array_equal(masked_obs, obs[kept])
+        action = rng.uniform(-1, 1, raw.action_space.shape)
+        obs, *_ = raw.step(action)
+        masked_obs, *_ = masked.step(action)
+    raw.close()
+    masked.close()
+
+
+def test_velocities_are_the_paper_default_and_all_turns_the_mask_off():
+    assert lstm.Args().pomdp_keep == "velocities"
+    mask = lstm.ObsMask("HalfCheetah-v4", "all", None)
+    env = mask(gym.make("HalfCheetah-v4"))
+    assert not isinstance(env, lstm.PomdpObservation) and mask.kept == tuple(range(17))
+    assert mask.describe() == "observation (--pomdp-keep all): entries 0-16 of 17, size 17 -> 17"
+    env.close()
+    mask = lstm.ObsMask("Walker2d-v5", "velocities", "0,2,3,4,16")  # --obs-indices wins over the table
+    env = mask(gym.make("Walker2d-v5"))
+    assert mask.kept == (0, 2, 3, 4, 16) and env.observation_space.shape == (5,)
+    assert mask.describe() == "observation (--obs-indices): entries 0,2-4,16 of 17, size 17 -> 5"
+    env.close()
+
+
+def test_masked_vector_env_has_the_reduced_shape_everywhere():
+    """Resets, steps and the true final observation of an episode end: all masked (each env is wrapped before
+    it is vectorized)."""
+    mask = lstm.ObsMask("Hopper-v4", "velocities", None)
+    envs = lstm.VecEnv("Hopper-v4", "gymnasium", 2, "", CPU, mask=mask)
+    assert envs.obs_dim == 6 and envs.envs.single_observation_space.shape == (6,)
+    assert envs.reset(seed=0).shape == (2, 6)
+    ended = False
+    for _ in range(200):  # Hopper falls within a few dozen steps of full-force actions
+        next_obs, final_obs, _, terminated, done, _ = envs.step(torch.ones(2, 3))
+        assert next_obs.shape == final_obs.shape == (2, 6)
+        if done.any():
+            i = int(torch.nonzero(done)[0])
+            assert terminated[i] == 1 and not torch.equal(next_obs[i], final_obs[i])
+            ended = True
+            break
+    assert ended
+    envs.close()
+
+
+# ---------------------------------------------------------------------------------------
+# The LSTM networks read whole windows, with no state carried between calls
+# ---------------------------------------------------------------------------------------
+def test_critic_and_actor_read_the_whole_window():
+    torch.manual_seed(0)
+    learner = lstm.Learner(tiny_args(), obs_dim=5, act_dim=2, device=CPU)
+    windows, actions = torch.randn(8, 4, 5), torch.rand(8, 2) * 2 - 1
+    earlier = windows.clone()
+    earlier[:, 0] += 1.0  # the oldest observation of each window only
+    for critic in (learner.qf1, learner.qf2, learner.qf1_target, learner.qf2_target):
+        q = critic(windows, actions)
+        assert q.shape == (8,)
+        assert ((critic(earlier, actions) - q).abs() > 1e-6).all(), "Q ignores the start of the window"
+    a = learner.actor(windows)
+    assert ((learner.actor(earlier) - a).abs().amax(1) > 1e-6).all(), "the actor ignores the start of the window"
+    # no hidden state between calls: the same window gives the same action, alone or in any batch
+    torch.testing.assert_close(learner.actor(windows[3:4]), a[3:4], rtol=0, atol=1e-6)
+    torch.testing.assert_close(learner.actor(windows.flip(0)).flip(0), a, rtol=0, atol=1e-6)
+    assert (learner.qf1.lstm.weight_ih_l0.shape, learner.qf1.lstm.num_layers) == ((4 * 16, 5), 2)
+    assert learner.qf1.lstm is not learner.qf2.lstm  # each twin its own LSTM
+
+
+def test_accelerator_buffer_windows_never_cross_episodes(tmp_path, monkeypatch):
+    """Stage 1 samples windows of C by index from the accelerator's buffer (one slot per transition): on
+    CounterEnv (episodes of 5 and 7 steps) and a 60-slot ring, every window is one episode's consecutive
+    observations, left-padded, and the critics and the actor train on exactly those windows."""
+    seen = {"windows": 0, "critic": 0, "actor": 0}
+    original_sample, original_critic, original_actor = (
+        lstm.ReplayBuffer.sample,
+        lstm.td3_critic_update,
+        lstm.td3_actor_update,
+    )
+    batches = []
+
+    def spy_sample(self, batch_size, context_len):
+        assert context_len == 4 and self.obs.shape == (60, 3)  # one observation per slot, not a window
+        batch = original_sample(self, batch_size, context_len)
+        for w, next_obs in zip(batch.windows, batch.next_obs):
+            episode, steps = w[:, 0], w[:, 1]
+            assert (episode == episode[-1]).all(), f"window crosses episodes: {w.tolist()}"
+            diffs = (steps[1:] - steps[:-1]).tolist()
+            assert diffs == sorted(diffs) and set(diffs) <= {0.0, 1.0}, f"not consecutive or padded on the right: {w}"
+            assert next_obs[0] == episode[-1] and next_obs[1] == steps[-1] + 1
+        seen["windows"] += batch_size
+        batches.append(batch)
+        return batch
+
+    def spy_critic(learner, batch, target_actor, next_actor_input, args, monitor):
+        assert batch is batches[-1] and next_actor_input is batch.next_windows and target_actor is learner.actor_target
+        seen["critic"] += 1
+        return original_critic(learner, batch, target_actor, next_actor_input, args, monitor)
+
+    def spy_actor(learner, actor, optimizer, batch, actor_input, monitor):
+        assert actor is learner.actor and actor_input is batch.windows
+        seen["actor"] += 1
+        return original_actor(learner, actor, optimizer, batch, actor_input, monitor)
+
+    monkeypatch.setattr(lstm.ReplayBuffer, "sample", spy_sample)
+    monkeypatch.setattr(lstm, "td3_critic_update", spy_critic)
+    monkeypatch.setattr(lstm, "td3_actor_update", spy_actor)
+    argv = ["--env-id", "tests.envs:Counter-v0", "--stage1-steps", "200", "--stage2-steps", "0", *TINY,
+            "--buffer-size", "60", "--context-len", "4"]  # fmt: skip
+    code, run_dir = run_script(lstm, argv, tmp_path, monkeypatch)
+    assert code == 0
+    updates = load_checkpoint_file(run_dir, "final")["run"]["update_count"]
+    assert updates == 25  # steps 101-200 at the tiny runs' utd 0.25
+    assert seen["critic"] == updates and seen["actor"] == updates // 2 and seen["windows"] == updates * 32
+
+
+# ---------------------------------------------------------------------------------------
+# Train and eval modes (cuDNN's LSTM backward needs train mode), gradient clipping
+# ---------------------------------------------------------------------------------------
+def test_dropout_only_inside_updates_and_critics_always_train(tmp_path, monkeypatch):
+    modes = {"acting": set(), "actor_update": set(), "critic_update": set()}
+    original_env_step, original_actor, original_critic = lstm.env_step, lstm.td3_actor_update, lstm.td3_critic_update
+
+    def spy_env_step(s, actions):
+        if s.run.stage == 1:
+            modes["acting"].add((s.learner.actor.training, s.learner.actor_target.training, s.learner.qf1.training))
+        return original_env_step(s, actions)
+
+    def spy_actor(learner, actor, *args):
+        modes["actor_update"].add((actor.training, learner.qf1.training))
+        return original_actor(learner, actor, *args)
+
+    def spy_critic(learner, *args):
+        modes["critic_update"].add((learner.qf1.training, learner.qf2.training, learner.qf1_target.training))
+        return original_critic(learner, *args)
+
+    monkeypatch.setattr(lstm, "env_step", spy_env_step)
+    monkeypatch.setattr(lstm, "td3_actor_update", spy_actor)
+    monkeypatch.setattr(lstm, "td3_critic_update", spy_critic)
+    argv = ["--env-id", "Pendulum-v1", "--stage1-steps", "200", "--stage2-steps", "100", *TINY]
+    code, run_dir = run_script(lstm, argv, tmp_path, monkeypatch)
+    assert code == 0
+    assert modes["acting"] == {(False, False, True)}  # noise-free labels: the actor acts without dropout
+    assert modes["actor_update"] == {(True, True)}  # the LSTM actor (stage 1) and the transformer (stage 2)
+    assert modes["critic_update"] == {(True, True, False)}
+    assert load_checkpoint_file(run_dir, "final")["args"]["lstm_dropout"] == 0.05  # the table's, between layers
+
+
+def test_max_grad_norm_clips_every_td3_step():
+    torch.manual_seed(0)
+    args = tiny_args(max_grad_norm=1e-3)
+    learner = lstm.Learner(args, obs_dim=3, act_dim=1, device=CPU)
+    rb = lstm.ReplayBuffer(100, 3, 1, 1, CPU)
+    for t in range(50):
+        rb.add(torch.randn(1, 3), torch.randn(1, 3), torch.rand(1, 1), torch.randn(1) * 100, torch.zeros(1),
+               torch.zeros(1, dtype=torch.long), torch.tensor([t]))  # fmt: skip
+    norms = []
+    for optimizer in (learner.q_optimizer, learner.actor_optimizer):
+        step = optimizer.step
+
+        def checked_step(step=step, optimizer=optimizer):
+            grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+            norms.append(torch.linalg.vector_norm(torch.stack([g.norm() for g in grads])).item())
+            return step()
+
+        optimizer.step = checked_step
+    monitor = lstm.LossMonitor(lstm.LOSS_NAMES, CPU)
+    batch = rb.sample(16, 4)
+    lstm.td3_critic_update(learner, batch, learner.actor_target, batch.next_windows, args, monitor)
+    lstm.td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.windows, monitor)
+    assert len(norms) == 2 and all(0 < n <= 1e-3 * (1 + 1e-4) for n in norms), norms
+
+
+# ---------------------------------------------------------------------------------------
+# A real run on the table's mask: the start line, the reduced networks, --evaluate with the same mask
+# ---------------------------------------------------------------------------------------
+def test_pomdp_halfcheetah_run_prints_the_mask_and_evaluates_masked(tmp_path, monkeypatch, capsys):
+    argv = ["--env-id", "HalfCheetah-v4", "--stage1-steps", "200", "--stage2-steps", "50", *TINY_UNMASKED]
+    (tmp_path / "train").mkdir()
+    code, run_dir = run_script(lstm, argv, tmp_path / "train", monkeypatch)
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "  observation (--pomdp-keep velocities): entries 8-16 of 17, size 17 -> 9\n" in out
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["args"]["pomdp_keep"] == "velocities" and final["args"]["obs_indices"] is None
+    assert final["learner"]["qf1"]["lstm.weight_ih_l0"].shape == (4 * 16, 9)
+    assert final["learner"]["transformer"]["embed.weight"].shape[1] == 9
+    ck = os.path.join(run_dir, "checkpoints", "stage1.pt")
+    (tmp_path / "eval").mkdir()
+    code, _ = run_script(lstm, ["--checkpoint", ck, "--evaluate"], tmp_path / "eval", monkeypatch)
+    assert code == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if ": return mean" in line]
+    evaluated = dict(zip(("transformer", "accelerator"), (float(line.split("return mean ")[1].split()[0]) for line in lines)))
+    tags = scalars(run_dir)
+    assert evaluated["accelerator"] == pytest.approx(tags["eval/accelerator_return"][-1][1], abs=0.01)
+    # a resume cannot change the mask: it defines the networks' input
+    code, _ = run_script(lstm, ["--checkpoint", ck, "--pomdp-keep", "positions"], tmp_path / "eval", monkeypatch)
+    assert code == 2 and "conflicts with the checkpoint" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------
+# Bad input: one line, exit code 2, nothing left behind
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, message", [
+    (["--env-id", "Swimmer-v5"], "no POMDP index table entry for Swimmer-v5"),
+    (["--env-id", "tests.envs:Counter-v0", "--pomdp-keep", "positions"], "no POMDP index table entry"),
+    (["--obs-indices", "3,17"], "--obs-indices 17 is out of range: HalfCheetah-v4 has 17 entries (0-16)"),
+    (["--obs-indices=-1"], "--obs-indices -1 is out of range"),
+    (["--env-id", "Swimmer-v5", "--obs-indices", "2,8"], "--obs-indices 8 is out of range: Swimmer-v5 has 8"),
+    (["--obs-indices", ""], "selects no observation entry"),
+    (["--obs-indices", " , "], "selects no observation entry"),
+    (["--obs-indices", "3,a"], "comma-separated integers"),
+    (["--obs-indices", "3,4,3"], "names entry 3 more than once"),
+    (["--pomdp-keep", "angles"], "invalid choice"),
+    (["--lstm-dropout", "1"], "--lstm-dropout must be in [0, 1)"),
+    (["--max-grad-norm", "0"], "--max-grad-norm must be > 0"),
+    (["--lstm-layers", "0"], "--lstm-layers must be > 0"),
+])  # fmt: skip
+def test_bad_mask_input_one_line_exit_2(argv, message, tmp_path, monkeypatch, capsys):
+    import tests.envs  # noqa: F401
+
+    code, run_dir = run_script(lstm, argv, tmp_path, monkeypatch)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+    assert run_dir is None
+
+
+def test_bad_obs_indices_from_the_real_command_line(tmp_path):
+    """A table id's mask is checked before any env is made: no gymnasium warning comes before the line."""
+    result = subprocess.run([sys.executable, os.path.join(REPO, "td3_accel_lstm_pomdp.py"), "--env-id", "Hopper-v4",
+                             "--obs-indices", "3,11"], cwd=tmp_path, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == ["error: --obs-indices 11 is out of range: Hopper-v4 has 11 entries (0-10)"]
+
+
+def test_maniskill_ids_are_refused():
+    with pytest.raises(lstm.UsageError, match="PushCube-v1 is a ManiSkill id: td3_accel_lstm_pomdp.py runs gymnasium"):
+        lstm.observation_mask(lstm.Args(env_id="PushCube-v1"), "maniskill")
