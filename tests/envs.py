@@ -26,6 +26,8 @@ class ShortPendulum(gym.Wrapper):
 
 gym.register("NanReward-v0", entry_point=NanRewardPendulum)
 gym.register("ShortPendulum-v0", entry_point=ShortPendulum)
+# HalfCheetah with 60-step episodes: a video of MuJoCo's offscreen renderer in seconds, not 1000 frames.
+gym.register("ShortCheetah-v0", entry_point="gymnasium.envs.mujoco.half_cheetah_v4:HalfCheetahEnv", max_episode_steps=60)
 
 
 class CounterEnv(gym.Env):

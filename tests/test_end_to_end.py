@@ -619,8 +619,8 @@ def record_and_compare(script, spec, env_id, tmp_path, monkeypatch, extra=()):
 
 
 def test_capture_video_mujoco(script, spec, tmp_path, monkeypatch):
-    frames = record_and_compare(script, spec, spec["mujoco_env"], tmp_path, monkeypatch)
-    assert len(frames) == 1000  # HalfCheetah's fixed-length episode: the reset frame and 999 after steps
+    frames = record_and_compare(script, spec, "tests.envs:ShortCheetah-v0", tmp_path, monkeypatch)
+    assert len(frames) == 60  # the fixed 60-step episode: the reset frame and 59 after steps
     assert frames[0].ndim == 3 and frames[0].shape[2] == 3 and frames[0].std() > 0
 
 
