@@ -30,6 +30,29 @@ def script_of(algo: str) -> str:
     return os.environ.get("ACCEL_SCRIPT", os.path.join(os.path.dirname(HERE), SCRIPTS[algo]))
 
 
+def bench_transformer(obs_dim: int, out_dim: int, context_len: int, n_layers: int, head):
+    """The transformer actor of the bare loops, the scripts' architecture at the paper's size: d_model 256, 2
+    heads, ff 512, dropout 0.05, pre-norm, causal, learned positions, output from the last token through
+    `head` (tanh for TD3; the Gaussian (mean, log-std) split for SAC)."""
+    import torch
+    import torch.nn as nn
+
+    class Transformer(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.embed = nn.Linear(obs_dim, 256)
+            self.pos = nn.Parameter(torch.zeros(1, context_len, 256))
+            layer = nn.TransformerEncoderLayer(256, 2, 512, 0.05, batch_first=True, norm_first=True)
+            self.enc = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+            self.head = nn.Linear(256, out_dim)
+            self.register_buffer("mask", nn.Transformer.generate_square_subsequent_mask(context_len))
+
+        def forward(self, w):
+            return head(self.head(self.enc(self.embed(w) + self.pos, mask=self.mask, is_causal=True)[:, -1]))
+
+    return Transformer()
+
+
 def bare_td3(steps: int, actor_kind: str, seed: int = 0) -> None:
     """A plain TD3 loop: no evaluation, no logging, no BC; batch 256, 2x256 critics.
 
@@ -50,21 +73,10 @@ def bare_td3(steps: int, actor_kind: str, seed: int = 0) -> None:
         layers = [nn.Linear(i, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, o)]
         return nn.Sequential(*layers, *([out] if out else []))
 
-    class Transformer(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.embed = nn.Linear(obs_dim, 256)
-            self.pos = nn.Parameter(torch.zeros(1, C, 256))
-            layer = nn.TransformerEncoderLayer(256, 2, 512, 0.05, batch_first=True, norm_first=True)
-            self.enc = nn.TransformerEncoder(layer, 1, enable_nested_tensor=False)
-            self.head = nn.Linear(256, act_dim)
-            self.register_buffer("mask", nn.Transformer.generate_square_subsequent_mask(C))
-
-        def forward(self, w):
-            return torch.tanh(self.head(self.enc(self.embed(w) + self.pos, mask=self.mask, is_causal=True)[:, -1]))
-
     def make_actor():
-        return Transformer() if actor_kind == "transformer" else mlp(obs_dim, act_dim, nn.Tanh())
+        if actor_kind == "transformer":
+            return bench_transformer(obs_dim, act_dim, C, n_layers=1, head=torch.tanh)
+        return mlp(obs_dim, act_dim, nn.Tanh())
 
     actor, actor_t = make_actor(), make_actor()
     actor_t.load_state_dict(actor.state_dict())
@@ -154,19 +166,6 @@ def bare_sac(steps: int, actor_kind: str, seed: int = 0) -> None:
         logp = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi) - torch.log(1 - a.pow(2) + 1e-6)
         return a, logp.sum(1)
 
-    class Transformer(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.embed = nn.Linear(obs_dim, 256)
-            self.pos = nn.Parameter(torch.zeros(1, C, 256))
-            layer = nn.TransformerEncoderLayer(256, 2, 512, 0.05, batch_first=True, norm_first=True)
-            self.enc = nn.TransformerEncoder(layer, 2, enable_nested_tensor=False)
-            self.head = nn.Linear(256, 2 * act_dim)
-            self.register_buffer("mask", nn.Transformer.generate_square_subsequent_mask(C))
-
-        def forward(self, w):
-            return gaussian(self.head(self.enc(self.embed(w) + self.pos, mask=self.mask, is_causal=True)[:, -1]))
-
     class MLPActor(nn.Module):
         def __init__(self):
             super().__init__()
@@ -175,7 +174,9 @@ def bare_sac(steps: int, actor_kind: str, seed: int = 0) -> None:
         def forward(self, o):
             return gaussian(self.net(o))
 
-    actor = Transformer() if actor_kind == "transformer" else MLPActor()
+    actor = (
+        bench_transformer(obs_dim, 2 * act_dim, C, n_layers=2, head=gaussian) if actor_kind == "transformer" else MLPActor()
+    )
     q1, q2, q1_t, q2_t = (mlp(obs_dim + act_dim, 1) for _ in range(4))
     q1_t.load_state_dict(q1.state_dict())
     q2_t.load_state_dict(q2.state_dict())
@@ -276,21 +277,10 @@ def bare_td3_lstm(steps: int, actor_kind: str, seed: int = 0) -> None:
         def forward(self, w, a):
             return self.net(torch.cat([self.lstm(w)[0][:, -1], a], 1)).squeeze(1)
 
-    class Transformer(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.embed = nn.Linear(obs_dim, 256)
-            self.pos = nn.Parameter(torch.zeros(1, C, 256))
-            layer = nn.TransformerEncoderLayer(256, 2, 512, 0.05, batch_first=True, norm_first=True)
-            self.enc = nn.TransformerEncoder(layer, 1, enable_nested_tensor=False)
-            self.head = nn.Linear(256, act_dim)
-            self.register_buffer("mask", nn.Transformer.generate_square_subsequent_mask(C))
-
-        def forward(self, w):
-            return torch.tanh(self.head(self.enc(self.embed(w) + self.pos, mask=self.mask, is_causal=True)[:, -1]))
-
     def make_actor():
-        return Transformer() if actor_kind == "transformer" else LSTMActor()
+        return (
+            bench_transformer(obs_dim, act_dim, C, n_layers=1, head=torch.tanh) if actor_kind == "transformer" else LSTMActor()
+        )
 
     actor, actor_t = make_actor(), make_actor()
     actor_t.load_state_dict(actor.state_dict())
