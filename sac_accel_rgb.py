@@ -101,16 +101,16 @@ class Args:
     env_id: str = "PullCube-v1"
     """ManiSkill id (PullCube-v1, PushCube-v1, ...), observed through a camera plus the proprioceptive state"""
     num_envs: int = 1
-    """parallel training envs (default depends on the device: 50 on a GPU, 1 on CPU)"""
+    """parallel training envs (default depends on the env family: ManiSkill 50 on a GPU, 1 on CPU)"""
     control_mode: str = "pd_ee_delta_pos"
     """ManiSkill controller"""
     camera_size: int = 64
     """side of the square camera frame in pixels (at least 32)"""
     eval_episodes: int = 10
-    """episodes per evaluation of each policy (default depends on the device: 16 on a GPU, 10 on CPU)"""
+    """episodes per evaluation of each policy (default depends on the env family: ManiSkill 16 on a GPU, 10 on CPU)"""
     num_eval_envs: int = 1
-    """parallel evaluation envs, each runs its share of eval_episodes (default depends on the device: 16 on a GPU,
-    1 on CPU)"""
+    """parallel evaluation envs, each runs its share of eval_episodes (default depends on the env family: ManiSkill
+    16 on a GPU, 1 on CPU)"""
 
     # --- run length and logging ---
     stage1_steps: int = 100_000
@@ -350,11 +350,11 @@ def env_family(env_id: str) -> str:
 
 def family_defaults(family: str, cuda: bool) -> dict:
     """The device's defaults, applied to fields the user did not give: the paper's 50 GPU envs, or the one env
-    per process of ManiSkill's CPU simulation (the Args defaults). utd stays 0.25 on CPU: the same gradient steps
-    per transition, whatever collects the transitions."""
-    if family != "maniskill" or not cuda:
+    per process of ManiSkill's CPU simulation. utd stays 0.25 on CPU: the same gradient steps per transition,
+    whatever collects the transitions."""
+    if family != "maniskill":
         return {}
-    return dict(num_envs=50, num_eval_envs=16, eval_episodes=16)
+    return dict(num_envs=50 if cuda else 1, num_eval_envs=16 if cuda else 1, eval_episodes=16 if cuda else 10)
 
 
 def validate_images(args: Args, family: str) -> None:

@@ -33,6 +33,46 @@ SAC_TINY = TINY + ["--stage2-learning-starts", "0"]
 LSTM_TINY = TINY + ["--obs-indices", "0,1,2", "--hidden-dim", "16", "--utd", "0.25"]
 
 
+# The RGB script on ManiSkill's CPU simulation, one env rendering through lavapipe: 32x32 frames (the CNN's
+# smallest), small CNNs. Even so it steps at about 15 per second, so it runs the table's ManiSkill runs and
+# tests/test_rgb.py, not every generic run (see RGB_COVERED_ELSEWHERE).
+RGB_TINY = SAC_TINY + ["--camera-size", "32", "--cnn-features", "32"]
+
+# Tests of the table that the RGB script does not run, each with the reason; tests/test_rgb.py holds the image
+# versions of the mechanisms they check. A key "name[part]" skips only the parametrisations whose id has `part`.
+FLAT = "state-vector observations; tests/test_rgb.py checks the frame-and-state version"
+NO_GYM = "needs a gymnasium env; ManiSkill RGB steps ~15/s on CPU: tests/test_rgb.py covers it in a few shared runs"
+RGB_COVERED_ELSEWHERE = {
+    **dict.fromkeys(
+        """test_context_window_pads_with_first_obs_and_restarts_after_reset
+        test_replay_windows_never_cross_episodes_and_pad_at_start test_replay_wraparound_pads_with_earliest_surviving_obs
+        test_replay_wraparound_with_several_envs_keeps_episode_ids test_replay_capacity_rounds_up_to_a_multiple_of_num_envs
+        test_replay_sample_next_window_is_shifted_window test_episode_end_stores_true_final_obs_not_reset_obs
+        test_bc_round_trains_transformer_updates_target_per_step_and_clears_T test_bc_reduces_loss_on_fixed_data
+        test_trajectory_buffer_overflow_is_an_error test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor
+        test_replay_buffer_refuses_a_saved_buffer_of_another_size test_rollout_episode_ids_stay_unique_across_a_restart
+        test_replay_wraparound_never_joins_episodes_whose_steps_line_up
+        test_critic_target_stops_bootstrapping_only_at_terminal_states test_write_checkpoint_refuses_a_non_finite_state
+        """.split(),
+        FLAT,
+    ),
+    **dict.fromkeys(
+        """test_a_signal_during_a_bc_round_is_handled_after_it test_a_signal_during_the_hand_over_saves_a_complete_stage2_start
+        test_accelerator_alone_baseline test_acting_labels_modes_and_noise test_bc_state_noise_and_ascent
+        test_capture_video_mujoco test_checkpoint_with_conflicting_architecture_is_refused
+        test_evaluate_a_checkpoint_trains_and_writes_nothing test_every_target_network_moves_by_tau_per_update
+        test_mujoco_runs_both_stages_with_updates test_non_finite_loss_stops_the_run test_quiet_start_own_lines_first
+        test_real_switch_keeps_critics_their_targets_and_adam_state test_resume_flags_win_and_a_refilled_buffer_waits
+        test_resume_restores_networks_optimizers_rng_buffer_and_run_length test_same_seed_same_logged_numbers
+        test_sigterm_saves_and_the_printed_command_continues_the_same_run test_stage2_from_a_stage1_checkpoint_restores_it
+        test_stage2_resume_takes_a_new_actor_lr test_switch_rules_in_a_real_run test_transformer_from_scratch_baseline
+        test_windows_and_episode_ends_in_a_real_run
+        """.split(),
+        NO_GYM,
+    ),
+    "test_bad_input_one_line_exit_2[continuous]": "CartPole is refused earlier, as not a ManiSkill id (tests/test_rgb.py)",
+}
+
 CRITIC_PARTS = ("qf1", "qf2", "qf1_target", "qf2_target", "q_optimizer")
 
 
@@ -128,11 +168,37 @@ SCRIPTS = {
             learner, batch, learner.actor_target, batch.next_windows, args, monitor
         ),
     ),
+    "sac_accel_rgb": dict(
+        gym_env=None,  # ManiSkill camera tasks only
+        mujoco_env=None,
+        maniskill_env="PullCube-v1",
+        tiny=RGB_TINY,
+        covered_elsewhere=RGB_COVERED_ELSEWHERE,
+        label_dim=lambda act_dim: 2 * act_dim,
+        bc_target_updates=False,
+        kept_at_switch=CRITIC_PARTS + ("encoder", "transformer", "temperature", "alpha_optimizer"),
+        soft_update_counts=sac_soft_updates,
+        resume_lr_flags=[
+            ("--learning-rate", "1e-3", ("actor_optimizer",)),
+            ("--q-learning-rate", "2e-3", ("q_optimizer",)),
+            ("--alpha-learning-rate", "5e-4", ("alpha_optimizer",)),
+            ("--bc-learning-rate", "2e-4", ("transformer_optimizer",)),
+        ],
+        maniskill_defaults=dict(gamma=0.99, tau=0.005, num_envs=1, utd=0.25),
+        bc_labels=lambda learner, windows: torch.cat(learner.actor(learner.encode(windows[:, -1])), 1),
+        critic_update=lambda m, learner, batch, args, monitor: m.sac_critic_update(
+            learner, batch, learner.actor, args, monitor
+        ),
+    ),
 }
 
 
 @pytest.fixture(params=list(SCRIPTS))
 def script(request):
+    for key, reason in SCRIPTS[request.param].get("covered_elsewhere", {}).items():
+        name, _, part = key.partition("[")
+        if request.node.originalname == name and part.rstrip("]") in request.node.name:
+            pytest.skip(f"{request.param}: {reason}")
     return importlib.import_module(request.param)
 
 
@@ -255,7 +321,7 @@ def learner_snapshot(s):
         "rng": torch.get_rng_state().clone(),
         "run": copy.deepcopy(vars(s.run)),
         "rb_size": s.rb.size,
-        "rb_obs": s.rb.obs[: s.rb.size].clone(),
+        "rb_obs": (s.rb.obs if hasattr(s.rb, "obs") else s.rb.state)[: s.rb.size].clone(),  # the RGB buffer: states
         "min_fill": s.min_fill,
         "lrs": {
             name: getattr(s.learner, name).param_groups[0]["lr"]

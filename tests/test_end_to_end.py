@@ -41,6 +41,8 @@ def mujoco_run(request, tmp_path_factory):
     """One tiny run through both stages; records the session at the hand-over and every soft update."""
     module = importlib.import_module(request.param)
     spec = SCRIPTS[request.param]
+    if spec["mujoco_env"] is None:
+        pytest.skip(f"{request.param}: no MuJoCo env; tests/test_rgb.py runs its both-stage checks on ManiSkill")
     tmp = tmp_path_factory.mktemp(request.param)
     mp = pytest.MonkeyPatch()
     learners, soft_updates = [], []

@@ -1,0 +1,342 @@
+"""sac_accel_rgb.py: what images change. Frame windows, the frame-once replay buffer with its final-frame
+store, the encoder trained by the critic loss only, the buffer's memory, and tiny real runs on PullCube-v1 rgb.
+
+The table's generic tests (conftest.SCRIPTS) run the script's ManiSkill cases; the ones written for state vectors
+or gymnasium envs are here in their image form.
+"""
+
+import contextlib
+import importlib
+import io
+import os
+import re
+
+import pytest
+import torch
+
+from tests.conftest import RGB_TINY, Capture, assert_state_equal, learner_snapshot, load_checkpoint_file, run_script, scalars
+
+rgb = importlib.import_module("sac_accel_rgb")
+Obs = rgb.Obs
+H = 32  # frames of the unit tests: 32x32, the CNN's smallest
+STATE_DIM, ACT_DIM = 3, 2
+
+
+def frames_of(values, state_dim=STATE_DIM):
+    """Obs whose frame pixels and state entries all hold `values` (one per env): a value names a frame."""
+    v = torch.as_tensor(values, dtype=torch.float32)
+    return Obs(v.to(torch.uint8)[:, None, None, None].expand(-1, H, H, 3).clone(), v[:, None].expand(-1, state_dim).clone())
+
+
+def names(obs):
+    """The value each frame of an Obs [..., H, W, 3] holds; checks frame and state agree."""
+    values = obs.rgb[..., 0, 0, 0].long()
+    assert torch.equal(values.float(), obs.state[..., 0]), "frame and state of one observation differ"
+    assert torch.equal(obs.rgb.amin((-3, -2, -1)), obs.rgb.amax((-3, -2, -1))), "a frame is not uniform"
+    return values.tolist()
+
+
+# ---------------------------------------------------------------------------------------
+# Windows of frames
+# ---------------------------------------------------------------------------------------
+def test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after_reset():
+    window = rgb.ContextWindow(frames_of([1, 50]), 3)
+    assert names(window.windows) == [[1, 1, 1], [50, 50, 50]]
+    window.advance(frames_of([2, 51]), torch.tensor([False, False]))
+    assert names(window.windows) == [[1, 1, 2], [50, 50, 51]]
+    window.advance(frames_of([3, 52]), torch.tensor([False, False]))
+    window.advance(frames_of([4, 100]), torch.tensor([False, True]))  # env 1 reset: 100 is its new first frame
+    assert names(window.windows) == [[2, 3, 4], [100, 100, 100]]
+    assert window.windows.rgb.dtype == torch.uint8
+
+
+def test_trajectory_buffer_keeps_uint8_windows_and_refuses_overflow():
+    T = rgb.TrajectoryBuffer(4, 3, (H, H, 3), STATE_DIM, 2 * ACT_DIM, torch.device("cpu"))
+    window = rgb.ContextWindow(frames_of([7, 8]), 3)
+    T.add(window.windows, torch.ones(2, 2 * ACT_DIM))
+    assert T.size == 2 and names(T.windows[:2]) == [[7, 7, 7], [8, 8, 8]] and T.windows.rgb.dtype == torch.uint8
+    with pytest.raises(RuntimeError, match="overflow"):
+        T.add(rgb.ContextWindow(frames_of([1, 2, 3]), 3).windows, torch.ones(3, 2 * ACT_DIM))
+
+
+# ---------------------------------------------------------------------------------------
+# The replay buffer: each frame once, final frames in the side store, windows by index
+# ---------------------------------------------------------------------------------------
+def fill(rb, episodes_per_env, num_envs, episode_len):
+    """Every env runs episodes of episode_len steps; frame value 10 * episode + step (+ 100 for env 1), final
+    frames 10 * episode + 9. Returns the frame value of each stored transition's o_{t+1}."""
+    expected_next = {}
+    for t in range(episodes_per_env * episode_len):
+        episode, step = divmod(t, episode_len)
+        done = step == episode_len - 1
+        values = [10 * episode + step + 100 * j for j in range(num_envs)]
+        final = [10 * episode + 9 + 100 * j for j in range(num_envs)]
+        for j in range(num_envs):
+            expected_next[values[j]] = final[j] if done else values[j] + 1
+        rb.add(
+            frames_of(values),
+            frames_of(final) if done else frames_of(values),  # final_obs is read only where done
+            torch.zeros(num_envs, ACT_DIM),
+            torch.tensor(values, dtype=torch.float32),  # reward = frame value: names the transition
+            torch.zeros(num_envs),
+            torch.full((num_envs,), done),
+            torch.arange(num_envs) + num_envs * episode,
+            torch.full((num_envs,), step),
+        )
+    return expected_next
+
+
+def make_buffer(capacity, num_envs, episode_len):
+    return rgb.ReplayBuffer(capacity, (H, H, 3), STATE_DIM, ACT_DIM, num_envs, episode_len, torch.device("cpu"))
+
+
+def test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot():
+    rb = make_buffer(capacity=100, num_envs=2, episode_len=4)
+    expected_next = fill(rb, episodes_per_env=3, num_envs=2, episode_len=4)
+    batch = rb.sample(500, 1)
+    for reward, next_value in zip(batch.rewards.long().tolist(), names(batch.next_obs)):
+        assert next_value == expected_next[reward]
+    finals = {9, 19, 29, 109, 119, 129}
+    assert finals & set(names(batch.next_obs)), "no episode end sampled"
+    assert not finals & set(names(batch.obs))  # final frames are never some slot's o_t
+    # The newest step's transitions wait until their o_{t+1} is stored.
+    assert rb.size == 3 * 4 * 2 - 2 and not {23, 123} & set(batch.rewards.long().tolist())
+
+
+def test_frame_windows_never_cross_episodes_and_next_window_is_shifted():
+    rb = make_buffer(capacity=100, num_envs=2, episode_len=4)
+    fill(rb, episodes_per_env=3, num_envs=2, episode_len=4)
+    batch = rb.sample(300, 3)
+    for reward, window, next_window in zip(batch.rewards.long().tolist(), names(batch.windows), names(batch.next_windows)):
+        episode_base = reward - (reward % 100) % 10
+        step = (reward % 100) % 10
+        assert window == [episode_base + max(step - k, 0) for k in (2, 1, 0)]  # padded with the episode's first
+        assert next_window[:2] == window[1:]
+        assert next_window[2] == (episode_base + 9 if step == 3 else reward + 1)
+
+
+def test_ring_wraparound_keeps_windows_and_final_frames_valid():
+    rb = make_buffer(capacity=20, num_envs=2, episode_len=4)  # 10 steps per env: older episodes overwritten
+    expected_next = fill(rb, episodes_per_env=5, num_envs=2, episode_len=4)
+    batch = rb.sample(400, 3)
+    for reward, window, next_value in zip(batch.rewards.long().tolist(), names(batch.windows), names(batch.next_obs)):
+        assert next_value == expected_next[reward]
+        assert all(v // 10 == reward // 10 for v in window)  # same episode
+        assert reward // 10 % 10 >= 2  # episodes 0 and 1 are gone
+    assert rb.final_capacity == 5 + 4  # capacity / episode_len + 2 N: never overwritten while in use
+
+
+def test_buffer_state_round_trips_and_a_buffer_of_another_size_is_refused():
+    rb = make_buffer(capacity=40, num_envs=2, episode_len=4)
+    fill(rb, episodes_per_env=3, num_envs=2, episode_len=4)
+    copy = make_buffer(capacity=40, num_envs=2, episode_len=4)
+    copy.load_state_dict(rb.state_dict())
+    torch.manual_seed(0)
+    a = copy.sample(64, 3)
+    torch.manual_seed(0)
+    b = rb.sample(64, 3)
+    assert torch.equal(a.windows.rgb, b.windows.rgb) and torch.equal(a.next_obs.rgb, b.next_obs.rgb)
+    with pytest.raises(ValueError, match="saved buffer holds"):
+        make_buffer(capacity=60, num_envs=2, episode_len=4).load_state_dict(rb.state_dict())
+
+
+def test_bytes_per_transition_is_one_frame_plus_the_state():
+    rb = make_buffer(capacity=1000, num_envs=1, episode_len=50)
+    frame, state = H * H * 3, 4 * STATE_DIM
+    per_transition = rb.nbytes() / rb.capacity
+    # o_t's frame and state, the small fields (action, reward, flags, ids: < 64 bytes), one final frame per 50.
+    assert frame + state < per_transition < frame + state + 64 + (frame + state) / 50 * 1.1
+    windows = rgb.window_buffer_bytes(5, (H, H, 3), STATE_DIM, ACT_DIM)
+    assert windows == 2 * 5 * 4 * (H * H * 3 + STATE_DIM) + 4 * (ACT_DIM + 2)  # float32 pixels, w_t and w_{t+1}
+    assert windows > 35 * per_transition
+
+
+# ---------------------------------------------------------------------------------------
+# The CNN accelerator: the encoder learns from the critic loss only
+# ---------------------------------------------------------------------------------------
+def small_learner(**overrides):
+    args = rgb.Args(camera_size=H, cnn_features=8, hidden_dim=16, d_model=16, d_ff=32, context_len=3, **overrides)
+    return args, rgb.Learner(args, STATE_DIM, ACT_DIM, torch.device("cpu"))
+
+
+def random_batch(n=8, context_len=3):
+    torch.manual_seed(0)
+
+    def obs(*lead):
+        return Obs(torch.randint(0, 256, (*lead, H, H, 3), dtype=torch.uint8), torch.randn(*lead, STATE_DIM))
+
+    return rgb.Batch(obs(n), obs(n), torch.rand(n, ACT_DIM) * 2 - 1, torch.randn(n), torch.zeros(n),
+                     obs(n, context_len), obs(n, context_len))  # fmt: skip
+
+
+def optimizer_params(optimizer):
+    return [p for group in optimizer.param_groups for p in group["params"]]
+
+
+def test_encoder_sits_once_in_the_critics_optimizer_only():
+    _, learner = small_learner()
+    encoder = set(map(id, learner.encoder.parameters()))
+    q_params = [id(p) for p in optimizer_params(learner.q_optimizer)]
+    assert encoder <= set(q_params) and len(q_params) == len(set(q_params))
+    for name in ("actor_optimizer", "alpha_optimizer", "transformer_optimizer"):
+        assert not encoder & set(map(id, optimizer_params(getattr(learner, name)))), name
+    assert not encoder & set(map(id, learner.actor.parameters()))  # the actor reads features, it owns no encoder
+
+
+@pytest.mark.parametrize("actor_name", ["actor", "transformer"])
+def test_encoder_is_moved_by_the_critic_loss_and_not_by_the_actor_loss(actor_name):
+    args, learner = small_learner()
+    monitor = rgb.LossMonitor(rgb.LOSS_NAMES, torch.device("cpu"))
+    batch = random_batch()
+    before = {k: v.clone() for k, v in learner.encoder.state_dict().items()}
+    _, _, encoded = rgb.sac_critic_update(learner, batch, getattr(learner, actor_name), args, monitor)
+    moved = {k: v.clone() for k, v in learner.encoder.state_dict().items()}
+    assert any(not torch.equal(before[k], moved[k]) for k in before), "the critic loss did not train the encoder"
+    actor = getattr(learner, actor_name)
+    optimizer = learner.actor_optimizer if actor_name == "actor" else learner.transformer_optimizer
+    actor_before = [p.clone() for p in actor.parameters()]
+    actor_input = encoded if actor_name == "actor" else batch.windows
+    learner.q_optimizer.zero_grad()  # the critic step's gradients are spent
+    rgb.sac_actor_update(learner, actor, optimizer, encoded, actor_input, monitor)
+    assert any(not torch.equal(a, p) for a, p in zip(actor_before, actor.parameters())), "the actor did not learn"
+    assert all(torch.equal(moved[k], v) for k, v in learner.encoder.state_dict().items()), "the actor loss moved it"
+    assert all(p.grad is None for p in learner.encoder.parameters())  # no gradient reached it at all
+    monitor.check()
+
+
+def test_hand_over_keeps_encoder_critics_and_temperature_and_drops_the_actor():
+    _, learner = small_learner()
+    kept = {name: getattr(learner, name) for name in ("encoder", "qf1", "qf2", "qf1_target", "qf2_target",
+                                                        "q_optimizer", "temperature", "alpha_optimizer")}  # fmt: skip
+    learner.hand_over(3e-5)
+    assert learner.actor is None and learner.actor_optimizer is None
+    for name, obj in kept.items():
+        assert getattr(learner, name) is obj, name
+    assert learner.transformer_optimizer.param_groups[0]["lr"] == 3e-5
+    assert "encoder" in learner.state_dict()
+
+
+def test_transformer_embeds_each_frame_with_one_cnn_and_reads_the_whole_window():
+    _, learner = small_learner()
+    windows = random_batch(n=4).windows
+    out = learner.transformer(windows)[0]
+    changed = Obs(windows.rgb.clone(), windows.state.clone())
+    changed.rgb[:, 0] = 255 - changed.rgb[:, 0]  # only the oldest frame of each window
+    assert not torch.allclose(out, learner.transformer(changed)[0]), "the oldest frame does not reach the action"
+    convs = [m for m in learner.transformer.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 5  # one CNN for all C slots
+
+
+# ---------------------------------------------------------------------------------------
+# Bad input
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, message", [
+    (["--camera-size", "16"], "at least 32 pixels"),
+    (["--env-id", "HalfCheetah-v4"], "not a ManiSkill id"),
+    (["--env-id", "CartPole-v1"], "not a ManiSkill id"),
+    (["--cnn-features", "0"], "--cnn-features must be > 0"),
+])  # fmt: skip
+def test_bad_image_settings_are_one_line_exit_2(argv, message, tmp_path, monkeypatch, capsys):
+    code, _ = run_script(rgb, argv, tmp_path, monkeypatch)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("error: ") and message in err[0], err
+
+
+# ---------------------------------------------------------------------------------------
+# Tiny real runs on PullCube-v1 rgb (ManiSkill's CPU simulation, one env)
+# ---------------------------------------------------------------------------------------
+RUN = ["--env-id", "PullCube-v1", "--stage1-steps", "250", "--stage2-steps", "100", "--buffer-size", "1000",
+       "--stage2-buffer-size", "500", "--context-len", "3", *RGB_TINY]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def rgb_run(tmp_path_factory):
+    """Both stages; records every window pushed into T with the frame the accelerator acted on, and the
+    learner when stage 2 begins."""
+    from tests.conftest import vulkan_problem
+
+    problem = vulkan_problem()
+    if problem is not None:
+        if os.environ.get("ACCEL_REQUIRE_MANISKILL") == "1":
+            pytest.fail(f"NO VULKAN DEVICE: {problem}")
+        pytest.skip(f"NO VULKAN DEVICE: ManiSkill test not run ({problem}); see README, 'ManiSkill without a GPU'")
+    tmp = tmp_path_factory.mktemp("rgb")
+    mp = pytest.MonkeyPatch()
+    sessions, pushed = [], []
+    try:
+        Capture(mp, rgb, "run_stage1", sessions.append)
+        stage2_entry = Capture(mp, rgb, "run_stage2", learner_snapshot)
+        original_add = rgb.TrajectoryBuffer.add
+
+        def recording_add(self, windows, labels):
+            rollout = sessions[0].rollout
+            pushed.append((windows.rgb.clone(), rollout.obs.rgb.clone(), int(rollout.episode_steps[0]),
+                           int(rollout.episode_ids[0])))  # fmt: skip
+            original_add(self, windows, labels)
+
+        mp.setattr(rgb.TrajectoryBuffer, "add", recording_add)
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            code, run_dir = run_script(rgb, RUN, tmp, mp)
+    finally:
+        mp.undo()
+    assert code == 0
+    return dict(run_dir=run_dir, pushed=pushed, stage2_entry=stage2_entry.calls, out=out.getvalue())
+
+
+def test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start(rgb_run):
+    pushed = rgb_run["pushed"]
+    assert len(pushed) == 250 - 100  # every step after the random phase
+    distinct_last_two = 0
+    for (window, current, step, episode), previous in zip(pushed, [None] + pushed[:-1]):
+        window = window[0]  # [C, H, W, 3] of the one env
+        assert torch.equal(window[-1], current[0])  # ends with the frame the accelerator acted on
+        padding = max(3 - 1 - step, 0)
+        assert all(torch.equal(window[k], window[padding]) for k in range(padding))  # the episode's first frame
+        if previous is not None and previous[3] == episode:  # the step before, same episode: shifted by one
+            assert torch.equal(window[:-1], previous[0][0][1:])
+        if step >= 1:
+            distinct_last_two += not torch.equal(window[-1], window[-2])
+    # Not C copies of the current frame: with the shift check above, frames that differ prove real history.
+    # (About 80% of consecutive 32x32 frames differ here; a slow arm leaves some pixel-identical.)
+    assert distinct_last_two > 0.5 * sum(step >= 1 for _, _, step, _ in pushed)
+
+
+def test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch(rgb_run):
+    run_dir = rgb_run["run_dir"]
+    stage1, final = load_checkpoint_file(run_dir, "stage1"), load_checkpoint_file(run_dir, "final")
+    at_switch = rgb_run["stage2_entry"][0]["learner"]
+    for name in ("encoder", "qf1", "qf2", "qf1_target", "qf2_target", "q_optimizer", "temperature", "alpha_optimizer"):
+        assert_state_equal(stage1["learner"][name], at_switch[name], name)
+    for name in ("encoder", "qf1", "transformer", "temperature"):  # stage 2 trains all of them
+        assert any(not torch.equal(stage1["learner"][name][k], final["learner"][name][k]) for k in stage1["learner"][name])
+    assert "actor" not in final["learner"]
+    tags = scalars(run_dir)
+    assert any(s > 250 for s, _ in tags["losses/actor_loss"]) and any(s <= 250 for s, _ in tags["losses/bc_loss"])
+    assert final["run"]["global_step"] == 350
+
+
+def test_start_line_reports_about_one_frame_plus_the_state_per_transition(rgb_run):
+    out = rgb_run["out"]
+    match = re.search(r"replay buffer: (\d+) bytes per transition, ([\d.]+) MiB for (\d+) transitions", out)
+    assert match, out
+    per_transition, capacity = int(match.group(1)), int(match.group(3))
+    frame, state = 32 * 32 * 3, 4 * 28  # PullCube-v1: 28 state entries
+    assert capacity == 1000 and frame + state < per_transition < 1.05 * (frame + state) + 64
+    windows = int(re.search(r"would take (\d+) bytes", out).group(1))
+    assert windows == rgb.window_buffer_bytes(3, (32, 32, 3), 28, 4)  # PullCube-v1, pd_ee_delta_pos: 4 actions
+
+
+def test_same_seed_same_rgb_run(maniskill_ok, tmp_path, monkeypatch):
+    argv = [*RUN, "--stage1-steps", "130", "--stage2-steps", "30", "--learning-starts", "60", "--bc-frequency", "50"]
+    runs = []
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        code, run_dir = run_script(rgb, argv, tmp_path / name, monkeypatch)
+        assert code == 0
+        runs.append(scalars(run_dir))
+    a, b = runs
+    assert a.keys() == b.keys() and "losses/qf_loss" in a and "losses/bc_loss" in a
+    for tag in a:
+        if tag != "charts/SPS":
+            assert a[tag] == b[tag], tag
