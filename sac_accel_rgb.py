@@ -200,6 +200,12 @@ class Args:
     stage2_actor_lr: float = 3e-5
     """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); carried over from the TD3
     measurement on HalfCheetah-v4 (README), pending a SAC one. The from-scratch baseline uses learning_rate"""
+    stage2_anchor_steps: int = 0
+    """stage-2 env steps over which a BC anchor to the frozen accelerator's Gaussian decays linearly to 0 (0: off;
+    never for the from-scratch baseline): the transformer's actor loss gains lambda_t * mean|Q| / stage2_anchor_alpha
+    * (MSE of the pre-tanh means + MSE of the log-stds, the BC loss), lambda_t = 1 - stage2_step / stage2_anchor_steps"""
+    stage2_anchor_alpha: float = 2.5
+    """TD3+BC's alpha for the anchor: at lambda_t 1 the policy term weighs alpha / mean|Q| against the BC term"""
 
     # --- checkpoints ---
     checkpoint: Optional[str] = None
@@ -234,16 +240,16 @@ POSITIVE_FIELDS = tuple(
     num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency
     bc_batch_size stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate
-    alpha_learning_rate bc_learning_rate stage2_actor_lr utd video_frequency camera_size cnn_features
+    alpha_learning_rate bc_learning_rate stage2_actor_lr utd video_frequency camera_size cnn_features stage2_anchor_alpha
     """.split()
 )
 NON_NEGATIVE_FIELDS = tuple(
     """
     stage1_steps stage2_steps learning_starts bc_epochs dense_eval_steps stage2_learning_starts
-    stage2_critic_warmup bc_state_noise switch_min_delta
+    stage2_critic_warmup bc_state_noise switch_min_delta stage2_anchor_steps
     """.split()
 )
-LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
+LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss", "anchor_loss")
 
 
 # shared: keep identical across scripts
@@ -1030,13 +1036,18 @@ class Learner:
         """o_t -> [CNN features, state], what the accelerator's actor and critics read."""
         return torch.cat([self.encoder(obs.rgb), obs.state], 1)
 
-    def hand_over(self, actor_lr: float) -> None:
+    def hand_over(self, actor_lr: float, keep_accelerator: bool = False) -> None:
         """Alg. 2, line 1: keep the critics (their encoder included), their targets and Adam state, and the
-        temperature with its Adam state (never reset); drop pi_phi.
+        temperature with its Adam state (never reset); drop pi_phi, or with the
+        stage-2 anchor keep it frozen (no optimizer: it only labels).
 
         The transformer gets a fresh Adam: BC and policy gradients differ in scale.
         """
-        self.actor = self.actor_optimizer = self.ascent_optimizer = None
+        if keep_accelerator:
+            self.actor.requires_grad_(False)
+        else:
+            self.actor = None
+        self.actor_optimizer = self.ascent_optimizer = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     def policies(self, stage1: bool) -> dict[str, Callable]:
@@ -1085,6 +1096,21 @@ def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
     """stage2_actor_lr is tuned for a pretrained transformer (the hand-over dip); the
     from-scratch baseline trains its random transformer at the usual learning_rate."""
     return args.learning_rate if from_scratch else args.stage2_actor_lr
+
+
+# shared: keep identical across scripts
+def anchor_weight(args: Args, stage2_step: int, from_scratch: bool) -> float:
+    """lambda_t of stage 2's BC anchor to the frozen accelerator: 1 at the switch, linearly down to 0 at
+    stage2_anchor_steps; 0 when the anchor is off and for the from-scratch baseline (no accelerator)."""
+    if from_scratch or args.stage2_anchor_steps == 0:
+        return 0.0
+    return max(0.0, 1.0 - stage2_step / args.stage2_anchor_steps)
+
+
+# shared: keep identical across scripts
+def keeps_accelerator(args: Args, from_scratch: bool) -> bool:
+    """Whether stage 2 keeps the accelerator's actor, frozen: only to anchor the transformer to it."""
+    return args.stage2_anchor_steps > 0 and not from_scratch
 
 
 # ---------------------------------------------------------------------------------------
@@ -1141,14 +1167,24 @@ def sac_critic_update(
 
 
 def sac_actor_loss(
-    learner: Learner, actor: nn.Module, encoded: torch.Tensor, actor_input
-) -> tuple[torch.Tensor, torch.Tensor]:
+    learner: Learner, actor: nn.Module, encoded: torch.Tensor, actor_input, anchor: float = 0.0, anchor_alpha: float = 2.5
+) -> tuple[torch.Tensor, torch.Tensor, dict]:
     """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)], a sampled (reparameterised), alpha fixed;
-    and log pi for the temperature step. encoded: o_t through the critics' encoder, detached, so this loss
-    never moves the encoder."""
-    actions, log_pi = sample_action(*actor(actor_input))
+    log pi for the temperature step; and the anchor's stats. encoded: o_t through the critics' encoder,
+    detached, so this loss never moves the encoder."""
+    output = actor(actor_input)
+    actions, log_pi = sample_action(*output)
     q = torch.min(learner.qf1(encoded, actions), learner.qf2(encoded, actions))
-    return (learner.temperature().detach() * log_pi - q).mean(), log_pi
+    loss = (learner.temperature().detach() * log_pi - q).mean()
+    if anchor == 0:
+        return loss, log_pi, {}
+    # Stage 2's BC anchor: stay near the frozen accelerator's Gaussian on o_t while lambda_t decays, weighed
+    # against Q as TD3+BC does (alpha / mean|Q|), so the same anchor fits any reward scale.
+    with torch.no_grad():
+        label = torch.cat(learner.actor(encoded), 1)
+    anchor_loss = bc_loss_of(output, label)
+    loss = loss + anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss
+    return loss, log_pi, {"anchor_loss": anchor_loss, "anchor_weight": torch.tensor(anchor)}
 
 
 def sac_actor_update(
@@ -1158,11 +1194,15 @@ def sac_actor_update(
     encoded: torch.Tensor,
     actor_input,
     monitor: LossMonitor,
+    anchor: float = 0.0,
+    anchor_alpha: float = 2.5,
 ) -> dict:
     # Alg. 1 lines 17-18 / Alg. 2 lines 10-11, for SAC: the policy step, then the temperature step toward the
     # target entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one).
-    actor_loss, log_pi = sac_actor_loss(learner, actor, encoded, actor_input)
+    actor_loss, log_pi, anchor_stats = sac_actor_loss(learner, actor, encoded, actor_input, anchor, anchor_alpha)
     monitor.watch("actor_loss", actor_loss)
+    if anchor_stats:
+        monitor.watch("anchor_loss", anchor_stats["anchor_loss"])
     optimizer.zero_grad()
     actor_loss.backward()
     optimizer.step()
@@ -1171,7 +1211,8 @@ def sac_actor_update(
     learner.alpha_optimizer.zero_grad()
     alpha_loss.backward()
     learner.alpha_optimizer.step()
-    return {"actor_loss": actor_loss.detach(), "alpha_loss": alpha_loss.detach(), "alpha": learner.temperature().detach()}
+    stats = {"actor_loss": actor_loss.detach(), "alpha_loss": alpha_loss.detach(), "alpha": learner.temperature().detach()}
+    return {**stats, **{k: v.detach() for k, v in anchor_stats.items()}}
 
 
 def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:
@@ -1216,7 +1257,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args, monit
                 # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w) on the same minibatch.
                 with torch.no_grad():
                     encoded = learner.encode(w[:, -1])
-                ascent_loss, _ = sac_actor_loss(learner, transformer, encoded, w)
+                ascent_loss, _, _ = sac_actor_loss(learner, transformer, encoded, w)
                 monitor.watch("ascent_loss", ascent_loss)
                 learner.ascent_optimizer.zero_grad()
                 ascent_loss.backward()
@@ -1642,7 +1683,8 @@ def hand_over(s: Session, reason: str) -> None:
     temperature (and Adam state) and a new replay buffer; the accelerator's actor is dropped."""
     run, args = s.run, s.args
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
-    s.learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))
+    from_scratch = run.global_step == 0
+    s.learner.hand_over(stage2_actor_lr(args, from_scratch), keeps_accelerator(args, from_scratch))
     s.rb = None  # the stage-1 buffer's memory is free before the stage-2 one takes its own
     s.rb = make_replay_buffer(args.stage2_buffer_size, s.envs, s.device)
     s.min_fill = args.stage2_batch_size
@@ -1699,8 +1741,17 @@ def run_stage2(s: Session) -> None:
                         learner.transformer.train()
                         for _ in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
                             stats = sac_actor_update(
-                                learner, learner.transformer, learner.transformer_optimizer, encoded, batch.windows, s.monitor
+                                learner,
+                                learner.transformer,
+                                learner.transformer_optimizer,
+                                encoded,
+                                batch.windows,
+                                s.monitor,
+                                anchor_weight(args, stage2_step, from_scratch),
+                                args.stage2_anchor_alpha,
                             )
+                        s.latest.pop("anchor_weight", None)  # logged only while the anchor acts
+                        s.latest.pop("anchor_loss", None)
                         s.latest.update(stats)
                         learner.transformer.eval()
                 soft_update(learner.critic_target_params, learner.critic_params, args.tau)
@@ -1833,7 +1884,8 @@ def train(argv: list[str]) -> None:
     print(
         f"  stage 1: {args.stage1_steps} steps, BC {args.bc_epochs} passes every {args.bc_frequency} steps; "
         f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
-        f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}",
+        f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}"
+        + (f", BC anchor over {args.stage2_anchor_steps} steps" if args.stage2_anchor_steps else ""),
         flush=True,
     )
     show_mujoco_warnings_once()
@@ -1850,7 +1902,13 @@ def train(argv: list[str]) -> None:
     if checkpoint is not None:
         from_scratch = run.switch_step == 0
         if run.stage == 2:
-            learner.hand_over(stage2_actor_lr(args, from_scratch))
+            keep = keeps_accelerator(args, from_scratch)
+            if keep and "actor" not in checkpoint["learner"]:
+                raise UsageError(
+                    f"--stage2-anchor-steps needs the accelerator's actor, and {args.checkpoint} holds none "
+                    "(its stage 2 ran without the anchor)"
+                )
+            learner.hand_over(stage2_actor_lr(args, from_scratch), keep)
         restore_learner(learner, checkpoint, args.checkpoint)
         learner.set_learning_rates(args, run.stage, from_scratch)
         torch.set_rng_state(checkpoint["rng"]["torch"])

@@ -246,6 +246,12 @@ class Args:
     """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); measured to shrink the
     hand-over dip against 3e-4 on (fully observed) HalfCheetah-v4 with td3_accel_mlp.py (README). The from-scratch
     baseline uses learning_rate"""
+    stage2_anchor_steps: int = 0
+    """stage-2 env steps over which a BC anchor to the frozen accelerator actor decays linearly to 0 (0: off;
+    never for the from-scratch baseline): the transformer's actor loss gains lambda_t * mean|Q| / stage2_anchor_alpha
+    * MSE(pi_theta(w_t), pi_phi(o_t)), lambda_t = 1 - stage2_step / stage2_anchor_steps"""
+    stage2_anchor_alpha: float = 2.5
+    """TD3+BC's alpha for the anchor: at lambda_t 1 the loss is TD3+BC's, alpha / mean|Q| * Q against the MSE"""
 
     # --- checkpoints ---
     checkpoint: Optional[str] = None
@@ -281,16 +287,16 @@ POSITIVE_FIELDS = tuple(
     num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency
     bc_batch_size stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate
-    bc_learning_rate stage2_actor_lr utd video_frequency lstm_layers max_grad_norm
+    bc_learning_rate stage2_actor_lr utd video_frequency lstm_layers max_grad_norm stage2_anchor_alpha
     """.split()
 )
 NON_NEGATIVE_FIELDS = tuple(
     """
     stage1_steps stage2_steps learning_starts bc_epochs dense_eval_steps stage2_learning_starts
-    stage2_critic_warmup policy_noise noise_clip exploration_noise bc_state_noise switch_min_delta lstm_dropout
+    stage2_critic_warmup policy_noise noise_clip exploration_noise bc_state_noise switch_min_delta lstm_dropout stage2_anchor_steps
     """.split()
 )
-LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
+LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss", "anchor_loss")
 
 
 # shared: keep identical across scripts
@@ -1056,12 +1062,17 @@ class Learner:
             ):
                 net.compile()
 
-    def hand_over(self, actor_lr: float) -> None:
-        """Alg. 2, line 1: keep the critics, their targets and Adam state; drop pi_phi.
+    def hand_over(self, actor_lr: float, keep_accelerator: bool = False) -> None:
+        """Alg. 2, line 1: keep the critics, their targets and Adam state; drop pi_phi, or with the
+        stage-2 anchor keep it frozen (no optimizer: it only labels).
 
         The transformer gets a fresh Adam: BC and policy gradients differ in scale.
         """
-        self.actor = self.actor_target = self.actor_optimizer = self.ascent_optimizer = None
+        if keep_accelerator:
+            self.actor.requires_grad_(False)
+        else:
+            self.actor = None
+        self.actor_target = self.actor_optimizer = self.ascent_optimizer = None
         self.stage1_params = self.stage1_target_params = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
@@ -1108,6 +1119,21 @@ def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
     """stage2_actor_lr is tuned for a pretrained transformer (the hand-over dip); the
     from-scratch baseline trains its random transformer at the usual learning_rate."""
     return args.learning_rate if from_scratch else args.stage2_actor_lr
+
+
+# shared: keep identical across scripts
+def anchor_weight(args: Args, stage2_step: int, from_scratch: bool) -> float:
+    """lambda_t of stage 2's BC anchor to the frozen accelerator: 1 at the switch, linearly down to 0 at
+    stage2_anchor_steps; 0 when the anchor is off and for the from-scratch baseline (no accelerator)."""
+    if from_scratch or args.stage2_anchor_steps == 0:
+        return 0.0
+    return max(0.0, 1.0 - stage2_step / args.stage2_anchor_steps)
+
+
+# shared: keep identical across scripts
+def keeps_accelerator(args: Args, from_scratch: bool) -> bool:
+    """Whether stage 2 keeps the accelerator's actor, frozen: only to anchor the transformer to it."""
+    return args.stage2_anchor_steps > 0 and not from_scratch
 
 
 # ---------------------------------------------------------------------------------------
@@ -1167,15 +1193,29 @@ def td3_actor_update(
     batch: Batch,
     actor_input: torch.Tensor,
     monitor: LossMonitor,
-) -> torch.Tensor:
+    anchor: float = 0.0,
+    anchor_alpha: float = 2.5,
+) -> dict:
     # Alg. 1 lines 17-18 / Alg. 2 lines 10-11: deterministic policy gradient through Q1.
-    actor_loss = -learner.qf1(batch.windows, actor(actor_input)).mean()
+    actions = actor(actor_input)
+    q = learner.qf1(batch.windows, actions)
+    actor_loss = -q.mean()
+    stats = {}
+    if anchor > 0:
+        # Stage 2's BC anchor: stay near the frozen LSTM's action on w_t while lambda_t decays, weighed against Q
+        # as TD3+BC does (alpha / mean|Q|), so the same anchor fits any reward scale.
+        with torch.no_grad():
+            label = learner.actor(batch.windows)
+        anchor_loss = F.mse_loss(actions, label)
+        monitor.watch("anchor_loss", anchor_loss)
+        actor_loss = actor_loss + anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss
+        stats = {"anchor_loss": anchor_loss.detach(), "anchor_weight": torch.tensor(anchor)}
     monitor.watch("actor_loss", actor_loss)
     optimizer.zero_grad()
     actor_loss.backward()
     nn.utils.clip_grad_norm_(optimizer.param_groups[0]["params"], learner.max_grad_norm, foreach=True)
     optimizer.step()
-    return actor_loss.detach()
+    return {"actor_loss": actor_loss.detach(), **stats}
 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args, monitor: LossMonitor) -> dict:
@@ -1593,8 +1633,8 @@ def run_stage1(s: Session) -> str:
                 )
                 if run.update_count % args.policy_frequency == 0:
                     learner.actor.train()
-                    s.latest["actor_loss"] = td3_actor_update(
-                        learner, learner.actor, learner.actor_optimizer, batch, batch.windows, s.monitor
+                    s.latest.update(
+                        td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.windows, s.monitor)
                     )
                     learner.actor.eval()
                     soft_update(learner.stage1_target_params, learner.stage1_params, args.tau)
@@ -1630,7 +1670,8 @@ def hand_over(s: Session, reason: str) -> None:
     small replay buffer; the accelerator's actor is dropped."""
     run, args = s.run, s.args
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
-    s.learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))
+    from_scratch = run.global_step == 0
+    s.learner.hand_over(stage2_actor_lr(args, from_scratch), keeps_accelerator(args, from_scratch))
     s.rb = ReplayBuffer(args.stage2_buffer_size, s.envs.obs_dim, s.envs.act_dim, args.num_envs, s.device)
     s.min_fill = args.stage2_batch_size
     s.trajectories.clear()
@@ -1684,9 +1725,19 @@ def run_stage2(s: Session) -> None:
                 if run.update_count % args.policy_frequency == 0:
                     if stage2_step >= args.stage2_learning_starts + args.stage2_critic_warmup:
                         learner.transformer.train()
-                        s.latest["actor_loss"] = td3_actor_update(
-                            learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows, s.monitor
+                        stats = td3_actor_update(
+                            learner,
+                            learner.transformer,
+                            learner.transformer_optimizer,
+                            batch,
+                            batch.windows,
+                            s.monitor,
+                            anchor_weight(args, stage2_step, from_scratch),
+                            args.stage2_anchor_alpha,
                         )
+                        s.latest.pop("anchor_weight", None)  # logged only while the anchor acts
+                        s.latest.pop("anchor_loss", None)
+                        s.latest.update(stats)
                         learner.transformer.eval()
                         soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)
                     soft_update(learner.critic_target_params, learner.critic_params, args.tau)
@@ -1820,7 +1871,8 @@ def train(argv: list[str]) -> None:
     print(
         f"  stage 1: {args.stage1_steps} steps, BC {args.bc_epochs} passes every {args.bc_frequency} steps; "
         f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
-        f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}",
+        f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}"
+        + (f", BC anchor over {args.stage2_anchor_steps} steps" if args.stage2_anchor_steps else ""),
         flush=True,
     )
     show_mujoco_warnings_once()
@@ -1838,7 +1890,13 @@ def train(argv: list[str]) -> None:
     if checkpoint is not None:
         from_scratch = run.switch_step == 0
         if run.stage == 2:
-            learner.hand_over(stage2_actor_lr(args, from_scratch))
+            keep = keeps_accelerator(args, from_scratch)
+            if keep and "actor" not in checkpoint["learner"]:
+                raise UsageError(
+                    f"--stage2-anchor-steps needs the accelerator's actor, and {args.checkpoint} holds none "
+                    "(its stage 2 ran without the anchor)"
+                )
+            learner.hand_over(stage2_actor_lr(args, from_scratch), keep)
         restore_learner(learner, checkpoint, args.checkpoint)
         learner.set_learning_rates(args, run.stage, from_scratch)
         torch.set_rng_state(checkpoint["rng"]["torch"])
