@@ -340,3 +340,35 @@ def test_same_seed_same_rgb_run(maniskill_ok, tmp_path, monkeypatch):
     for tag in a:
         if tag != "charts/SPS":
             assert a[tag] == b[tag], tag
+
+
+def test_anchor_pulls_the_transformer_toward_the_frozen_accelerator_and_moves_no_encoder():
+    """Stage 2's BC anchor (--stage2-anchor-steps) on frames: only the transformer learns from it."""
+
+    def run(anchor):
+        args, learner = small_learner(stage2_actor_lr=1e-3, stage2_anchor_alpha=0.01)
+        learner.hand_over(args.stage2_actor_lr, keep_accelerator=True)
+        batch = random_batch(n=32)
+        with torch.no_grad():
+            encoded = learner.encode(batch.obs)
+            labels = torch.cat(learner.actor(encoded), 1)
+
+        def distance():
+            with torch.no_grad():
+                return torch.nn.functional.mse_loss(torch.cat(learner.transformer(batch.windows), 1), labels).item()
+
+        monitor = rgb.LossMonitor(rgb.LOSS_NAMES, torch.device("cpu"))
+        frozen = {k: v.clone() for k, v in {**learner.actor.state_dict(), **learner.encoder.state_dict()}.items()}
+        start = distance()
+        for _ in range(30):
+            stats = rgb.sac_actor_update(learner, learner.transformer, learner.transformer_optimizer, encoded,
+                                         batch.windows, monitor, anchor, args.stage2_anchor_alpha)  # fmt: skip
+        assert ("anchor_loss" in stats) == (anchor > 0)
+        after = {**learner.actor.state_dict(), **learner.encoder.state_dict()}
+        assert all(torch.equal(v, after[k]) for k, v in frozen.items())
+        assert not any(p.requires_grad for p in learner.actor.parameters())
+        return start, distance()
+
+    start, anchored = run(1.0)
+    _, free = run(0.0)
+    assert anchored < 0.5 * start and anchored < 0.5 * free, (start, anchored, free)
