@@ -61,6 +61,11 @@ TD3_ONLY = ("td3_accel_mlp", "td3_accel_lstm_pomdp")
 # SAC's variants of those, and code only SAC has (the learned temperature, Gaussian BC labels and loss, sampling).
 SAC_ONLY = ("sac_accel_state",)
 SAC = "tests/test_sac.py::"
+# Code only the RGB script has (frames, the CNN encoder, the final-frame store); the mutations without `scripts`
+# apply to the state-vector scripts (the RGB script's versions of those mechanisms are its own code).
+RGB_ONLY = ("sac_accel_rgb",)
+RGB = "tests/test_rgb.py::"
+ANCHOR = "tests/test_anchor.py::"
 
 Text = str | tuple[str, ...]
 
@@ -72,7 +77,7 @@ class Mutation:
     old: Text  # exact text in the script (or several), each must occur exactly once
     new: Text  # its replacement
     tests: tuple[str, ...]  # pytest node ids (fast ones first: pytest -x stops at the first failure), or "-k EXPR"
-    scripts: tuple[str, ...] | None = None  # the scripts it applies to; None: every script of SCRIPTS
+    scripts: tuple[str, ...] | None = None  # the scripts it applies to; None: every state-vector script of SCRIPTS
 
     def edits(self) -> list[tuple[str, str]]:
         old = (self.old,) if isinstance(self.old, str) else self.old
@@ -100,8 +105,8 @@ MUTATIONS = [
     Mutation(
         "M2",
         "critics re-initialised at the real switch",
-        old="    s.learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))",
-        new="    s.learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))\n"
+        old="    s.learner.hand_over(stage2_actor_lr(args, from_scratch), keeps_accelerator(args, from_scratch))",
+        new="    s.learner.hand_over(stage2_actor_lr(args, from_scratch), keeps_accelerator(args, from_scratch))\n"
         "    for layer in (*s.learner.qf1.net, *s.learner.qf2.net):\n"
         "        if isinstance(layer, nn.Linear):\n"
         "            layer.reset_parameters()",
@@ -217,13 +222,10 @@ MUTATIONS = [
     ),
     Mutation(
         "M15",
-        "stage 2 never updates the transformer (its loss is computed, never stepped)",
-        old='                        s.latest["actor_loss"] = td3_actor_update(\n'
-        "                            learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows, "
-        "s.monitor\n"
-        "                        )",
-        new='                        s.latest["actor_loss"] = -learner.qf1(batch.obs, learner.transformer(batch.windows))'
-        ".mean().detach()",
+        "stage 2 never updates the transformer (its loss is computed, a dummy optimizer steps)",
+        old="                            learner.transformer_optimizer,\n                            batch,\n",
+        new="                            torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0),\n"
+        "                            batch,\n",
         tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
         scripts=TD3_ONLY,
     ),
@@ -396,14 +398,9 @@ MUTATIONS = [
     Mutation(
         "M33",
         "SAC stage 2 never steps the transformer (its loss is computed, a dummy optimizer steps)",
-        old="                            stats = sac_actor_update(\n"
-        "                                learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows, "
-        "s.monitor\n"
-        "                            )",
-        new="                            stats = sac_actor_update(\n"
-        "                                learner, learner.transformer, torch.optim.SGD([torch.zeros(1, requires_grad=True)], "
-        "lr=0.0), batch, batch.windows, s.monitor\n"
-        "                            )",
+        old="                                learner.transformer_optimizer,\n                                batch,\n",
+        new="                                torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0),\n"
+        "                                batch,\n",
         tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
         scripts=SAC_ONLY,
     ),
@@ -493,6 +490,95 @@ MUTATIONS = [
         new="self.target_entropy = float(act_dim)",
         tests=(SAC + "test_temperature_moves_toward_the_target_entropy",),
         scripts=SAC_ONLY,
+    ),
+    Mutation(
+        "M43",
+        "stage 2's BC anchor never acts (its weight is always 0)",
+        old="    return max(0.0, 1.0 - stage2_step / args.stage2_anchor_steps)",
+        new="    return 0.0",
+        tests=(
+            ANCHOR + "test_anchor_weight_decays_linearly_to_zero_and_is_off_without_an_accelerator",
+            ANCHOR + "test_anchored_run_keeps_the_accelerator_bit_for_bit_and_logs_the_decay",
+        ),
+    ),
+    Mutation(
+        "M44",
+        "the accelerator kept for the anchor is not frozen",
+        old="            self.actor.requires_grad_(False)",
+        new="            self.actor.requires_grad_(True)",
+        tests=(ANCHOR + "test_hand_over_with_the_anchor_keeps_the_accelerator_frozen_and_saves_it_once",),
+    ),
+    Mutation(
+        "M45",
+        "the TD3 anchor pushes the transformer away from the accelerator",
+        old="        actor_loss = actor_loss + anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss",
+        new="        actor_loss = actor_loss - anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss",
+        tests=(ANCHOR + "test_the_anchor_pulls_only_the_transformer_toward_the_accelerator",),
+        scripts=TD3_ONLY,
+    ),
+    Mutation(
+        "M46",
+        "the SAC anchor pushes the transformer away from the accelerator's Gaussian",
+        old="    loss = loss + anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss",
+        new="    loss = loss - anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss",
+        tests=(
+            ANCHOR + "test_the_anchor_pulls_only_the_transformer_toward_the_accelerator",
+            RGB + "test_anchor_pulls_the_transformer_toward_the_frozen_accelerator_and_moves_no_encoder",
+        ),
+        scripts=SAC_ONLY + RGB_ONLY,
+    ),
+    Mutation(
+        "M47",
+        "the CNN encoder is also in the accelerator actor's optimizer",
+        old="        self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)",
+        new="        self.actor_optimizer = adam([*self.actor.parameters(), *self.encoder.parameters()], args.learning_rate)",
+        tests=(RGB + "test_encoder_sits_once_in_the_critics_optimizer_only",),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M48",
+        "the actor loss reaches the CNN encoder (its features not detached)",
+        old="    return qf_loss.detach(), qf1_values.detach(), encoded.detach()",
+        new="    return qf_loss.detach(), qf1_values.detach(), encoded",
+        tests=(RGB + "test_encoder_is_moved_by_the_critic_loss_and_not_by_the_actor_loss",),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M49",
+        "o_{t+1} of an episode's last step is read from the next slot (the reset frame), not the final-frame store",
+        old="        rgb = torch.where(done[:, None, None, None], self.final_rgb[entry], self.rgb[following])",
+        new="        rgb = self.rgb[following]",
+        tests=(RGB + "test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot",),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M50",
+        "acting windows hold C copies of the current frame (the authors' act-time defect)",
+        old="done[:, None, None, None, None], repeat_step(next_obs.rgb, C), append_step(self.windows.rgb, next_obs.rgb)",
+        new="done[:, None, None, None, None], repeat_step(next_obs.rgb, C), repeat_step(next_obs.rgb, C)",
+        tests=(
+            RGB + "test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after_reset",
+            RGB + "test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start",
+        ),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M51",
+        "frame windows cross episodes (window_slots drops its episode check)",
+        old="        valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (\n"
+        "            self.episode_steps[candidates] == self.episode_steps[idx, None] - back\n"
+        "        )",
+        new="        valid = torch.ones_like(candidates, dtype=torch.bool)",
+        tests=(RGB + "test_frame_windows_never_cross_episodes_and_next_window_is_shifted",),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M52",
+        "the final-frame store is too small and overwrites entries still in use",
+        old="        self.final_capacity = math.ceil(self.capacity / episode_len) + 2 * num_envs",
+        new="        self.final_capacity = 2",
+        tests=(RGB + "test_ring_wraparound_keeps_windows_and_final_frames_valid",),
+        scripts=RGB_ONLY,
     ),
 ]
 
@@ -659,6 +745,13 @@ def check(mutation: Mutation, script: str, template: str, timeout: float, script
 # ---------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------
+STATE: list[str] = []  # the state-vector scripts of SCRIPTS (filled by main)
+
+
+def applies(m: Mutation, script: str) -> bool:
+    return script in (m.scripts or STATE)
+
+
 def selected(only: list[str] | None) -> list[Mutation]:
     if not only:
         return MUTATIONS
@@ -677,8 +770,8 @@ def list_mutations(mutations: list[Mutation], scripts: list[str]) -> int:
             source = f.read()
         print(f"{script}.py:")
         for m in mutations:
-            if m.scripts is not None and script not in m.scripts:
-                print(f"  {m.id:<4} {m.description:<{width}}  not applied here (only {', '.join(m.scripts)})")
+            if not applies(m, script):
+                print(f"  {m.id:<4} {m.description:<{width}}  not applied here (only {', '.join(m.scripts or STATE)})")
                 continue
             _, problem = apply(m, source)
             stale += problem is not None
@@ -706,6 +799,7 @@ def main() -> int:
     from tests.conftest import SCRIPTS
 
     scripts = list(SCRIPTS)
+    STATE[:] = [s for s in scripts if SCRIPTS[s]["gym_env"] is not None]
     mutations = selected(options.only)
     for m in mutations:  # a malformed mutation fails here, before anything runs
         m.edits()
@@ -731,7 +825,7 @@ def run_check(mutations: list[Mutation], scripts: list[str], options: argparse.N
     counts = {"caught": 0, "survived": 0, "error": 0}
     with tempfile.TemporaryDirectory(prefix="mutation-template-") as template:
         snapshot(template)
-        jobs = [(m, script) for script in scripts for m in mutations if m.scripts is None or script in m.scripts]
+        jobs = [(m, script) for script in scripts for m in mutations if applies(m, script)]
         several = len(scripts) > 1
         names = ", ".join(s + ".py" for s in scripts)
         runs = f" ({len(jobs)} runs)" if several else ""

@@ -372,3 +372,18 @@ def test_anchor_pulls_the_transformer_toward_the_frozen_accelerator_and_moves_no
     start, anchored = run(1.0)
     _, free = run(0.0)
     assert anchored < 0.5 * start and anchored < 0.5 * free, (start, anchored, free)
+
+
+def test_stage2_from_the_rgb_stage1_checkpoint_and_evaluate(rgb_run, tmp_path, monkeypatch, capsys):
+    stage1 = os.path.join(rgb_run["run_dir"], "checkpoints", "stage1.pt")
+    code, run_dir = run_script(rgb, ["--checkpoint", stage1, "--stage2-steps", "50"], tmp_path, monkeypatch)
+    assert code == 0
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["run"]["global_step"] == 300 and final["run"]["switch_step"] == 250
+    saved = load_checkpoint_file(rgb_run["run_dir"], "stage1")["learner"]
+    assert any(not torch.equal(saved["encoder"][k], final["learner"]["encoder"][k]) for k in saved["encoder"])
+    capsys.readouterr()
+    final_path = os.path.join(run_dir, "checkpoints", "final.pt")
+    code, _ = run_script(rgb, ["--checkpoint", final_path, "--evaluate"], tmp_path, monkeypatch)
+    out = capsys.readouterr().out
+    assert code == 0 and "transformer: return mean" in out and "success_once" in out, out
