@@ -1929,7 +1929,8 @@ def train(argv: list[str]) -> None:
         flush=True,
     )
     min_fill = batch_size
-    mid_stage = checkpoint is not None and not (run.stage == 1 and run.stage1_done)
+    # A stage-1 checkpoint at (or past) the stage-1 budget goes straight to the hand-over: no stage-1 buffer to refill.
+    mid_stage = checkpoint is not None and not (run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps))
     saved = checkpoint.get("buffers") if checkpoint is not None else None
     loaded = False
     if mid_stage and saved is not None and saved["stage"] == run.stage:
