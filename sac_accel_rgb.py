@@ -203,7 +203,8 @@ class Args:
     stage2_anchor_steps: int = 0
     """stage-2 env steps over which a BC anchor to the frozen accelerator's Gaussian decays linearly to 0 (0: off;
     never for the from-scratch baseline): the transformer's actor loss gains lambda_t * mean|Q| / stage2_anchor_alpha
-    * (MSE of the pre-tanh means + MSE of the log-stds, the BC loss), lambda_t = 1 - stage2_step / stage2_anchor_steps"""
+    * (MSE of the pre-tanh means + MSE of the log-stds, the BC loss), lambda_t = 1 - stage2_step / stage2_anchor_steps.
+    Off by default: on HalfCheetah-v4 (TD3) it held the transformer while it acted, and the dip came when it ended (README)"""
     stage2_anchor_alpha: float = 2.5
     """TD3+BC's alpha for the anchor: at lambda_t 1 the policy term weighs alpha / mean|Q| against the BC term"""
 

@@ -249,7 +249,8 @@ class Args:
     stage2_anchor_steps: int = 0
     """stage-2 env steps over which a BC anchor to the frozen accelerator actor decays linearly to 0 (0: off;
     never for the from-scratch baseline): the transformer's actor loss gains lambda_t * mean|Q| / stage2_anchor_alpha
-    * MSE(pi_theta(w_t), pi_phi(o_t)), lambda_t = 1 - stage2_step / stage2_anchor_steps"""
+    * MSE(pi_theta(w_t), pi_phi(o_t)), lambda_t = 1 - stage2_step / stage2_anchor_steps. Off by default:
+    on HalfCheetah-v4 it held the transformer while it acted, and the dip came when it ended (README)"""
     stage2_anchor_alpha: float = 2.5
     """TD3+BC's alpha for the anchor: at lambda_t 1 the loss is TD3+BC's, alpha / mean|Q| * Q against the MSE"""
 
