@@ -194,6 +194,11 @@ class Args:
     on HalfCheetah-v4 it held the transformer while it acted, and the dip came when it ended (README)"""
     stage2_anchor_alpha: float = 2.5
     """TD3+BC's alpha for the anchor: at lambda_t 1 the loss is TD3+BC's, alpha / mean|Q| * Q against the MSE"""
+    stage2_carry_transitions: int = 0
+    """stage-1 transitions, the newest, copied into the stage-2 replay buffer at the hand-over, so the critics
+    keep training on the data they were fit to while the transformer's own arrives (0: an empty buffer, the
+    paper's stage 2; at most stage2_buffer_size). A stage-1 checkpoint resumed at its budget must hold its
+    buffer (--save-buffers)"""
 
     # --- checkpoints ---
     checkpoint: Optional[str] = None
@@ -235,6 +240,7 @@ NON_NEGATIVE_FIELDS = tuple(
     """
     stage1_steps stage2_steps learning_starts bc_epochs dense_eval_steps stage2_learning_starts
     stage2_critic_warmup policy_noise noise_clip exploration_noise bc_state_noise switch_min_delta stage2_anchor_steps
+    stage2_carry_transitions
     """.split()
 )
 LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss", "anchor_loss")
@@ -417,6 +423,11 @@ def validate(a: Args) -> None:
     if a.stage2_batch_size > a.stage2_buffer_size:
         raise UsageError(
             f"--stage2-batch-size {a.stage2_batch_size} is larger than --stage2-buffer-size {a.stage2_buffer_size} can ever hold"
+        )
+    if a.stage2_carry_transitions > a.stage2_buffer_size:
+        raise UsageError(
+            f"--stage2-carry-transitions {a.stage2_carry_transitions} is more than --stage2-buffer-size "
+            f"{a.stage2_buffer_size} holds"
         )
     if a.bc_epochs > 0 and a.bc_batch_size > a.bc_frequency:
         raise UsageError(
@@ -799,6 +810,18 @@ class ReplayBuffer:
             windows = self.obs[self.window_slots(idx, context_len)]
             next_windows = torch.cat([windows[:, 1:], next_obs[:, None]], 1)
         return Batch(obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
+
+    def copy_newest(self, source: ReplayBuffer, count: int) -> int:
+        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how
+        many were copied (whole env steps). Episode ids and steps come along, and the copy keeps each env's
+        slots N apart, so windows are gathered as in `source`: within one episode, and continuing into the
+        transitions the same episodes add next."""
+        count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
+        slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
+        for k in ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps"):
+            getattr(self, k)[:count] = getattr(source, k)[slots]
+        self.pos, self.size = count % self.capacity, count
+        return count
 
     def state_dict(self) -> dict:
         keys = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")
@@ -1485,11 +1508,16 @@ def hand_over(s: Session, reason: str) -> None:
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
     from_scratch = run.global_step == 0
     s.learner.hand_over(stage2_actor_lr(args, from_scratch), keeps_accelerator(args, from_scratch))
+    stage1_rb = s.rb
     s.rb = ReplayBuffer(args.stage2_buffer_size, s.envs.obs_dim, s.envs.act_dim, args.num_envs, s.device)
+    carried = s.rb.copy_newest(stage1_rb, args.stage2_carry_transitions)
+    del stage1_rb
     s.min_fill = args.stage2_batch_size
     s.trajectories.clear()
     s.latest.clear()  # stage-1 losses must not be logged as stage-2 ones
     print(f"== stage 2 at step {run.global_step}: {reason}")
+    if carried:
+        print(f"  stage-2 buffer starts with the newest {carried} stage-1 transitions (--stage2-carry-transitions)")
     s.writer.add_text("charts/switch_reason", reason, run.global_step)
     s.writer.add_scalar("charts/switch_step", run.global_step, run.global_step)
 
@@ -1684,7 +1712,8 @@ def train(argv: list[str]) -> None:
         f"  stage 1: {args.stage1_steps} steps, BC {args.bc_epochs} passes every {args.bc_frequency} steps; "
         f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
         f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}"
-        + (f", BC anchor over {args.stage2_anchor_steps} steps" if args.stage2_anchor_steps else ""),
+        + (f", BC anchor over {args.stage2_anchor_steps} steps" if args.stage2_anchor_steps else "")
+        + (f", {args.stage2_carry_transitions} stage-1 transitions carried" if args.stage2_carry_transitions else ""),
         flush=True,
     )
     show_mujoco_warnings_once()
@@ -1725,12 +1754,21 @@ def train(argv: list[str]) -> None:
     # A stage-1 checkpoint at (or past) the stage-1 budget goes straight to the hand-over: no stage-1 buffer to refill.
     mid_stage = checkpoint is not None and not (run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps))
     saved = checkpoint.get("buffers") if checkpoint is not None else None
+    # ... unless that hand-over carries stage-1 transitions into stage 2: then they must be in the checkpoint.
+    carries = checkpoint is not None and run.stage == 1 and not mid_stage and args.stage2_carry_transitions > 0
+    if carries and (saved is None or saved["stage"] != 1):
+        raise UsageError(
+            f"--stage2-carry-transitions needs the stage-1 replay buffer, and {args.checkpoint} holds none "
+            "(write it with --save-buffers)"
+        )
     loaded = False
-    if mid_stage and saved is not None and saved["stage"] == run.stage:
+    if (mid_stage or carries) and saved is not None and saved["stage"] == run.stage:
         try:
             rb.load_state_dict(saved["replay"])
             loaded = True
         except ValueError as e:
+            if carries:
+                raise UsageError(f"--stage2-carry-transitions: {e} (--buffer-size changed)") from None
             print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
     if mid_stage and not loaded:
         # The first updates on a few hundred fresh transitions would overfit them.

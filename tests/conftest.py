@@ -53,6 +53,7 @@ RGB_COVERED_ELSEWHERE = {
         test_replay_buffer_refuses_a_saved_buffer_of_another_size test_rollout_episode_ids_stay_unique_across_a_restart
         test_replay_wraparound_never_joins_episodes_whose_steps_line_up
         test_critic_target_stops_bootstrapping_only_at_terminal_states test_write_checkpoint_refuses_a_non_finite_state
+        test_copy_newest_takes_the_newest_whole_steps_in_order test_carried_windows_never_cross_episodes_and_continue_into_stage2
         """.split(),
         FLAT,
     ),

@@ -66,6 +66,7 @@ SAC = "tests/test_sac.py::"
 RGB_ONLY = ("sac_accel_rgb",)
 RGB = "tests/test_rgb.py::"
 ANCHOR = "tests/test_anchor.py::"
+CARRY = "tests/test_carry.py::"
 
 Text = str | tuple[str, ...]
 
@@ -578,6 +579,41 @@ MUTATIONS = [
         old="        self.final_capacity = math.ceil(self.capacity / episode_len) + 2 * num_envs",
         new="        self.final_capacity = 2",
         tests=(RGB + "test_ring_wraparound_keeps_windows_and_final_frames_valid",),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M53",
+        "the carry copies the oldest stage-1 transitions instead of the newest",
+        old="        slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity",
+        new="        slots = torch.arange(count, device=self.device)",
+        tests=(
+            CARRY + "test_copy_newest_takes_the_newest_whole_steps_in_order",
+            CARRY + "test_a_real_hand_over_carries_the_newest_stage1_transitions",
+        ),
+    ),
+    Mutation(
+        "M54",
+        "the carry drops the episode ids, so carried windows join episodes",
+        old='        for k in ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps"):\n'
+        "            getattr(self, k)[:count] = getattr(source, k)[slots]",
+        new='        for k in ("obs", "next_obs", "actions", "rewards", "terminations", "episode_steps"):\n'
+        "            getattr(self, k)[:count] = getattr(source, k)[slots]\n"
+        "        self.episode_ids[:count] = 0",
+        tests=(CARRY + "test_carried_windows_never_cross_episodes_and_continue_into_stage2",),
+    ),
+    Mutation(
+        "M55",
+        "the hand-over ignores --stage2-carry-transitions and starts an empty buffer",
+        old="    carried = s.rb.copy_newest(stage1_rb, args.stage2_carry_transitions)\n",
+        new="    carried = 0\n",
+        tests=(CARRY + "test_a_real_hand_over_carries_the_newest_stage1_transitions",),
+    ),
+    Mutation(
+        "M56",
+        "the RGB carry leaves the final frames behind",
+        old="        self.final_rgb[: len(ended)] = source.final_rgb[from_entry].to(self.storage)\n",
+        new="",
+        tests=(RGB + "test_carried_frames_keep_their_next_frames_final_frames_and_windows",),
         scripts=RGB_ONLY,
     ),
 ]

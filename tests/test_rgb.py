@@ -126,6 +126,31 @@ def test_ring_wraparound_keeps_windows_and_final_frames_valid():
     assert rb.final_capacity == 5 + 4  # capacity / episode_len + 2 N: never overwritten while in use
 
 
+def test_carried_frames_keep_their_next_frames_final_frames_and_windows():
+    source = make_buffer(capacity=100, num_envs=2, episode_len=4)
+    expected_next = fill(source, episodes_per_env=5, num_envs=2, episode_len=4)
+    ids = torch.tensor([10, 11])
+
+    def step(values, episode_step, buffer):
+        buffer.add(frames_of(values), frames_of(values), torch.zeros(2, ACT_DIM), torch.tensor(values, dtype=torch.float32),
+                   torch.zeros(2), torch.tensor([False, False]), ids, torch.tensor([episode_step] * 2))  # fmt: skip
+
+    step([50, 150], 0, source)
+    step([51, 151], 1, source)  # episode 5 goes on across the hand-over
+    expected_next.update({50: 51, 150: 151, 51: 52, 151: 152})
+    rb = make_buffer(capacity=30, num_envs=2, episode_len=4)
+    assert rb.copy_newest(source, 15) == 14  # whole env steps: the last 7 of each env
+    assert rb.size == 12 and rb.final_pos.item() == 2 * 2  # episodes 3 and 4 ended in the carried steps
+    step([52, 152], 2, rb)  # stage 2's first step gives the newest carried step its o_{t+1}
+    batch = rb.sample(400, 3)
+    assert set(batch.rewards.long().tolist()) == {33, 40, 41, 42, 43, 50, 51, 133, 140, 141, 142, 143, 150, 151}
+    for reward, window, next_value in zip(batch.rewards.long().tolist(), names(batch.windows), names(batch.next_obs)):
+        assert next_value == expected_next[reward]  # 33 -> 39 and 43 -> 49: final frames carried too
+        episode_base, episode_step = reward - reward % 10, reward % 10
+        first = 3 if episode_base % 100 == 30 else 0  # only episode 3's last step was carried: it pads
+        assert window == [episode_base + max(episode_step - k, first) for k in (2, 1, 0)]
+
+
 def test_buffer_state_round_trips_and_a_buffer_of_another_size_is_refused():
     rb = make_buffer(capacity=40, num_envs=2, episode_len=4)
     fill(rb, episodes_per_env=3, num_envs=2, episode_len=4)

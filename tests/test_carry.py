@@ -1,0 +1,92 @@
+"""--stage2-carry-transitions: the stage-2 buffer starts with the newest stage-1 transitions. The copy keeps
+them in order, never joins episodes, and lets the episodes that go on across the hand-over keep their windows;
+a real run carries exactly the newest stage-1 transitions; a resume that would need a buffer it lacks is refused.
+Run on every script of conftest.SCRIPTS (the RGB script's buffer is in tests/test_rgb.py)."""
+
+import os
+
+import pytest
+import torch
+
+from tests.conftest import SCRIPTS, load_checkpoint_file, run_script
+from tests.test_mechanisms import check_windows, fill_buffer
+
+FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")
+
+
+def test_copy_newest_takes_the_newest_whole_steps_in_order(script):
+    source = fill_buffer(script, capacity=1000, episode_lengths=[5, 7], steps=40)  # 80 transitions
+    newest = (source.pos - 24 + torch.arange(24)) % source.capacity
+    rb = script.ReplayBuffer(30, 3, 1, num_envs=2, device=torch.device("cpu"))
+    assert rb.copy_newest(source, 25) == 24  # whole env steps only: env j stays in slots j mod N
+    assert rb.size == 24 and rb.pos == 24
+    for k in FIELDS:
+        assert torch.equal(getattr(rb, k)[:24], getattr(source, k)[newest]), k
+    assert torch.equal(rb.obs[:24:2, 0], torch.zeros(12)) and torch.equal(rb.obs[1:24:2, 0], torch.ones(12))
+    assert script.ReplayBuffer(30, 3, 1, 2, torch.device("cpu")).copy_newest(source, 0) == 0
+    small = script.ReplayBuffer(10, 3, 1, 2, torch.device("cpu"))
+    assert small.copy_newest(source, 1000) == 10 and small.size == 10 and small.pos == 0  # full: the ring goes on
+    assert script.ReplayBuffer(300, 3, 1, 2, torch.device("cpu")).copy_newest(source, 1000) == 80  # all it has
+
+
+def test_carried_windows_never_cross_episodes_and_continue_into_stage2(script):
+    source = fill_buffer(script, capacity=1000, episode_lengths=[5, 7], steps=40)
+    rb = script.ReplayBuffer(60, 3, 1, num_envs=2, device=torch.device("cpu"))
+    rb.copy_newest(source, 20)  # the last 10 steps of each env
+    oldest = {env: rb.obs[env::2, 2][rb.obs[env::2, 1] == rb.obs[env, 1]].min().item() for env in (0, 1)}
+    for b, steps in enumerate(check_windows(rb, torch.arange(rb.size), context_len=4)):
+        s, env, episode = int(steps[-1]), b % 2, rb.obs[b, 1].item()
+        # the earliest surviving observation of the episode pads a window whose start was not carried
+        floor = oldest[env] if episode == rb.obs[env, 1].item() else 0
+        assert steps == [max(s - k, floor) for k in (3, 2, 1, 0)]
+    assert oldest == {0: 0, 1: 2}  # env 1's oldest carried episode lost its first two steps
+    # The same episodes go on in stage 2 (one more step each): their windows reach back into the carried steps.
+    last_ids, last_steps = source.episode_ids[source.pos - 2 : source.pos], source.episode_steps[source.pos - 2 : source.pos]
+    assert last_steps.tolist() == [4, 4]
+    obs = torch.stack([torch.arange(2).float(), last_ids.float(), (last_steps + 1).float()], 1)
+    rb.add(
+        obs, obs + torch.tensor([0.0, 0.0, 1.0]), torch.zeros(2, 1), torch.zeros(2), torch.zeros(2), last_ids, last_steps + 1
+    )
+    assert list(check_windows(rb, torch.tensor([20, 21]), context_len=4)) == [[2, 3, 4, 5], [2, 3, 4, 5]]
+
+
+def test_a_real_hand_over_carries_the_newest_stage1_transitions(script, spec, tmp_path, monkeypatch, capsys):
+    if spec["gym_env"] is None:
+        pytest.skip("needs a gymnasium env (the RGB script's runs are in tests/test_rgb.py)")
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "100", "--save-buffers",
+            "--buffer-size", "1000", "--stage2-buffer-size", "1000", "--stage2-carry-transitions", "120", *spec["tiny"]]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    out = capsys.readouterr().out
+    assert code == 0 and "stage-2 buffer starts with the newest 120 stage-1 transitions" in out, out
+    stage1 = load_checkpoint_file(run_dir, "stage1")["buffers"]["replay"]
+    final = load_checkpoint_file(run_dir, "final")["buffers"]["replay"]
+    assert stage1["size"] == 300 and final["size"] == 120 + 100
+    newest = torch.arange(180, 300)
+    for k in FIELDS:
+        assert torch.equal(final[k][:120], stage1[k][newest]), k
+    # stage 2's own transitions follow, and the episode running at the switch keeps its id across it
+    ids, steps = final["episode_ids"], final["episode_steps"]
+    assert (ids[120] == ids[119] and steps[120] == steps[119] + 1) or steps[120] == 0
+
+    # From a stage-1 checkpoint: the carry needs its buffer.
+    path = os.path.join(run_dir, "checkpoints", "stage1.pt")
+    state = torch.load(path, weights_only=True)
+    state.pop("buffers")
+    stripped = os.path.join(run_dir, "checkpoints", "no_buffers.pt")
+    torch.save(state, stripped)
+    code, _ = run_script(script, ["--checkpoint", stripped], tmp_path, monkeypatch)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--stage2-carry-transitions needs the stage-1 replay buffer" in err[0], err
+    code, resumed = run_script(script, ["--checkpoint", path], tmp_path, monkeypatch)
+    assert code == 0 and "newest 120 stage-1 transitions" in capsys.readouterr().out
+    carried = load_checkpoint_file(resumed, "final")["buffers"]["replay"]
+    for k in FIELDS:
+        assert torch.equal(carried[k][:120], stage1[k][newest]), k
+
+
+def test_carrying_more_than_the_stage2_buffer_holds_is_refused(script, spec, tmp_path, monkeypatch, capsys):
+    env = spec["gym_env"] or spec["maniskill_env"]
+    code, _ = run_script(script, ["--env-id", env, "--stage2-buffer-size", "500", "--stage2-carry-transitions", "501"],
+                         tmp_path, monkeypatch)  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "is more than --stage2-buffer-size 500 holds" in err[0], err
