@@ -9,8 +9,8 @@ each repetition, so that the noise of shared cores hits all of them alike.
     python benchmarks/sps.py --algo sac --repeats 3                   # sac_accel_state.py against bare SAC
     python benchmarks/sps.py --algo lstm --repeats 3                  # td3_accel_lstm_pomdp.py, bare LSTM TD3
     ACCEL_SCRIPT=/path/to/td3_accel_mlp.py python benchmarks/sps.py   # measure another copy
-    python benchmarks/sps.py --anchor-from runs/RUN/checkpoints/final.pt  # stage 2 from a stage-1 checkpoint,
-                                                                         # with and without --stage2-anchor-steps
+    python benchmarks/sps.py --stage2-from runs/RUN/checkpoints/final.pt  # stage 2 from a stage-1 checkpoint:
+                                  # plain, with the BC anchor, and (with --carry N) N carried stage-1 transitions
 
 Measured (see README, "Speed") with OMP_NUM_THREADS=1 taskset -c 1 on the 2-core CI machine.
 """
@@ -388,13 +388,14 @@ def accel_cmd(steps: int, stage: int, bc_epochs: int, algo: str = "td3") -> list
     return [sys.executable, script, *common, "--stage1-steps", "0", "--stage2-steps", str(steps)]
 
 
-def resumed_stage2_cmd(steps: int, checkpoint: str, anchor: bool, algo: str = "td3") -> list[str]:
-    """Stage 2 after a real hand-over, from a stage-1 checkpoint (the BC anchor needs the accelerator), with the
-    anchor acting over all of it or off. No warm-up: the pretrained transformer updates from its first batch."""
+def resumed_stage2_cmd(steps: int, checkpoint: str, flags: list[str], algo: str = "td3") -> list[str]:
+    """Stage 2 after a real hand-over, from a stage-1 checkpoint (the BC anchor needs the accelerator, the carry
+    the checkpoint's buffer), with the variant's flags. No warm-up: the pretrained transformer updates from its
+    first batch."""
     cmd = [sys.executable, script_of(algo), "--checkpoint", os.path.abspath(checkpoint), "--stage2-steps", str(steps),
            "--eval-frequency", "1000000000", "--dense-eval-steps", "0", "--checkpoint-frequency", "1000000000",
            "--eval-episodes", "1", "--num-eval-envs", "1", "--exp-name", "bench"]  # fmt: skip
-    return cmd + (["--stage2-anchor-steps", "1000000000"] if anchor else [])
+    return cmd + flags
 
 
 def bare_cmd(steps: int, kind: str, algo: str = "td3") -> list[str]:
@@ -410,8 +411,10 @@ def main():
     p.add_argument("--steps", type=int)
     p.add_argument("--stage1-lengths", type=int, nargs=2, default=[2000, 5000])
     p.add_argument("--stage2-lengths", type=int, nargs=2, default=[1500, 3000])
-    p.add_argument("--anchor-from", metavar="CHECKPOINT", help="only: stage 2 from this stage-1 checkpoint, with and "
-                   "without the BC anchor (--stage2-anchor-steps)")  # fmt: skip
+    p.add_argument("--stage2-from", metavar="CHECKPOINT", help="only: stage 2 from this stage-1 checkpoint, plain "
+                   "and with the BC anchor acting throughout (--stage2-anchor-steps)")  # fmt: skip
+    p.add_argument("--carry", type=int, default=0, metavar="N", help="with --stage2-from (a checkpoint written with "
+                   "--save-buffers): also stage 2 with --stage2-carry-transitions N")  # fmt: skip
     a = p.parse_args()
     if a.bare:
         {"td3": bare_td3, "sac": bare_sac, "lstm": bare_td3_lstm}[a.algo](a.steps, a.bare)
@@ -426,10 +429,13 @@ def main():
         f"bare transformer {name}": (lambda n: bare_cmd(n, "transformer", algo), a.stage2_lengths),
         "stage 2": (lambda n: accel_cmd(n, 2, 0, algo), a.stage2_lengths),
     }
-    if a.anchor_from:
+    if a.stage2_from:
+        variants = {"stage 2 after the switch": [], "stage 2 with the BC anchor": ["--stage2-anchor-steps", "1000000000"]}
+        if a.carry:
+            variants[f"stage 2, {a.carry} carried"] = ["--stage2-carry-transitions", str(a.carry)]
         configs = {
-            "stage 2 after the switch": (lambda n: resumed_stage2_cmd(n, a.anchor_from, False, algo), a.stage2_lengths),
-            "stage 2 with the BC anchor": (lambda n: resumed_stage2_cmd(n, a.anchor_from, True, algo), a.stage2_lengths),
+            label: (lambda n, flags=flags: resumed_stage2_cmd(n, a.stage2_from, flags, algo), a.stage2_lengths)
+            for label, flags in variants.items()
         }
     results = {label: [] for label in configs}
     for rep in range(a.repeats):
@@ -441,10 +447,10 @@ def main():
     med = {k: float(np.median(v)) for k, v in results.items()}
     for k, v in med.items():
         print(f"  {k:28s} {v:7.1f}   (runs: {', '.join(f'{x:.1f}' for x in results[k])})")
-    if a.anchor_from:
-        print(
-            f"  anchor / no anchor               = {med['stage 2 with the BC anchor'] / med['stage 2 after the switch']:.3f}"
-        )
+    if a.stage2_from:
+        plain = med.pop("stage 2 after the switch")
+        for label, value in med.items():
+            print(f"  {label[8:]:>28s} / plain = {value / plain:.3f}")
         return
     print(f"  stage 1 (bc 1) / {bare:15s} = {med['stage 1, --bc-epochs 1'] / med[bare]:.3f}")
     print(f"  stage 1 (bc 20) / {bare:14s} = {med['stage 1, default BC (20)'] / med[bare]:.3f}")
