@@ -27,6 +27,9 @@ Choices, in short (docs/method.md has the reasons and measurements):
   `switch_patience` evaluations, Keras EarlyStopping's rule).
 - Stage 2 keeps the critics, their targets and Adam state; the transformer gets a fresh Adam
   at `stage2_actor_lr` (3e-5, measured to shrink the hand-over dip).
+- The stage-2 buffer starts with the newest stage-1 transitions (`stage2_carry_transitions`, half of
+  it by default), so the critics keep the data they were fit to: measured on HalfCheetah-v4 (TD3) to
+  remove the hand-over dip; 0 gives the paper's empty buffer.
 - Actions live in [-1, 1]; time-limit truncation is bootstrapped through.
 - Checkpoints hold state dicts only and are written atomically. SIGINT and SIGTERM are
   handled at the next safe point (between env steps, after a BC round): the run saves
@@ -194,11 +197,11 @@ class Args:
     on HalfCheetah-v4 it held the transformer while it acted, and the dip came when it ended (README)"""
     stage2_anchor_alpha: float = 2.5
     """TD3+BC's alpha for the anchor: at lambda_t 1 the loss is TD3+BC's, alpha / mean|Q| * Q against the MSE"""
-    stage2_carry_transitions: int = 0
+    stage2_carry_transitions: Optional[int] = None
     """stage-1 transitions, the newest, copied into the stage-2 replay buffer at the hand-over, so the critics
-    keep training on the data they were fit to while the transformer's own arrives (0: an empty buffer, the
-    paper's stage 2; at most stage2_buffer_size). A stage-1 checkpoint resumed at its budget must hold its
-    buffer (--save-buffers)"""
+    keep training on the data they were fit to while the transformer's own arrives (default: half of
+    stage2_buffer_size; 0: an empty buffer, the paper's stage 2). Measured on HalfCheetah-v4 to remove the
+    hand-over dip (README). Stage-1 checkpoints hold these transitions, so stage 2 can start from them"""
 
     # --- checkpoints ---
     checkpoint: Optional[str] = None
@@ -392,6 +395,8 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
                 values[name] = value
         if "num_eval_envs" not in given and family == "gymnasium":
             values["num_eval_envs"] = values["eval_episodes"]
+    if values["stage2_carry_transitions"] is None:  # also for checkpoints written before the flag existed
+        values["stage2_carry_transitions"] = values["stage2_buffer_size"] // 2
     args = Args(**values)
     validate(args)
     return args, family
@@ -822,6 +827,13 @@ class ReplayBuffer:
             getattr(self, k)[:count] = getattr(source, k)[slots]
         self.pos, self.size = count % self.capacity, count
         return count
+
+    def newest(self, count: int) -> ReplayBuffer:
+        """A buffer of just the newest `count` transitions: what a stage-1 checkpoint keeps for the carry."""
+        size = max(min(count, self.size) // self.num_envs * self.num_envs, self.num_envs)
+        newest = ReplayBuffer(size, self.obs.shape[1], self.actions.shape[1], self.num_envs, self.device)
+        newest.copy_newest(self, count)
+        return newest
 
     def state_dict(self) -> dict:
         keys = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")
@@ -1417,9 +1429,14 @@ def write_checkpoint(s: Session, name: str) -> str:
     }
     if s.args.save_buffers:
         state["buffers"] = {"replay": s.rb.state_dict(), "stage": s.run.stage}
+    elif s.run.stage == 1 and s.args.stage2_carry_transitions > 0 and s.rb.size > 0:
+        # What the hand-over would carry into stage 2, so that stage 2 can start from this checkpoint.
+        state["carry"] = s.rb.newest(s.args.stage2_carry_transitions).state_dict()
     path = os.path.join(s.run_dir, "checkpoints", f"{name}.pt")
     save_checkpoint(path, state)
     extra = f" (with replay buffer, {s.rb.nbytes() / 2**20:.1f} MiB)" if s.args.save_buffers else ""
+    if "carry" in state:
+        extra = f" (with the newest {int(state['carry']['actions'].shape[0])} stage-1 transitions for the carry)"
     print(f"  checkpoint: {path}{extra}")
     return path
 
@@ -1502,8 +1519,8 @@ def run_stage1(s: Session) -> str:
 # The hand-over (Alg. 2, line 1)
 # ---------------------------------------------------------------------------------------
 def hand_over(s: Session, reason: str) -> None:
-    """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new,
-    small replay buffer; the accelerator's actor is dropped."""
+    """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new
+    replay buffer that starts with the newest stage-1 transitions; the accelerator's actor is dropped."""
     run, args = s.run, s.args
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
     from_scratch = run.global_step == 0
@@ -1754,22 +1771,26 @@ def train(argv: list[str]) -> None:
     # A stage-1 checkpoint at (or past) the stage-1 budget goes straight to the hand-over: no stage-1 buffer to refill.
     mid_stage = checkpoint is not None and not (run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps))
     saved = checkpoint.get("buffers") if checkpoint is not None else None
-    # ... unless that hand-over carries stage-1 transitions into stage 2: then they must be in the checkpoint.
+    # ... unless that hand-over carries stage-1 transitions into stage 2: the saved buffer, or the newest
+    # transitions that stage-1 checkpoints hold for the carry.
     carries = checkpoint is not None and run.stage == 1 and not mid_stage and args.stage2_carry_transitions > 0
-    if carries and (saved is None or saved["stage"] != 1):
-        raise UsageError(
-            f"--stage2-carry-transitions needs the stage-1 replay buffer, and {args.checkpoint} holds none "
-            "(write it with --save-buffers)"
-        )
     loaded = False
     if (mid_stage or carries) and saved is not None and saved["stage"] == run.stage:
         try:
             rb.load_state_dict(saved["replay"])
             loaded = True
         except ValueError as e:
-            if carries:
-                raise UsageError(f"--stage2-carry-transitions: {e} (--buffer-size changed)") from None
-            print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
+            if not carries:
+                print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
+    if carries and not loaded:
+        if "carry" not in checkpoint:
+            raise UsageError(
+                f"--stage2-carry-transitions {args.stage2_carry_transitions}: {args.checkpoint} holds no stage-1 "
+                "transitions (written before the carry existed); pass --stage2-carry-transitions 0 to start stage 2 "
+                "with an empty buffer"
+            )
+        rb = ReplayBuffer(len(checkpoint["carry"]["actions"]), obs_dim, act_dim, N, device)
+        rb.load_state_dict(checkpoint["carry"])
     if mid_stage and not loaded:
         # The first updates on a few hundred fresh transitions would overfit them.
         min_fill = min(rb.capacity, max(learning_starts, 10 * batch_size))

@@ -411,8 +411,8 @@ def main():
     p.add_argument("--steps", type=int)
     p.add_argument("--stage1-lengths", type=int, nargs=2, default=[2000, 5000])
     p.add_argument("--stage2-lengths", type=int, nargs=2, default=[1500, 3000])
-    p.add_argument("--stage2-from", metavar="CHECKPOINT", help="only: stage 2 from this stage-1 checkpoint, plain "
-                   "and with the BC anchor acting throughout (--stage2-anchor-steps)")  # fmt: skip
+    p.add_argument("--stage2-from", metavar="CHECKPOINT", help="only: stage 2 from this stage-1 checkpoint with an "
+                   "empty buffer, plain and with the BC anchor acting throughout (--stage2-anchor-steps)")  # fmt: skip
     p.add_argument("--carry", type=int, default=0, metavar="N", help="with --stage2-from (a checkpoint written with "
                    "--save-buffers): also stage 2 with --stage2-carry-transitions N")  # fmt: skip
     a = p.parse_args()
@@ -430,7 +430,11 @@ def main():
         "stage 2": (lambda n: accel_cmd(n, 2, 0, algo), a.stage2_lengths),
     }
     if a.stage2_from:
-        variants = {"stage 2 after the switch": [], "stage 2 with the BC anchor": ["--stage2-anchor-steps", "1000000000"]}
+        empty = ["--stage2-carry-transitions", "0"]
+        variants = {
+            "stage 2 after the switch": empty,
+            "stage 2 with the BC anchor": empty + ["--stage2-anchor-steps", "1000000000"],
+        }
         if a.carry:
             variants[f"stage 2, {a.carry} carried"] = ["--stage2-carry-transitions", str(a.carry)]
         configs = {

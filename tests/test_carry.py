@@ -1,6 +1,7 @@
-"""--stage2-carry-transitions: the stage-2 buffer starts with the newest stage-1 transitions. The copy keeps
-them in order, never joins episodes, and lets the episodes that go on across the hand-over keep their windows;
-a real run carries exactly the newest stage-1 transitions; a resume that would need a buffer it lacks is refused.
+"""--stage2-carry-transitions: the stage-2 buffer starts with the newest stage-1 transitions (by default half of
+it). The copy keeps them in order, never joins episodes, and lets the episodes that go on across the hand-over keep
+their windows; a real run carries exactly the newest stage-1 transitions, stage-1 checkpoints hold them, and a
+checkpoint that holds none is refused with one line.
 Run on every script of conftest.SCRIPTS (the RGB script's buffer is in tests/test_rgb.py)."""
 
 import os
@@ -68,20 +69,51 @@ def test_a_real_hand_over_carries_the_newest_stage1_transitions(script, spec, tm
     ids, steps = final["episode_ids"], final["episode_steps"]
     assert (ids[120] == ids[119] and steps[120] == steps[119] + 1) or steps[120] == 0
 
-    # From a stage-1 checkpoint: the carry needs its buffer.
+    # Stage 2 from the stage-1 checkpoint carries the same transitions from its saved buffer ...
     path = os.path.join(run_dir, "checkpoints", "stage1.pt")
+    code, resumed = run_script(script, ["--checkpoint", path, "--stage2-steps", "20"], tmp_path, monkeypatch)
+    assert code == 0 and "newest 120 stage-1 transitions" in capsys.readouterr().out
+    carried = load_checkpoint_file(resumed, "final")["buffers"]["replay"]
+    for k in FIELDS:
+        assert torch.equal(carried[k][:120], stage1[k][newest]), k
+    # ... and a checkpoint that holds neither its buffer nor the carry's transitions (an older version's) is refused.
     state = torch.load(path, weights_only=True)
     state.pop("buffers")
     stripped = os.path.join(run_dir, "checkpoints", "no_buffers.pt")
     torch.save(state, stripped)
     code, _ = run_script(script, ["--checkpoint", stripped], tmp_path, monkeypatch)
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "--stage2-carry-transitions needs the stage-1 replay buffer" in err[0], err
-    code, resumed = run_script(script, ["--checkpoint", path], tmp_path, monkeypatch)
+    assert code == 2 and len(err) == 1 and "holds no stage-1 transitions" in err[0], err
+    assert "pass --stage2-carry-transitions 0" in err[0]
+
+
+def test_stage1_checkpoints_hold_the_newest_transitions_for_the_carry(script, spec, tmp_path, monkeypatch, capsys):
+    if spec["gym_env"] is None:
+        pytest.skip("needs a gymnasium env (the RGB script's runs are in tests/test_rgb.py)")
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "0", "--stage2-carry-transitions",
+            "120", *spec["tiny"]]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    out = capsys.readouterr().out
+    assert code == 0 and "with the newest 120 stage-1 transitions for the carry" in out, out
+    saved = load_checkpoint_file(run_dir, "final")
+    assert "buffers" not in saved and saved["carry"]["size"] == 120
+    # One env, 200-step Pendulum episodes: global steps 180-299 are steps 180-199 of episode 0 and 0-99 of 1.
+    ids, steps = saved["carry"]["episode_ids"].tolist(), saved["carry"]["episode_steps"].tolist()
+    assert list(zip(ids, steps)) == [(0, k) for k in range(180, 200)] + [(1, k) for k in range(100)]
+    path = os.path.join(run_dir, "checkpoints", "final.pt")
+    code, resumed = run_script(script, ["--checkpoint", path, "--stage2-steps", "20", "--save-buffers"], tmp_path, monkeypatch)
     assert code == 0 and "newest 120 stage-1 transitions" in capsys.readouterr().out
     carried = load_checkpoint_file(resumed, "final")["buffers"]["replay"]
     for k in FIELDS:
-        assert torch.equal(carried[k][:120], stage1[k][newest]), k
+        assert torch.equal(carried[k][:120], saved["carry"][k][:120]), k
+
+
+def test_the_default_carries_half_the_stage2_buffer_and_zero_turns_it_off(script, spec):
+    env = spec["gym_env"] or spec["maniskill_env"]
+    for argv, carried in [([], 50), (["--stage2-carry-transitions", "0"], 0), (["--stage2-carry-transitions", "7"], 7)]:
+        argv = ["--env-id", env, "--stage2-buffer-size", "100", "--stage2-batch-size", "32", *argv]
+        args, _ = script.resolve_args(script.parse_args(argv), script.explicit_flags(argv), None, False)
+        assert args.stage2_carry_transitions == carried
 
 
 def test_carrying_more_than_the_stage2_buffer_holds_is_refused(script, spec, tmp_path, monkeypatch, capsys):
