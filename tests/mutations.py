@@ -609,6 +609,20 @@ MUTATIONS = [
         tests=(CARRY + "test_a_real_hand_over_carries_the_newest_stage1_transitions",),
     ),
     Mutation(
+        "M57",
+        "stage 2 from a stage-1 checkpoint ignores the transitions it holds for the carry",
+        old='        rb.load_state_dict(checkpoint["carry"])\n',
+        new="",
+        tests=(CARRY + "test_stage1_checkpoints_hold_the_newest_transitions_for_the_carry",),
+    ),
+    Mutation(
+        "M58",
+        "the default carries nothing",
+        old='        values["stage2_carry_transitions"] = values["stage2_buffer_size"] // 2\n',
+        new='        values["stage2_carry_transitions"] = 0\n',
+        tests=(CARRY + "test_the_default_carries_half_the_stage2_buffer_and_zero_turns_it_off",),
+    ),
+    Mutation(
         "M56",
         "the RGB carry leaves the final frames behind",
         old="        self.final_rgb[: len(ended)] = source.final_rgb[from_entry].to(self.storage)\n",

@@ -401,10 +401,16 @@ def test_anchor_pulls_the_transformer_toward_the_frozen_accelerator_and_moves_no
 
 def test_stage2_from_the_rgb_stage1_checkpoint_and_evaluate(rgb_run, tmp_path, monkeypatch, capsys):
     stage1 = os.path.join(rgb_run["run_dir"], "checkpoints", "stage1.pt")
-    code, run_dir = run_script(rgb, ["--checkpoint", stage1, "--stage2-steps", "50"], tmp_path, monkeypatch)
-    assert code == 0
+    assert "stage-2 buffer starts with the newest 250 stage-1 transitions" in rgb_run["out"]  # the in-run carry
+    capsys.readouterr()
+    code, run_dir = run_script(rgb, ["--checkpoint", stage1, "--stage2-steps", "50", "--save-buffers"], tmp_path, monkeypatch)
+    assert code == 0 and "stage-2 buffer starts with the newest 250 stage-1 transitions" in capsys.readouterr().out
     final = load_checkpoint_file(run_dir, "final")
     assert final["run"]["global_step"] == 300 and final["run"]["switch_step"] == 250
+    # The default carry (half of the 500-slot stage-2 buffer) came from the checkpoint's own share of stage 1.
+    carry = load_checkpoint_file(rgb_run["run_dir"], "stage1")["carry"]
+    for k in ("rgb", "state", "rewards", "episode_ids", "episode_steps", "dones"):
+        assert torch.equal(final["buffers"]["replay"][k][:250], carry[k][:250]), k
     saved = load_checkpoint_file(rgb_run["run_dir"], "stage1")["learner"]
     assert any(not torch.equal(saved["encoder"][k], final["learner"]["encoder"][k]) for k in saved["encoder"])
     capsys.readouterr()
