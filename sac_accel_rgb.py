@@ -1989,26 +1989,25 @@ def train(argv: list[str]) -> None:
     # A stage-1 checkpoint at (or past) the stage-1 budget goes straight to the hand-over: no stage-1 buffer to refill.
     mid_stage = checkpoint is not None and not (run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps))
     saved = checkpoint.get("buffers") if checkpoint is not None else None
-    # ... unless that hand-over carries stage-1 transitions into stage 2: the saved buffer, or the newest
-    # transitions that stage-1 checkpoints hold for the carry.
-    carries = checkpoint is not None and run.stage == 1 and not mid_stage and args.stage2_carry_transitions > 0
     loaded = False
-    if (mid_stage or carries) and saved is not None and saved["stage"] == run.stage:
+    if mid_stage and saved is not None and saved["stage"] == run.stage:
         try:
             rb.load_state_dict(saved["replay"])
             loaded = True
         except ValueError as e:
-            if not carries:
-                print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
-    if carries and not loaded:
-        if "carry" not in checkpoint:
+            print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
+    # ... unless that hand-over carries stage-1 transitions into stage 2. It only reads them, so the buffer takes
+    # the size of what the checkpoint holds: its saved stage-1 buffer, or the newest transitions kept for the carry.
+    if checkpoint is not None and run.stage == 1 and not mid_stage and args.stage2_carry_transitions > 0:
+        source = saved["replay"] if saved is not None and saved["stage"] == 1 else checkpoint.get("carry")
+        if source is None:
             raise UsageError(
                 f"--stage2-carry-transitions {args.stage2_carry_transitions}: {args.checkpoint} holds no stage-1 "
                 "transitions (written before the carry existed); pass --stage2-carry-transitions 0 to start stage 2 "
                 "with an empty buffer"
             )
-        rb = make_replay_buffer(len(checkpoint["carry"]["actions"]), envs, device)
-        rb.load_state_dict(checkpoint["carry"])
+        rb = make_replay_buffer(len(source["actions"]), envs, device)
+        rb.load_state_dict(source)
     if mid_stage and not loaded:
         # The first updates on a few hundred fresh transitions would overfit them.
         min_fill = min(rb.capacity, max(learning_starts, 10 * batch_size))

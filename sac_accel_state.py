@@ -880,6 +880,8 @@ class ReplayBuffer:
             next_windows = torch.cat([windows[:, 1:], next_obs[:, None]], 1)
         return Batch(obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
 
+    KEYS = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")
+
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
         """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how
         many were copied (whole env steps). Episode ids and steps come along, and the copy keeps each env's
@@ -887,7 +889,7 @@ class ReplayBuffer:
         transitions the same episodes add next."""
         count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
-        for k in ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps"):
+        for k in self.KEYS:
             getattr(self, k)[:count] = getattr(source, k)[slots]
         self.pos, self.size = count % self.capacity, count
         return count
@@ -900,8 +902,7 @@ class ReplayBuffer:
         return newest
 
     def state_dict(self) -> dict:
-        keys = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")
-        return {**{k: getattr(self, k) for k in keys}, "pos": self.pos, "size": self.size}
+        return {**{k: getattr(self, k) for k in self.KEYS}, "pos": self.pos, "size": self.size}
 
     def load_state_dict(self, state: dict) -> None:
         if state["obs"].shape != self.obs.shape:
@@ -1847,26 +1848,25 @@ def train(argv: list[str]) -> None:
     # A stage-1 checkpoint at (or past) the stage-1 budget goes straight to the hand-over: no stage-1 buffer to refill.
     mid_stage = checkpoint is not None and not (run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps))
     saved = checkpoint.get("buffers") if checkpoint is not None else None
-    # ... unless that hand-over carries stage-1 transitions into stage 2: the saved buffer, or the newest
-    # transitions that stage-1 checkpoints hold for the carry.
-    carries = checkpoint is not None and run.stage == 1 and not mid_stage and args.stage2_carry_transitions > 0
     loaded = False
-    if (mid_stage or carries) and saved is not None and saved["stage"] == run.stage:
+    if mid_stage and saved is not None and saved["stage"] == run.stage:
         try:
             rb.load_state_dict(saved["replay"])
             loaded = True
         except ValueError as e:
-            if not carries:
-                print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
-    if carries and not loaded:
-        if "carry" not in checkpoint:
+            print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
+    # ... unless that hand-over carries stage-1 transitions into stage 2. It only reads them, so the buffer takes
+    # the size of what the checkpoint holds: its saved stage-1 buffer, or the newest transitions kept for the carry.
+    if checkpoint is not None and run.stage == 1 and not mid_stage and args.stage2_carry_transitions > 0:
+        source = saved["replay"] if saved is not None and saved["stage"] == 1 else checkpoint.get("carry")
+        if source is None:
             raise UsageError(
                 f"--stage2-carry-transitions {args.stage2_carry_transitions}: {args.checkpoint} holds no stage-1 "
                 "transitions (written before the carry existed); pass --stage2-carry-transitions 0 to start stage 2 "
                 "with an empty buffer"
             )
-        rb = ReplayBuffer(len(checkpoint["carry"]["actions"]), obs_dim, act_dim, N, device)
-        rb.load_state_dict(checkpoint["carry"])
+        rb = ReplayBuffer(len(source["actions"]), obs_dim, act_dim, N, device)
+        rb.load_state_dict(source)
     if mid_stage and not loaded:
         # The first updates on a few hundred fresh transitions would overfit them.
         min_fill = min(rb.capacity, max(learning_starts, 10 * batch_size))

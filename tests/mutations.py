@@ -594,11 +594,9 @@ MUTATIONS = [
     Mutation(
         "M54",
         "the carry drops the episode ids, so carried windows join episodes",
-        old='        for k in ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps"):\n'
-        "            getattr(self, k)[:count] = getattr(source, k)[slots]",
-        new='        for k in ("obs", "next_obs", "actions", "rewards", "terminations", "episode_steps"):\n'
-        "            getattr(self, k)[:count] = getattr(source, k)[slots]\n"
-        "        self.episode_ids[:count] = 0",
+        old="        for k in self.KEYS:\n            getattr(self, k)[:count] = getattr(source, k)[slots]\n",
+        new="        for k in self.KEYS:\n            getattr(self, k)[:count] = getattr(source, k)[slots]\n"
+        "        self.episode_ids[:count] = 0\n",
         tests=(CARRY + "test_carried_windows_never_cross_episodes_and_continue_into_stage2",),
     ),
     Mutation(
@@ -611,8 +609,8 @@ MUTATIONS = [
     Mutation(
         "M57",
         "stage 2 from a stage-1 checkpoint ignores the transitions it holds for the carry",
-        old='        rb.load_state_dict(checkpoint["carry"])\n',
-        new="",
+        old='else checkpoint.get("carry")\n',
+        new="else None\n",
         tests=(CARRY + "test_stage1_checkpoints_hold_the_newest_transitions_for_the_carry",),
     ),
     Mutation(
