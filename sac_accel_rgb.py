@@ -1942,7 +1942,11 @@ def train(argv: list[str]) -> None:
         f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
         f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}"
         + (f", BC anchor over {args.stage2_anchor_steps} steps" if args.stage2_anchor_steps else "")
-        + (f", {args.stage2_carry_transitions} stage-1 transitions carried" if args.stage2_carry_transitions else ""),
+        + (
+            f", carries up to {args.stage2_carry_transitions} stage-1 transitions"
+            if args.stage2_carry_transitions and args.stage1_steps > 0
+            else ""
+        ),
         flush=True,
     )
     show_mujoco_warnings_once()

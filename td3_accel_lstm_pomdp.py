@@ -841,10 +841,16 @@ class QNetwork(nn.Module):
             nn.Linear(hidden_dim, 1),
         )
 
-    def forward(self, windows: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def features(self, windows: torch.Tensor) -> torch.Tensor:
         if windows.dim() == 2:
             windows = windows[:, None]
-        return self.net(torch.cat([self.lstm(windows)[0][:, -1], actions], 1)).squeeze(1)
+        return self.lstm(windows)[0][:, -1]
+
+    def value(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([features, actions], 1)).squeeze(1)
+
+    def forward(self, windows: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.value(self.features(windows), actions)
 
 
 class TransformerActor(nn.Module):
@@ -1235,7 +1241,12 @@ def td3_actor_update(
 ) -> dict:
     # Alg. 1 lines 17-18 / Alg. 2 lines 10-11: deterministic policy gradient through Q1.
     actions = actor(actor_input)
-    q = learner.qf1(batch.windows, actions)
+    # The critic's window encoding does not depend on the actor: encoded without a graph, the backward pass skips
+    # the critic LSTM (whose parameter gradients the critic update would discard anyway); the actor's gradient is
+    # the same.
+    with torch.no_grad():
+        critic_features = learner.qf1.features(batch.windows)
+    q = learner.qf1.value(critic_features, actions)
     actor_loss = -q.mean()
     stats = {}
     if anchor > 0:
@@ -1920,7 +1931,11 @@ def train(argv: list[str]) -> None:
         f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
         f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}"
         + (f", BC anchor over {args.stage2_anchor_steps} steps" if args.stage2_anchor_steps else "")
-        + (f", {args.stage2_carry_transitions} stage-1 transitions carried" if args.stage2_carry_transitions else ""),
+        + (
+            f", carries up to {args.stage2_carry_transitions} stage-1 transitions"
+            if args.stage2_carry_transitions and args.stage1_steps > 0
+            else ""
+        ),
         flush=True,
     )
     show_mujoco_warnings_once()
