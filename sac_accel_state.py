@@ -719,6 +719,20 @@ class QNetwork(nn.Module):
         return self.net(torch.cat([obs, actions], 1)).squeeze(1)
 
 
+# shared: keep identical across scripts
+def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:
+    """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d], for less: the actor reads only the
+    last token, and under the causal mask that token's query sees every key, so the top layer computes attention
+    and feed-forward for that one query (about half the cost of a 1-layer actor, a third of a 2-layer one)."""
+    *lower, top = encoder.layers
+    for layer in lower:
+        x = layer(x, src_mask=causal_mask, is_causal=True)
+    h = top.norm1(x)
+    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, -1:], h, h, need_weights=False)[0])
+    y = y + top.dropout2(top.linear2(top.dropout(top.activation(top.linear1(top.norm2(y))))))
+    return y[:, 0]
+
+
 class TransformerActor(nn.Module):
     """Transformer actor pi_theta: window [B, C, obs_dim] -> (pre-tanh mean, log-std) from the last token."""
 
@@ -744,8 +758,7 @@ class TransformerActor(nn.Module):
 
     def features(self, windows: torch.Tensor) -> torch.Tensor:
         x = self.embed(windows) + self.pos_embed
-        x = self.encoder(x, mask=self.causal_mask, is_causal=True)
-        return self.norm(x[:, -1])
+        return self.norm(encode_last_token(self.encoder, x, self.causal_mask))
 
     def forward(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return gaussian_head(self.head(self.features(windows)))

@@ -77,6 +77,29 @@ def check_windows(rb, idx, context_len):
         yield steps
 
 
+@pytest.mark.parametrize("n_layers", [1, 2])
+def test_encode_last_token_equals_the_full_encoder_at_the_last_token(script, n_layers):
+    torch.manual_seed(0)
+    layer = torch.nn.TransformerEncoderLayer(16, 2, 32, 0.0, batch_first=True, norm_first=True)
+    encoder = torch.nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+    mask = torch.nn.Transformer.generate_square_subsequent_mask(4)
+    x = torch.randn(8, 4, 16)
+    grads = []
+    for encode in (lambda: encoder(x, mask=mask, is_causal=True)[:, -1], lambda: script.encode_last_token(encoder, x, mask)):
+        encoder.zero_grad()
+        out = encode()
+        (out * torch.arange(16.0)).sum().backward()
+        grads.append((out.detach(), [p.grad.clone() for p in encoder.parameters()]))
+    (full, full_grads), (last, last_grads) = grads
+    assert torch.allclose(full, last, atol=1e-5)
+    for g_full, g_last in zip(full_grads, last_grads):
+        assert torch.allclose(g_full, g_last, atol=1e-5)
+    # the last token still reads every earlier one
+    x2 = x.clone()
+    x2[:, 0] += torch.randn(16)  # not a constant: LayerNorm would hide it
+    assert not torch.allclose(script.encode_last_token(encoder, x2, mask), last, atol=1e-4)
+
+
 def test_replay_windows_never_cross_episodes_and_pad_at_start(script):
     rb = fill_buffer(script, capacity=1000, episode_lengths=[5, 7])
     idx = torch.arange(rb.size)
