@@ -628,6 +628,14 @@ MUTATIONS = [
         tests=(RGB + "test_carried_frames_keep_their_next_frames_final_frames_and_windows",),
         scripts=RGB_ONLY,
     ),
+    Mutation(
+        "M59",
+        "the actor's top layer attends with the first token's query, not the last's",
+        old="    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, -1:], h, h, need_weights=False)[0])\n",
+        new="    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, :1], h, h, need_weights=False)[0])\n",
+        tests=(MECH + "test_encode_last_token_equals_the_full_encoder_at_the_last_token",),
+        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
+    ),
 ]
 
 
