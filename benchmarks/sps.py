@@ -7,7 +7,8 @@ each repetition, so that the noise of shared cores hits all of them alike.
 
     python benchmarks/sps.py --repeats 3
     python benchmarks/sps.py --algo sac --repeats 3                   # sac_accel_state.py against bare SAC
-    python benchmarks/sps.py --algo lstm --repeats 3                  # td3_accel_lstm_pomdp.py, bare LSTM TD3
+    python benchmarks/sps.py --algo lstm --repeats 2 --stage1-lengths 150 400 --stage2-lengths 100 250 --no-default-bc
+                                  # td3_accel_lstm_pomdp.py against bare LSTM TD3 (LSTMs are slow on CPU)
     ACCEL_SCRIPT=/path/to/td3_accel_mlp.py python benchmarks/sps.py   # measure another copy
     python benchmarks/sps.py --stage2-from runs/RUN/checkpoints/final.pt  # stage 2 from a stage-1 checkpoint:
                                   # plain, with the BC anchor, and (with --carry N) N carried stage-1 transitions
@@ -411,6 +412,8 @@ def main():
     p.add_argument("--steps", type=int)
     p.add_argument("--stage1-lengths", type=int, nargs=2, default=[2000, 5000])
     p.add_argument("--stage2-lengths", type=int, nargs=2, default=[1500, 3000])
+    p.add_argument("--no-default-bc", action="store_true", help="skip stage 1 with the default BC budget: its rounds "
+                   "come every 1000 steps, so lengths less than 1000 apart cannot measure them (the LSTM's)")  # fmt: skip
     p.add_argument("--stage2-from", metavar="CHECKPOINT", help="only: stage 2 from this stage-1 checkpoint with an "
                    "empty buffer, plain and with the BC anchor acting throughout (--stage2-anchor-steps)")  # fmt: skip
     p.add_argument("--carry", type=int, default=0, metavar="N", help="with --stage2-from (a checkpoint written with "
@@ -429,6 +432,8 @@ def main():
         f"bare transformer {name}": (lambda n: bare_cmd(n, "transformer", algo), a.stage2_lengths),
         "stage 2": (lambda n: accel_cmd(n, 2, 0, algo), a.stage2_lengths),
     }
+    if a.no_default_bc:
+        del configs["stage 1, default BC (20)"]
     if a.stage2_from:
         empty = ["--stage2-carry-transitions", "0"]
         variants = {
@@ -457,7 +462,8 @@ def main():
             print(f"  {label[8:]:>28s} / plain = {value / plain:.3f}")
         return
     print(f"  stage 1 (bc 1) / {bare:15s} = {med['stage 1, --bc-epochs 1'] / med[bare]:.3f}")
-    print(f"  stage 1 (bc 20) / {bare:14s} = {med['stage 1, default BC (20)'] / med[bare]:.3f}")
+    if not a.no_default_bc:
+        print(f"  stage 1 (bc 20) / {bare:14s} = {med['stage 1, default BC (20)'] / med[bare]:.3f}")
     print(f"  stage 2 / bare transformer       = {med['stage 2'] / med[f'bare transformer {name}']:.3f}")
 
 
