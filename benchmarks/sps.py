@@ -7,7 +7,7 @@ each repetition, so that the noise of shared cores hits all of them alike.
 
     python benchmarks/sps.py --repeats 3
     python benchmarks/sps.py --algo sac --repeats 3                   # sac_accel_state.py against bare SAC
-    python benchmarks/sps.py --algo lstm --repeats 2 --stage1-lengths 150 400 --stage2-lengths 100 250 --no-default-bc
+    python benchmarks/sps.py --algo lstm --repeats 2 --stage1-lengths 1150 1400 --stage2-lengths 1100 1250 --no-default-bc
                                   # td3_accel_lstm_pomdp.py against bare LSTM TD3 (LSTMs are slow on CPU)
     ACCEL_SCRIPT=/path/to/td3_accel_mlp.py python benchmarks/sps.py   # measure another copy
     python benchmarks/sps.py --stage2-from runs/RUN/checkpoints/final.pt  # stage 2 from a stage-1 checkpoint:
@@ -410,6 +410,7 @@ def main():
                    "or td3_accel_lstm_pomdp.py")  # fmt: skip
     p.add_argument("--bare", choices=["mlp", "lstm", "transformer"])
     p.add_argument("--steps", type=int)
+    # Run lengths count every env step, the 1000 random warm-up steps included.
     p.add_argument("--stage1-lengths", type=int, nargs=2, default=[2000, 5000])
     p.add_argument("--stage2-lengths", type=int, nargs=2, default=[1500, 3000])
     p.add_argument("--no-default-bc", action="store_true", help="skip stage 1 with the default BC budget: its rounds "
