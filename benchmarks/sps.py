@@ -420,6 +420,8 @@ def main():
     p.add_argument("--carry", type=int, default=0, metavar="N", help="with --stage2-from (a checkpoint written with "
                    "--save-buffers): also stage 2 with --stage2-carry-transitions N")  # fmt: skip
     a = p.parse_args()
+    if not (a.bare or a.stage2_from) and min(a.stage1_lengths + a.stage2_lengths) <= WARMUP:
+        p.error(f"run lengths count the {WARMUP} warm-up steps: each must be above {WARMUP}")
     if a.bare:
         {"td3": bare_td3, "sac": bare_sac, "lstm": bare_td3_lstm}[a.algo](a.steps, a.bare)
         return
