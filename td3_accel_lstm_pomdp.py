@@ -857,7 +857,8 @@ class QNetwork(nn.Module):
 def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:
     """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d], for less: the actor reads only the
     last token, and under the causal mask that token's query sees every key, so the top layer computes attention
-    and feed-forward for that one query (about half the cost of a 1-layer actor, a third of a 2-layer one)."""
+    and feed-forward for that one query (forward and backward: 0.66 of the time for a 1-layer actor, 0.55 for a
+    2-layer one, benchmarks/last_token_cost.py)."""
     *lower, top = encoder.layers
     for layer in lower:
         x = layer(x, src_mask=causal_mask, is_causal=True)
