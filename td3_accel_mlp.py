@@ -1691,6 +1691,29 @@ def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoin
 
 
 # shared: keep identical across scripts
+def plan_line(args: Args) -> str:
+    """The start line's account of both stages. A baseline says which one it is rather than list settings it
+    never uses (a stage-2 buffer for the accelerator alone, a carry for a transformer trained from scratch)."""
+    if args.stage1_steps == 0:
+        stage1 = "stage 1: none (the transformer learns from scratch)"
+    elif args.bc_epochs == 0:
+        stage1 = f"stage 1: {args.stage1_steps} steps, no BC"
+    else:
+        stage1 = f"stage 1: {args.stage1_steps} steps, BC {args.bc_epochs} passes every {args.bc_frequency} steps"
+    if args.stage2_steps == 0:
+        return stage1 + "; stage 2: none (the accelerator alone)"
+    stage2 = (
+        f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
+        f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}"
+    )
+    if args.stage2_anchor_steps:
+        stage2 += f", BC anchor over {args.stage2_anchor_steps} steps"
+    if args.stage2_carry_transitions and args.stage1_steps > 0:
+        stage2 += f", carries up to {args.stage2_carry_transitions} stage-1 transitions"
+    return f"{stage1}; {stage2}"
+
+
+# shared: keep identical across scripts
 def main(argv: Optional[list[str]] = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     try:
@@ -1740,18 +1763,7 @@ def train(argv: list[str]) -> None:
             f"  resumed from {args.checkpoint} at step {run.global_step} (stage {run.stage}); "
             "settings from the checkpoint unless given as flags"
         )
-    print(
-        f"  stage 1: {args.stage1_steps} steps, BC {args.bc_epochs} passes every {args.bc_frequency} steps; "
-        f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
-        f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}"
-        + (f", BC anchor over {args.stage2_anchor_steps} steps" if args.stage2_anchor_steps else "")
-        + (
-            f", carries up to {args.stage2_carry_transitions} stage-1 transitions"
-            if args.stage2_carry_transitions and args.stage1_steps > 0
-            else ""
-        ),
-        flush=True,
-    )
+    print("  " + plan_line(args), flush=True)
     show_mujoco_warnings_once()
 
     # Seeding: one torch RNG drives every random number of the run (noise, sampling, init).

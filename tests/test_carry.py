@@ -9,7 +9,7 @@ import os
 import pytest
 import torch
 
-from tests.conftest import SCRIPTS, load_checkpoint_file, run_script
+from tests.conftest import load_checkpoint_file, run_script
 from tests.test_mechanisms import check_windows, fill_buffer
 
 FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")

@@ -4,7 +4,6 @@ import copy
 import os
 import types
 
-import numpy as np
 import pytest
 import torch
 
@@ -147,7 +146,7 @@ def test_episode_end_stores_true_final_obs_not_reset_obs(script, tmp_path):
     import tests.envs  # noqa: F401
 
     envs = script.VecEnv("tests.envs:ShortPendulum-v0", "gymnasium", 1, "", torch.device("cpu"))
-    obs = envs.reset(seed=0)
+    envs.reset(seed=0)
     for t in range(7):
         next_obs, final_obs, _, terminated, done, finished = envs.step(torch.zeros(1, 1))
         if t < 6:
@@ -339,6 +338,17 @@ def test_load_checkpoint_rejects_missing_and_foreign_files(script, tmp_path):
     torch.save({"format": script.CHECKPOINT_FORMAT, "script": "some_other_script"}, tmp_path / "x.pt")
     with pytest.raises(script.UsageError, match="written by"):
         script.load_checkpoint(str(tmp_path / "x.pt"))
+
+
+def test_the_start_line_names_a_baseline_instead_of_its_unused_settings(script):
+    two_stage = script.plan_line(script.Args(stage1_steps=100, stage2_steps=50, stage2_carry_transitions=7))
+    assert "stage 1: 100 steps, BC" in two_stage and "stage 2: 50 steps" in two_stage
+    assert "carries up to 7 stage-1 transitions" in two_stage
+    alone = script.plan_line(script.Args(stage1_steps=100, stage2_steps=0, bc_epochs=0, stage2_carry_transitions=7))
+    assert alone == "stage 1: 100 steps, no BC; stage 2: none (the accelerator alone)"
+    scratch = script.plan_line(script.Args(stage1_steps=0, stage2_steps=50, stage2_carry_transitions=7))
+    assert scratch.startswith("stage 1: none (the transformer learns from scratch); stage 2: 50 steps")
+    assert "carries" not in scratch
 
 
 def test_resolve_args_takes_checkpoint_settings_and_refuses_conflicts(script):
