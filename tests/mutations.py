@@ -636,6 +636,14 @@ MUTATIONS = [
         tests=(MECH + "test_encode_last_token_equals_the_full_encoder_at_the_last_token",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
     ),
+    Mutation(
+        "M60",
+        "the start line claims a carry for the transformer trained from scratch",
+        old="    if args.stage2_carry_transitions and args.stage1_steps > 0:\n",
+        new="    if args.stage2_carry_transitions:\n",
+        tests=(MECH + "test_the_start_line_names_a_baseline_instead_of_its_unused_settings",),
+        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
+    ),
 ]
 
 
