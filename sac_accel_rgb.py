@@ -200,8 +200,8 @@ class Args:
     stage2_critic_warmup: int = 0
     """stage-2 env steps after learning starts with critic updates only"""
     stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); carried over from the TD3
-    measurement on HalfCheetah-v4 (README), pending a SAC one. The from-scratch baseline uses learning_rate"""
+    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); measured with TD3 and re-checked
+    with SAC on HalfCheetah-v4 (README). The from-scratch baseline uses learning_rate"""
     stage2_anchor_steps: int = 0
     """stage-2 env steps over which a BC anchor to the frozen accelerator's Gaussian decays linearly to 0 (0: off;
     never for the from-scratch baseline): the transformer's actor loss gains lambda_t * mean|Q| / stage2_anchor_alpha

@@ -43,11 +43,12 @@ What SAC changes (against td3_accel_mlp.py):
 - Stage 2 carries over the critics, their targets and Adam state, and the learned log_alpha
   with its Adam state (never reset). The transformer samples from the first stage-2 step on,
   also during `stage2_learning_starts`; only the from-scratch baseline acts at random, for
-  `learning_starts` steps. `stage2_actor_lr` 3e-5 is carried over from the TD3 measurement
-  (README, "The hand-over dip") pending a SAC measurement.
+  `learning_starts` steps. `stage2_actor_lr` 3e-5 comes from the TD3 measurement (README, "The
+  hand-over dip"); re-checked for SAC on HalfCheetah-v4, where it and the paper's 3e-4 did the same.
 - The stage-2 buffer starts with the newest stage-1 transitions (`stage2_carry_transitions`, half of
   it by default), so the critics keep the data they were fit to: measured on HalfCheetah-v4 (TD3) to
-  remove the hand-over dip; 0 gives the paper's empty buffer.
+  remove the hand-over dip, and SAC's HalfCheetah-v4 run showed none with it; 0 gives the paper's
+  empty buffer.
 - Transformer of the paper's SAC size: C 5, 2 layers, 2 heads, d_model 256, ff 512, dropout 0.05.
 - Defaults from the paper's SAC table: MuJoCo and other gymnasium envs gamma 0.99, tau 0.007,
   buffers 1M / 1M, learning starts 1000 / 1000; ManiSkill gamma 0.99, tau 0.005, batch 256,
@@ -220,8 +221,8 @@ class Args:
     stage2_critic_warmup: int = 0
     """stage-2 env steps after learning starts with critic updates only"""
     stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); carried over from the TD3
-    measurement on HalfCheetah-v4 (README), pending a SAC one. The from-scratch baseline uses learning_rate"""
+    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); measured with TD3 and re-checked
+    with SAC on HalfCheetah-v4 (README). The from-scratch baseline uses learning_rate"""
     stage2_anchor_steps: int = 0
     """stage-2 env steps over which a BC anchor to the frozen accelerator's Gaussian decays linearly to 0 (0: off;
     never for the from-scratch baseline): the transformer's actor loss gains lambda_t * mean|Q| / stage2_anchor_alpha
