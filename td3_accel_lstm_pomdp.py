@@ -1593,15 +1593,26 @@ def log_losses(s: Session, step: int) -> None:
 
 
 # shared: keep identical across scripts
+def policies_to_evaluate(learner: Learner, stage1: bool, bc_steps: int) -> dict[str, Callable]:
+    """The learner's deterministic policies, less the transformer while stage 1 has not trained it (no BC round
+    yet, or none at all with --bc-epochs 0): its random init would only add a meaningless curve and the
+    evaluation's slowest part, for the whole of an accelerator-alone baseline."""
+    policies = learner.policies(stage1)
+    if stage1 and bc_steps == 0:
+        del policies["transformer"]
+    return policies
+
+
+# shared: keep identical across scripts
 def run_evaluation(s: Session, stage1: bool) -> dict:
-    """Evaluate the transformer (and in stage 1 the accelerator) on the same seeded episodes; log, print."""
+    """Evaluate policies_to_evaluate on the same seeded episodes; log, print."""
     start = time.time()
     args, run = s.args, s.run
     seed = args.seed + 1_000_000 + run.eval_count * args.num_eval_envs
     record = args.capture_video and run.eval_count % args.video_frequency == 0
     run.eval_count += 1
     results = {}
-    for name, policy in s.learner.policies(stage1).items():
+    for name, policy in policies_to_evaluate(s.learner, stage1, run.bc_steps).items():
         video = os.path.join(s.run_dir, "videos", f"{name}_step{run.global_step}.mp4") if record else None
         results[name] = mean_stats(evaluate(policy, s.eval_envs, args.eval_episodes, args.context_len, seed, video))
     for policy, stats in results.items():
@@ -1873,7 +1884,7 @@ def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoin
         if run.stage == 2:
             learner.hand_over(args.stage2_actor_lr)
         restore_learner(learner, checkpoint, args.checkpoint)
-        for name, policy in learner.policies(stage1=run.stage == 1).items():
+        for name, policy in policies_to_evaluate(learner, run.stage == 1, run.bc_steps).items():
             video = os.path.join(run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
             episodes = evaluate(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
             returns = np.array([e["return"] for e in episodes])

@@ -24,6 +24,11 @@ times with --x wall), restricted to the range that every seed covers, so that th
 silently drops a seed that has not got that far; a seed lacking a point is linearly interpolated
 between its neighbours there. Seeds evaluated at the same steps are averaged exactly.
 
+Untrained transformer: a transformer point logged in stage 1 before the run's first BC round
+(`charts/bc_steps`) is not drawn, and neither is the transformer of a run with no BC round and no
+switch (`--stage2-steps 0 --bc-epochs 0`): its random init says nothing. The scripts no longer log
+such points; older runs did.
+
 Stage switch: one dashed line per distinct switch step of the configuration (seeds can switch at
 different steps when a switch rule is on). A switch at step 0 (stage 1 skipped) is not marked.
 
@@ -141,6 +146,21 @@ def choose_metric(configs: dict[str, dict], metric: str) -> str:
     return "success" if any(f"eval/{p}_success" in tags for p in POLICIES) else "return"
 
 
+def trained_points(scalars: dict, policy: str, tag: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The seed's (steps, elapsed, values) of `tag`, less a transformer's points before BC or a switch trained it."""
+    steps, elapsed, values = scalars[tag]
+    if policy != "transformer":
+        return steps, elapsed, values
+    bc = scalars.get("charts/bc_steps")
+    switch = scalars.get(SWITCH_TAG)
+    keep = np.zeros(len(steps), dtype=bool)
+    if bc is not None:
+        keep |= steps >= bc[0].min()  # an evaluation at a BC round's step comes after the round
+    if switch is not None:
+        keep |= steps > switch[0].min()
+    return steps[keep], elapsed[keep], values[keep]
+
+
 def switch_marks(seeds: dict[str, dict], column: int) -> list[float]:
     """x of each distinct stage switch of a configuration's seeds; a switch at step 0 (stage 1 skipped) hands nothing over."""
     marks = set()
@@ -168,7 +188,8 @@ def make_figure(run_dirs: list[str], x: str = "step", metric: str = "auto") -> F
             policies = {}
             for policy in POLICIES:
                 tag = f"eval/{policy}_{env_metric}"
-                curves = [(s[tag][column].astype(float), s[tag][2]) for s in seeds.values() if tag in s]
+                points = [trained_points(s, policy, tag) for s in seeds.values() if tag in s]
+                curves = [(p[column].astype(float), p[2]) for p in points if len(p[0])]
                 if curves:
                     policies[policy] = curves
                     longest = max([longest] + [cx.max() for cx, _ in curves])

@@ -59,7 +59,8 @@ RGB_COVERED_ELSEWHERE = {
     ),
     **dict.fromkeys(
         """test_a_signal_during_a_bc_round_is_handled_after_it test_a_signal_during_the_hand_over_saves_a_complete_stage2_start
-        test_accelerator_alone_baseline test_acting_labels_modes_and_noise test_bc_state_noise_and_ascent
+        test_accelerator_alone_baseline test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer
+        test_acting_labels_modes_and_noise test_bc_state_noise_and_ascent
         test_capture_video_mujoco test_checkpoint_with_conflicting_architecture_is_refused
         test_evaluate_a_checkpoint_trains_and_writes_nothing test_every_target_network_moves_by_tau_per_update
         test_mujoco_runs_both_stages_with_updates test_non_finite_loss_stops_the_run test_quiet_start_own_lines_first

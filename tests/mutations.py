@@ -644,6 +644,17 @@ MUTATIONS = [
         tests=(MECH + "test_the_start_line_names_a_baseline_instead_of_its_unused_settings",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
     ),
+    Mutation(
+        "M61",
+        "stage 1 evaluates the transformer before BC has trained it",
+        old='    if stage1 and bc_steps == 0:\n        del policies["transformer"]\n',
+        new="",
+        tests=(
+            MECH + "test_stage1_evaluates_the_transformer_only_once_bc_has_trained_it",
+            E2E + "test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer",
+        ),
+        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
+    ),
 ]
 
 

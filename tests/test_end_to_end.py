@@ -358,10 +358,26 @@ def test_accelerator_alone_baseline(script, spec, tmp_path, monkeypatch):
     tags = scalars(run_dir)
     assert {v for _, v in tags["charts/stage"]} == {1.0}
     assert steps_of(tags, "eval/accelerator_return") == [100, 200, 300]  # the whole budget; switch rules off
+    assert steps_of(tags, "eval/transformer_return") == [200, 300]  # from the first BC round (200) on
     assert "charts/switch_step" not in tags and max(steps_of(tags, "losses/actor_loss")) == 300
     assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == ["final.pt"]  # no stage1.pt
     final = load_checkpoint_file(run_dir, "final")
     assert final["run"]["stage"] == 1 and final["run"]["stage1_done"] and "actor" in final["learner"]
+
+
+def test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer(script, spec, tmp_path, monkeypatch, capsys):
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "0", *spec["tiny"],
+            "--bc-epochs", "0", "--eval-frequency", "100"]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 0
+    tags = scalars(run_dir)
+    assert steps_of(tags, "eval/accelerator_return") == [100, 200]
+    assert "eval/transformer_return" not in tags and "losses/bc_loss" not in tags
+    capsys.readouterr()
+    final = os.path.join(run_dir, "checkpoints", "final.pt")
+    code, _ = run_script(script, ["--checkpoint", final, "--evaluate"], tmp_path, monkeypatch)
+    out = capsys.readouterr().out
+    assert code == 0 and "accelerator: return mean" in out and "transformer:" not in out
 
 
 # ---------------------------------------------------------------------------------------

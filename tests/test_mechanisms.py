@@ -351,6 +351,16 @@ def test_the_start_line_names_a_baseline_instead_of_its_unused_settings(script):
     assert "carries" not in scratch
 
 
+def test_stage1_evaluates_the_transformer_only_once_bc_has_trained_it(script):
+    class Learner:
+        def policies(self, stage1):
+            return {"transformer": "T", **({"accelerator": "A"} if stage1 else {})}
+
+    assert script.policies_to_evaluate(Learner(), stage1=True, bc_steps=0) == {"accelerator": "A"}
+    assert script.policies_to_evaluate(Learner(), stage1=True, bc_steps=3) == {"transformer": "T", "accelerator": "A"}
+    assert script.policies_to_evaluate(Learner(), stage1=False, bc_steps=0) == {"transformer": "T"}  # from scratch
+
+
 def test_resolve_args_takes_checkpoint_settings_and_refuses_conflicts(script):
     from dataclasses import asdict
 

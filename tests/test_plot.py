@@ -30,7 +30,7 @@ def evals(values, steps=(100, 200, 300, 400, 500), seconds=(60, 120, 180, 240, 3
 def pendulum(tmp_path):
     """Configuration td3_accel_mlp: seed 1 in two pieces (a resume after 90000 s), seed 2 whole; configuration scratch."""
     runs = tmp_path / "runs"
-    common = {"charts/SPS": [(50, 100.0, 0)], "charts/switch_step": [(300, 300.0, 180)]}
+    common = {"charts/SPS": [(50, 100.0, 0)], "charts/bc_steps": [(100, 8.0, 60)], "charts/switch_step": [(300, 300.0, 180)]}
     write_run(
         runs,
         "Pendulum-v1__td3_accel_mlp__1__1700000000",
@@ -142,6 +142,25 @@ def test_each_distinct_switch_step_is_marked(tmp_path):
     assert [line.get_label() for line in marks] == ["adaptive: switch", "_switch"]  # one legend entry
 
 
+def test_an_untrained_transformer_is_not_drawn(tmp_path):
+    """Older logs: stage-1 transformer points before the first BC round, and an accelerator-alone run's."""
+    write_run(
+        tmp_path,
+        "Pendulum-v1__bc__1__1700000000",
+        {ACC: evals([1.0, 2, 3, 4, 5]), TR: evals([-9.0, 2, 3, 4, 5]), "charts/bc_steps": [(200, 8.0, 120)]},
+    )
+    write_run(tmp_path, "Pendulum-v1__alone__1__1700000000", {ACC: evals([1.0, 2, 3, 4, 5]), TR: evals([-9.0] * 5)})
+    write_run(
+        tmp_path,
+        "Pendulum-v1__nobc__1__1700000000",
+        {"charts/switch_step": [(300, 300.0, 180)], ACC: evals([1.0, 2, 3]), TR: evals([-9.0, -9, -9, 4, 5])},
+    )
+    lines = by_label(plot.make_figure([str(p) for p in tmp_path.iterdir()]).axes[0])
+    assert lines["bc: transformer (n=1)"].get_xdata().tolist() == [200, 300, 400, 500]
+    assert "alone: transformer (n=1)" not in lines and "alone: accelerator (n=1)" in lines
+    assert lines["nobc: transformer (n=1)"].get_xdata().tolist() == [400, 500]
+
+
 def test_maniskill_success_in_auto_mode_one_axes_per_env(pendulum):
     name = "PushCube-v1__td3_accel_mlp__1__1700000000"
     write_run(
@@ -154,6 +173,7 @@ def test_maniskill_success_in_auto_mode_one_axes_per_env(pendulum):
             TR: evals([1.0, 2, 3], (100, 200, 300)),
             "eval/transformer_success": evals([0.0, 0.25, 0.75], (100, 200, 300)),
             "eval/transformer_success_at_end": evals([0.0, 0.0, 0.5], (100, 200, 300)),
+            "charts/bc_steps": evals([8.0], (100,)),
         },
     )
     fig = plot.make_figure([str(p) for p in pendulum.iterdir()])
@@ -228,7 +248,7 @@ def test_plots_two_real_tiny_runs(tmp_path, monkeypatch):
         torch.set_num_threads(threads)
     for tags in logged:
         assert [s for s, _ in tags[ACC]] == [100, 200, 300]  # the accelerator is evaluated in stage 1 only
-        assert [s for s, _ in tags[TR]] == [100, 200, 300, 400, 500]
+        assert [s for s, _ in tags[TR]] == [200, 300, 400, 500]  # from the first BC round (200) on
         assert tags["charts/switch_step"] == [(300, 300.0)]
 
     out = tmp_path / "curves.png"
