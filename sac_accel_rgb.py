@@ -24,7 +24,7 @@ What images change (against sac_accel_state.py):
   observation is an `Obs`: the frame, uint8 [H, W, 3] as ManiSkill renders it, and the state vector. On a GPU
   50 envs simulate and render on it (physx_cuda); on a CPU-only machine one physx_cpu env renders through
   Vulkan (Mesa's lavapipe), slowly.
-- Accelerator: ManiSkill's SAC-RGBD baseline CNN (four 3x3 convolutions, max-pooling by 4, 2, 2, 2, a 1x1
+- Accelerator: ManiSkill's SAC-RGBD baseline CNN (four 3x3 convolutions, max-pooling by 2 (4 from 128 pixels), 2, 2, 2, a 1x1
   convolution, a linear layer to cnn_features) as one encoder shared by the actor and both critics. Only the
   critic loss trains it: it sits once, in the critics' optimizer, and the actor reads its features detached
   (SAC-AE's and DrQ's rule; ManiSkill's baseline also lets the actor loss move it). The actor and the twin
@@ -75,7 +75,7 @@ import tyro
 
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v1"
 SCRIPT_NAME = "sac_accel_rgb"
-MIN_CAMERA_SIZE = 32  # the CNN pools by 4, 2, 2 and 2: smaller frames leave it no pixel
+MIN_CAMERA_SIZE = 32  # the CNN pools by 16 below 128 pixels: smaller frames would leave it a 1x1 map or none
 
 
 @dataclass
@@ -381,16 +381,21 @@ def validate_images(args: Args, family: str) -> None:
         )
     if args.camera_size < MIN_CAMERA_SIZE:
         raise UsageError(
-            f"--camera-size {args.camera_size} is too small: the CNN pools by 32 in all, so frames need at least "
+            f"--camera-size {args.camera_size} is too small: the CNN's four poolings need frames of at least "
             f"{MIN_CAMERA_SIZE} pixels"
         )
 
 
 # shared: keep identical across scripts
-def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool) -> tuple[Args, str]:
+def resolve_args(
+    args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before: tuple = ()
+) -> tuple[Args, str, list[str]]:
     """Take the checkpoint's settings (or fill env-family defaults) where no flag was given, then validate.
 
-    Returns the resolved args and the env family.
+    A default computed from another flag (the carry from the stage-2 buffer, the gymnasium eval envs from the
+    episodes) is computed again at a resume unless it was given, now or when the run began (derived_before: the
+    fields the checkpoint's run derived), so `--stage2-buffer-size` at a resume also resizes the carry.
+    Returns the resolved args, the env family and the fields derived this time.
     """
     values = asdict(args)
     if checkpoint_args is not None:
@@ -401,20 +406,22 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
                     f"{checkpoint_args[name]}; drop the flag to use the checkpoint's value"
                 )
         for name, value in checkpoint_args.items():
-            if name in values and name not in given and name not in COMMAND_FIELDS:
+            if name in values and name not in given and name not in COMMAND_FIELDS and name not in derived_before:
                 values[name] = value
     family = env_family(values["env_id"])
     if checkpoint_args is None:
         for name, value in family_defaults(family, cuda).items():
             if name not in given:
                 values[name] = value
-        if "num_eval_envs" not in given and family == "gymnasium":
-            values["num_eval_envs"] = values["eval_episodes"]
-    if values["stage2_carry_transitions"] is None:  # also for checkpoints written before the flag existed
+    derivable = ("stage2_carry_transitions", "num_eval_envs") if family == "gymnasium" else ("stage2_carry_transitions",)
+    derived = [n for n in derivable if n not in given and (checkpoint_args is None or n in derived_before)]
+    if "num_eval_envs" in derived:
+        values["num_eval_envs"] = values["eval_episodes"]
+    if "stage2_carry_transitions" in derived or values["stage2_carry_transitions"] is None:  # None: an older checkpoint
         values["stage2_carry_transitions"] = values["stage2_buffer_size"] // 2
     args = Args(**values)
     validate(args)
-    return args, family
+    return args, family, derived
 
 
 # shared: keep identical across scripts
@@ -534,19 +541,12 @@ class VecEnv:
             )
             episode = info["final_info"]["episode"]
             mask = info["_final_info"].cpu().numpy()
-            stats = {k: episode[k].float().cpu().numpy() for k in ("return", "episode_len", "success_once", "success_at_end")}
+            # Tasks without a success signal have no success_* entries: they are evaluated by return.
+            stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
+            returns, lengths = episode["return"].float().cpu().numpy(), episode["episode_len"].cpu().numpy()
             for i in np.flatnonzero(mask):
-                finished.append(
-                    (
-                        int(i),
-                        {
-                            "return": float(stats["return"][i]),
-                            "length": int(stats["episode_len"][i]),
-                            "success_once": float(stats["success_once"][i]),
-                            "success_at_end": float(stats["success_at_end"][i]),
-                        },
-                    )
-                )
+                stats_i = {"return": float(returns[i]), "length": int(lengths[i])}
+                finished.append((int(i), {**stats_i, **{k: float(v[i]) for k, v in stats.items()}}))
         else:
             final_obs = obs
         # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
@@ -645,7 +645,8 @@ def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tens
 
 class Encoder(nn.Module):
     """CNN: frames uint8 [B, H, W, 3] -> features [B, features]. ManiSkill's SAC-RGBD baseline encoder: 3x3
-    convolutions of 16, 32, 64, 64 channels, each followed by max-pooling (by 4, 2, 2, 2), a 1x1 convolution, then
+    convolutions of 16, 32, 64, 64 channels, each followed by max-pooling (by 2, 2, 2, 2; the first by 4 from 128
+    pixels, as the baseline does, so 64x64 and 128x128 frames both end on a 4x4x64 map), a 1x1 convolution, then
     a linear layer with ReLU on the flattened map (its size computed for the camera size)."""
 
     def __init__(self, camera_size: int, features: int):
@@ -653,7 +654,7 @@ class Encoder(nn.Module):
         self.cnn = nn.Sequential(
             nn.Conv2d(3, 16, 3, padding=1),
             nn.ReLU(),
-            nn.MaxPool2d(4, 4),
+            nn.MaxPool2d(4, 4) if camera_size >= 128 else nn.MaxPool2d(2, 2),
             nn.Conv2d(16, 32, 3, padding=1),
             nn.ReLU(),
             nn.MaxPool2d(2, 2),
@@ -865,6 +866,10 @@ class ReplayBuffer:
     episode_len + 2N entries: it is written in order of episode ends and overwrites an entry only after the
     slot pointing to it is gone. A step's slots are sampled from the next step on, once their o_{t+1} is stored.
 
+    A resume resets the envs, so the next slot of the newest saved step would hold another episode's first frame:
+    the buffer keeps that step's o_{t+1} (`pending_*`), and `load_state_dict` ends its episodes there, the true
+    o_{t+1} in N side-store entries made for them (`seal`), so no transition ever pairs frames of two episodes.
+
     Windows as in the state scripts' buffer: a slot k steps back belongs to the window only if it holds the same
     episode id and step s-k; otherwise the window is padded with the earliest slot that does.
 
@@ -902,6 +907,8 @@ class ReplayBuffer:
         self.final_state = torch.zeros(self.final_capacity + 1, state_dim, device=on)
         self.final_entry = torch.zeros(self.capacity, dtype=torch.long, device=on)
         self.final_pos = torch.zeros((), dtype=torch.long, device=on)
+        self.pending_rgb = torch.zeros(num_envs, *frame_shape, dtype=torch.uint8, device=on)  # o_{t+1} of the newest step
+        self.pending_state = torch.zeros(num_envs, state_dim, device=on)
         self.pos, self.stored = 0, 0
 
     @property
@@ -922,6 +929,7 @@ class ReplayBuffer:
         self.final_rgb[entry], self.final_state[entry] = final_obs.rgb.to(on), final_obs.state.to(on)
         self.final_entry[s] = entry
         self.final_pos += ends.sum()
+        self.pending_rgb.copy_(final_obs.rgb), self.pending_state.copy_(final_obs.state)  # o_{t+1} for every env
         self.pos = (self.pos + self.num_envs) % self.capacity
         self.stored = min(self.stored + self.num_envs, self.capacity)
 
@@ -967,7 +975,7 @@ class ReplayBuffer:
         )
 
     KEYS = ("rgb", "state", "actions", "rewards", "terminations", "dones", "episode_ids", "episode_steps")
-    FINAL_KEYS = ("final_rgb", "final_state", "final_entry", "final_pos")
+    FINAL_KEYS = ("final_rgb", "final_state", "final_entry", "final_pos", "pending_rgb", "pending_state")
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
         """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how
@@ -986,6 +994,7 @@ class ReplayBuffer:
         self.final_entry[:count] = self.final_capacity
         self.final_entry[ended] = torch.arange(len(ended), device=self.storage)
         self.final_pos.fill_(len(ended))
+        self.pending_rgb.copy_(source.pending_rgb), self.pending_state.copy_(source.pending_state)
         self.pos, self.stored = count % self.capacity, count
         return count
 
@@ -1001,13 +1010,32 @@ class ReplayBuffer:
         return {**{k: getattr(self, k) for k in self.KEYS + self.FINAL_KEYS}, "pos": self.pos, "stored": self.stored}
 
     def load_state_dict(self, state: dict) -> None:
-        for k in ("rgb", "final_rgb"):
-            if state[k].shape != getattr(self, k).shape:
-                raise ValueError(f"saved buffer holds {tuple(state[k].shape)} {k}, this one {tuple(getattr(self, k).shape)}")
+        """Restore a saved buffer for a resume, whose envs start new episodes: the newest step's are sealed."""
+        if state["rgb"].shape != self.rgb.shape:
+            raise ValueError(f"saved buffer holds {tuple(state['rgb'].shape)} rgb, this one {tuple(self.rgb.shape)}")
         for k, v in state.items():
             if isinstance(v, torch.Tensor):
-                getattr(self, k).copy_(v)
+                setattr(self, k, v.to(self.storage).clone())  # the side store keeps its saved size (seal grows it)
+        self.final_capacity = self.final_rgb.shape[0] - 1
         self.pos, self.stored = state["pos"], state["stored"]
+        if "pending_rgb" in state:  # older checkpoints did not keep o_{t+1} of the newest step
+            self.seal()
+
+    def seal(self) -> None:
+        """End the newest step's unfinished episodes with their true o_{t+1}: N side-store entries inserted at the
+        write position, so the ring keeps its order and the N extra episode ends never overwrite a live entry."""
+        if self.stored == 0:
+            return
+        n, at = self.num_envs, int(self.final_pos) % self.final_capacity
+        newest = torch.arange(self.pos - n, self.pos, device=self.storage) % self.capacity
+        shift = lambda t, rows: torch.cat([t[:at], rows, t[at:]])  # noqa: E731
+        self.final_rgb, self.final_state = shift(self.final_rgb, self.pending_rgb), shift(self.final_state, self.pending_state)
+        self.final_entry = torch.where(self.final_entry >= at, self.final_entry + n, self.final_entry)
+        open_ = ~self.dones[newest]
+        self.final_entry[newest[open_]] = at + torch.arange(n, device=self.storage)[open_]
+        self.dones[newest] = True
+        self.final_capacity += n
+        self.final_pos = torch.tensor(at + n, device=self.storage)
 
     def nbytes(self) -> int:
         return sum(t.numel() * t.element_size() for t in self.state_dict().values() if isinstance(t, torch.Tensor))
@@ -1017,6 +1045,15 @@ def window_buffer_bytes(context_len: int, frame_shape: tuple, state_dim: int, ac
     """Bytes per transition of the layout this buffer avoids (the method's authors' code): w_t and w_{t+1} as
     C-frame float32 windows, with the action, reward and done."""
     return 2 * context_len * (math.prod(frame_shape) + state_dim) * 4 + (act_dim + 2) * 4
+
+
+def describe_buffer(rb: ReplayBuffer, name: str, context_len: int) -> str:
+    frame_shape, state_dim, act_dim = tuple(rb.rgb.shape[1:]), rb.state.shape[1], rb.actions.shape[1]
+    return (
+        f"  {name}: {rb.nbytes() // rb.capacity} bytes per transition, {rb.nbytes() / 2**20:.1f} MiB for "
+        f"{rb.capacity} transitions on {rb.storage.type}; C-frame float32 windows would take "
+        f"{window_buffer_bytes(context_len, frame_shape, state_dim, act_dim)} bytes per transition"
+    )
 
 
 def make_replay_buffer(capacity: int, envs: VecEnv, device: torch.device) -> ReplayBuffer:
@@ -1346,7 +1383,9 @@ def evaluate(
     """
     obs = envs.reset(seed=seed)
     window = ContextWindow(obs, context_len)
-    quota = math.ceil(num_episodes / envs.num_envs)
+    # Each env's share is fixed before any episode ends (the first num_episodes % N envs run one more), so short
+    # episodes, early failures on tasks that terminate, are not favoured over long ones.
+    quota = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
     counts = np.zeros(envs.num_envs, dtype=np.int64)
     episodes = []
     frames = [envs.render_first()] if video else None
@@ -1363,7 +1402,7 @@ def evaluate(
                 counts[i] += 1
                 episodes.append(stats)
         window.advance(next_obs, done)
-    return episodes[:num_episodes]
+    return episodes
 
 
 # shared: keep identical across scripts
@@ -1381,9 +1420,9 @@ def mean_stats(episodes: list[dict]) -> dict:
 
 
 # shared: keep identical across scripts
-def eval_metric(family: str, stats: dict) -> float:
-    """What the switch rules compare: the success rate on ManiSkill, the return elsewhere."""
-    return stats["success_once"] if family == "maniskill" else stats["return"]
+def eval_metric(stats: dict) -> float:
+    """What the switch rules compare: the success rate where the task has one (ManiSkill), else the return."""
+    return stats["success_once"] if "success_once" in stats else stats["return"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -1552,7 +1591,7 @@ class Session:
     monitor: LossMonitor
     run: RunState
     rollout: Rollout
-    rb: ReplayBuffer
+    rb: Optional[ReplayBuffer]  # None until a stage that uses one runs
     trajectories: TrajectoryBuffer
     min_fill: int  # transitions rb must hold before updates (more than one batch after a resume that refills)
     writer: object  # torch.utils.tensorboard.SummaryWriter
@@ -1560,6 +1599,7 @@ class Session:
     stop: StopRequest
     speed: Speed
     latest: dict = field(default_factory=dict)  # the last loss of each kind, logged every log_frequency steps
+    derived: list = field(default_factory=list)  # the args derived from others (resolve_args), derived again at resume
 
 
 # shared: keep identical across scripts
@@ -1658,15 +1698,19 @@ def write_checkpoint(s: Session, name: str) -> str:
         "run": asdict(s.run),
         "learner": s.learner.state_dict(),
         "rng": rng,
+        "derived": s.derived,
     }
-    if s.args.save_buffers:
+    # A stage 2 that carried stage-1 transitions saves its (small) buffer always: a resume from an empty one would
+    # bring back the hand-over dip that the carry removes.
+    keep_stage2 = s.run.stage == 2 and bool(s.run.switch_step) and s.args.stage2_carry_transitions > 0
+    if s.rb is not None and (s.args.save_buffers or keep_stage2):  # None: no stage-1 loop ran, no stage 2 yet
         state["buffers"] = {"replay": s.rb.state_dict(), "stage": s.run.stage}
-    elif s.run.stage == 1 and s.args.stage2_carry_transitions > 0 and s.rb.size > 0:
+    elif s.rb is not None and s.run.stage == 1 and s.args.stage2_carry_transitions > 0 and s.rb.size > 0:
         # What the hand-over would carry into stage 2, so that stage 2 can start from this checkpoint.
         state["carry"] = s.rb.newest(s.args.stage2_carry_transitions).state_dict()
     path = os.path.join(s.run_dir, "checkpoints", f"{name}.pt")
     save_checkpoint(path, state)
-    extra = f" (with replay buffer, {s.rb.nbytes() / 2**20:.1f} MiB)" if s.args.save_buffers else ""
+    extra = f" (with replay buffer, {s.rb.nbytes() / 2**20:.1f} MiB)" if "buffers" in state else ""
     if "carry" in state:
         extra = f" (with the newest {int(state['carry']['actions'].shape[0])} stage-1 transitions for the carry)"
     print(f"  checkpoint: {path}{extra}")
@@ -1740,7 +1784,7 @@ def run_stage1(s: Session) -> str:
         if crossed(step - N, step, args.eval_frequency) or step >= args.stage1_steps:
             results = run_evaluation(s, stage1=True)
             if run.bc_steps > 0:  # before the first BC round the transformer is still random
-                run.transformer_evals.append(eval_metric(s.family, results["transformer"]))
+                run.transformer_evals.append(eval_metric(results["transformer"]))
             reason = switch_reason(args, step, run.transformer_evals)
             if reason is not None:
                 run.stage1_done = True
@@ -1764,6 +1808,7 @@ def hand_over(s: Session, reason: str) -> None:
     stage1_rb = s.rb if args.stage2_carry_transitions else None
     s.rb = None
     s.rb = make_replay_buffer(args.stage2_buffer_size, s.envs, s.device)
+    print(describe_buffer(s.rb, "stage-2 replay buffer", args.context_len), flush=True)
     carried = s.rb.copy_newest(stage1_rb, args.stage2_carry_transitions) if stage1_rb is not None else 0
     del stage1_rb
     s.min_fill = args.stage2_batch_size
@@ -1884,6 +1929,19 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:
         raise UsageError(f"{path} does not match this script's networks ({str(e).splitlines()[0]})")
 
 
+# shared: keep identical across scripts
+def resume_rng(checkpoint: dict, seed: int, reseed: bool, cuda: bool) -> None:
+    """A resume continues the checkpoint's RNG stream, so it replays the uninterrupted run; a --seed given at the
+    resume starts a new stream from that seed instead: runs branched from one checkpoint with different seeds
+    differ in every random number after it (exploration, minibatches, smoothing noise, dropout)."""
+    if reseed:
+        torch.manual_seed(seed)
+    else:
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        if cuda and "cuda" in checkpoint["rng"]:
+            torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
+
+
 def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:
     """--evaluate: the checkpoint's policies on eval_episodes deterministic episodes, one line each; trains
     nothing and writes nothing but the videos asked for."""
@@ -1924,7 +1982,8 @@ def plan_line(args: Args) -> str:
     if args.stage2_steps == 0:
         return stage1 + "; stage 2: none (the accelerator alone)"
     stage2 = (
-        f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
+        f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, "
+        f"actor lr {stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, "
         f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}"
     )
     if args.stage2_anchor_steps:
@@ -1961,7 +2020,13 @@ def train(argv: list[str]) -> None:
     given = explicit_flags(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
-    args, family = resolve_args(cli_args, given, checkpoint["args"] if checkpoint else None, cuda)
+    args, family, derived = resolve_args(
+        cli_args,
+        given,
+        checkpoint["args"] if checkpoint else None,
+        cuda,
+        tuple(checkpoint.get("derived", ())) if checkpoint else (),
+    )
     validate_images(args, family)
     device = torch.device("cuda" if cuda else "cpu")
     run = RunState.from_dict(checkpoint["run"]) if checkpoint else RunState(stage1_done=args.stage1_steps == 0)
@@ -1983,7 +2048,8 @@ def train(argv: list[str]) -> None:
     if checkpoint is not None:
         print(
             f"  resumed from {args.checkpoint} at step {run.global_step} (stage {run.stage}); "
-            "settings from the checkpoint unless given as flags"
+            "settings from the checkpoint unless given as flags; "
+            + (f"--seed {args.seed}: a new RNG stream from here" if "seed" in given else "the saved RNG stream continues")
         )
     print("  " + plan_line(args), flush=True)
     show_mujoco_warnings_once()
@@ -2009,37 +2075,36 @@ def train(argv: list[str]) -> None:
             learner.hand_over(stage2_actor_lr(args, from_scratch), keep)
         restore_learner(learner, checkpoint, args.checkpoint)
         learner.set_learning_rates(args, run.stage, from_scratch)
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        if cuda and "cuda" in checkpoint["rng"]:
-            torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
+        resume_rng(checkpoint, args.seed, reseed="seed" in given, cuda=cuda)
 
-    # Replay buffer of the current stage: saved, or empty and refilled before updates resume.
+    # Replay buffer of the stage that runs next, saved or refilled before updates resume; none where no stage-1 loop
+    # runs (the hand-over makes stage 2's), but at the switch the carry's stage-1 transitions from the checkpoint.
     buffer_size, batch_size, learning_starts = (
         (args.buffer_size, args.batch_size, args.learning_starts)
         if run.stage == 1
         else (args.stage2_buffer_size, args.stage2_batch_size, args.stage2_learning_starts)
     )
-    rb = make_replay_buffer(buffer_size, envs, device)
-    print(
-        f"  replay buffer: {rb.nbytes() // rb.capacity} bytes per transition, {rb.nbytes() / 2**20:.1f} MiB for "
-        f"{rb.capacity} transitions on {rb.storage.type}; C-frame float32 windows would take "
-        f"{window_buffer_bytes(args.context_len, envs.frame_shape, state_dim, act_dim)} bytes per transition",
-        flush=True,
-    )
-    min_fill = batch_size
+    rb, min_fill = None, batch_size
     # A stage-1 checkpoint at (or past) the stage-1 budget goes straight to the hand-over: no stage-1 buffer to refill.
     mid_stage = checkpoint is not None and not (run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps))
     saved = checkpoint.get("buffers") if checkpoint is not None else None
-    loaded = False
-    if mid_stage and saved is not None and saved["stage"] == run.stage:
-        try:
-            rb.load_state_dict(saved["replay"])
-            loaded = True
-        except ValueError as e:
-            print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
-    # ... unless that hand-over carries stage-1 transitions into stage 2. It only reads them, so the buffer takes
-    # the size of what the checkpoint holds: its saved stage-1 buffer, or the newest transitions kept for the carry.
-    if checkpoint is not None and run.stage == 1 and not mid_stage and args.stage2_carry_transitions > 0:
+    if mid_stage or (checkpoint is None and not run.stage1_done):
+        rb = make_replay_buffer(buffer_size, envs, device)
+        print(describe_buffer(rb, "replay buffer", args.context_len), flush=True)
+        loaded = False
+        if mid_stage and saved is not None and saved["stage"] == run.stage:
+            try:
+                rb.load_state_dict(saved["replay"])
+                loaded = True
+            except ValueError as e:
+                print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
+        if mid_stage and not loaded:
+            # The first updates on a few hundred fresh transitions would overfit them.
+            min_fill = min(rb.capacity, max(learning_starts, 10 * batch_size))
+            print(f"  warning: no saved replay buffer; updates resume once it holds {min_fill} fresh transitions")
+    elif checkpoint is not None and run.stage == 1 and args.stage2_carry_transitions > 0:
+        # It only reads them, so the buffer takes the size of what the checkpoint holds: its saved stage-1 buffer,
+        # or the newest transitions kept for the carry.
         source = saved["replay"] if saved is not None and saved["stage"] == 1 else checkpoint.get("carry")
         if source is None:
             raise UsageError(
@@ -2049,10 +2114,6 @@ def train(argv: list[str]) -> None:
             )
         rb = make_replay_buffer(len(source["actions"]), envs, device)
         rb.load_state_dict(source)
-    if mid_stage and not loaded:
-        # The first updates on a few hundred fresh transitions would overfit them.
-        min_fill = min(rb.capacity, max(learning_starts, 10 * batch_size))
-        print(f"  warning: no saved replay buffer; updates resume once it holds {min_fill} fresh transitions")
 
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
@@ -2077,7 +2138,9 @@ def train(argv: list[str]) -> None:
         run_dir=run_dir,
         stop=stop,
         speed=Speed(run.global_step),
+        derived=derived,
     )
+    del rb  # the session holds the only reference: the hand-over frees the stage-1 buffer
     try:
         if run.stage == 1:
             resumed_at_switch = run.stage1_done or run.global_step >= args.stage1_steps

@@ -146,8 +146,6 @@ class Args:
     """comma-separated observation indices to keep, e.g. 3,4,5 (any gymnasium env; wins over --pomdp-keep)"""
     num_envs: int = 1
     """parallel training envs"""
-    control_mode: str = "pd_ee_delta_pos"
-    """ManiSkill controller (unused: this script runs gymnasium envs only)"""
     eval_episodes: int = 10
     """episodes per evaluation of each policy"""
     num_eval_envs: int = 10
@@ -284,7 +282,7 @@ class Args:
 # these define the environment or the networks, so a conflicting flag is refused.
 LOCKED_FIELDS = tuple(
     """
-    env_id pomdp_keep obs_indices num_envs control_mode hidden_dim lstm_layers lstm_dropout context_len d_model
+    env_id pomdp_keep obs_indices num_envs hidden_dim lstm_layers lstm_dropout context_len d_model
     n_layers n_heads d_ff dropout
     """.split()
 )
@@ -418,10 +416,15 @@ def family_defaults(family: str, cuda: bool) -> dict:
 
 
 # shared: keep identical across scripts
-def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool) -> tuple[Args, str]:
+def resolve_args(
+    args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before: tuple = ()
+) -> tuple[Args, str, list[str]]:
     """Take the checkpoint's settings (or fill env-family defaults) where no flag was given, then validate.
 
-    Returns the resolved args and the env family.
+    A default computed from another flag (the carry from the stage-2 buffer, the gymnasium eval envs from the
+    episodes) is computed again at a resume unless it was given, now or when the run began (derived_before: the
+    fields the checkpoint's run derived), so `--stage2-buffer-size` at a resume also resizes the carry.
+    Returns the resolved args, the env family and the fields derived this time.
     """
     values = asdict(args)
     if checkpoint_args is not None:
@@ -432,20 +435,22 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
                     f"{checkpoint_args[name]}; drop the flag to use the checkpoint's value"
                 )
         for name, value in checkpoint_args.items():
-            if name in values and name not in given and name not in COMMAND_FIELDS:
+            if name in values and name not in given and name not in COMMAND_FIELDS and name not in derived_before:
                 values[name] = value
     family = env_family(values["env_id"])
     if checkpoint_args is None:
         for name, value in family_defaults(family, cuda).items():
             if name not in given:
                 values[name] = value
-        if "num_eval_envs" not in given and family == "gymnasium":
-            values["num_eval_envs"] = values["eval_episodes"]
-    if values["stage2_carry_transitions"] is None:  # also for checkpoints written before the flag existed
+    derivable = ("stage2_carry_transitions", "num_eval_envs") if family == "gymnasium" else ("stage2_carry_transitions",)
+    derived = [n for n in derivable if n not in given and (checkpoint_args is None or n in derived_before)]
+    if "num_eval_envs" in derived:
+        values["num_eval_envs"] = values["eval_episodes"]
+    if "stage2_carry_transitions" in derived or values["stage2_carry_transitions"] is None:  # None: an older checkpoint
         values["stage2_carry_transitions"] = values["stage2_buffer_size"] // 2
     args = Args(**values)
     validate(args)
-    return args, family
+    return args, family, derived
 
 
 # shared: keep identical across scripts
@@ -491,10 +496,10 @@ def validate(a: Args) -> None:
 
 
 # ---------------------------------------------------------------------------------------
-# Environments: one adapter gives torch tensors on the training device for both families
+# Environments: gymnasium vector envs as torch tensors on the training device
 # ---------------------------------------------------------------------------------------
 class VecEnv:
-    """Vector env in [-1, 1] action space returning tensors on `device`.
+    """Vector env in [-1, 1] action space returning tensors on `device` (td3_accel_mlp.py's, gymnasium only).
 
     step() returns (next_obs, final_obs, reward, terminated, done, finished) where
     next_obs is the reset observation for envs whose episode ended, final_obs the true
@@ -502,20 +507,10 @@ class VecEnv:
     """
 
     def __init__(
-        self,
-        env_id: str,
-        family: str,
-        num_envs: int,
-        control_mode: str,
-        device: torch.device,
-        render: bool = False,
-        mask: Optional[Callable[[gym.Env], gym.Env]] = None,
+        self, env_id: str, num_envs: int, device: torch.device, render: bool = False, mask: Optional[Callable] = None
     ):
-        self.family, self.num_envs, self.device = family, num_envs, device
-        if family == "maniskill":
-            self.envs = make_maniskill_env(env_id, num_envs, control_mode, device, render)
-        else:
-            self.envs = make_gymnasium_env(env_id, num_envs, render, mask)
+        self.num_envs, self.device = num_envs, device
+        self.envs = make_gymnasium_env(env_id, num_envs, render, mask)
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         if not isinstance(act_space, gym.spaces.Box):
             raise UsageError(
@@ -528,8 +523,6 @@ class VecEnv:
             raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
         self.obs_dim, self.act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
         self.act_low_host, self.act_half_range_host = low, (high - low) / 2
-        self.act_low = torch.as_tensor(low, device=device)
-        self.act_half_range = torch.as_tensor(self.act_half_range_host, device=device)
         self.returns = np.zeros(num_envs)
         self.lengths = np.zeros(num_envs, dtype=np.int64)
 
@@ -537,20 +530,15 @@ class VecEnv:
         obs, _ = self.envs.reset(seed=seed)
         self.returns[:] = 0
         self.lengths[:] = 0
-        if self.family == "maniskill":
-            return obs.to(self.device, torch.float32)
         return torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
 
     def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
         """actions in [-1, 1]; host_actions: the same actions already on the host (saves a transfer)."""
-        if self.family == "maniskill":
-            return self._step_maniskill(self.act_low + (actions + 1) * self.act_half_range)
         if host_actions is None:
             host_actions = actions.cpu().numpy()
-        return self._step_gymnasium(self.act_low_host + (host_actions + 1) * self.act_half_range_host)
-
-    def _step_gymnasium(self, env_actions: np.ndarray):
-        obs, reward, terminated, truncated, info = self.envs.step(env_actions)
+        obs, reward, terminated, truncated, info = self.envs.step(
+            self.act_low_host + (host_actions + 1) * self.act_half_range_host
+        )
         done = terminated | truncated
         final_obs = np.array(obs, dtype=np.float32)
         if done.any():
@@ -576,46 +564,12 @@ class VecEnv:
             finished,
         )
 
-    def _step_maniskill(self, env_actions: torch.Tensor):
-        obs, reward, terminated, truncated, info = self.envs.step(env_actions)
-        done = (terminated | truncated).to(self.device)
-        obs = obs.to(self.device, torch.float32)
-        finished = []
-        if "final_info" in info:
-            final_obs = torch.where(done[:, None], info["final_observation"].to(self.device, torch.float32), obs)
-            episode = info["final_info"]["episode"]
-            mask = info["_final_info"].cpu().numpy()
-            stats = {
-                k: episode[k].float().cpu().numpy()
-                for k in ("return", "episode_len", "success_once", "success_at_end")
-                if k in episode
-            }
-            for i in np.flatnonzero(mask):
-                finished.append(
-                    (
-                        int(i),
-                        {
-                            "return": float(stats["return"][i]),
-                            "length": int(stats["episode_len"][i]),
-                            "success_once": float(stats["success_once"][i]),
-                            "success_at_end": float(stats["success_at_end"][i]),
-                        },
-                    )
-                )
-        else:
-            final_obs = obs
-        # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
-        return obs, final_obs, reward.to(self.device, torch.float32), terminated.to(self.device, torch.float32), done, finished
-
     def render_first(self) -> np.ndarray:
         """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
-        if self.family == "maniskill":
-            return self.envs.render()[0].cpu().numpy()
         return self.envs.envs[0].render()
 
     def render_fps(self) -> float:
-        metadata = self.envs.metadata if self.family == "maniskill" else self.envs.envs[0].metadata
-        return float(metadata.get("render_fps") or 30)
+        return float(self.envs.envs[0].metadata.get("render_fps") or 30)
 
     def close(self):
         self.envs.close()
@@ -633,53 +587,6 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, mask: O
         return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
         raise UsageError(f"cannot make env '{env_id}': {e}")
-
-
-# shared: keep identical across scripts
-def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device, render: bool = False):
-    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-    sim_backend = "physx_cuda" if device.type == "cuda" else "physx_cpu"
-    if sim_backend == "physx_cpu" and num_envs != 1:
-        raise UsageError(
-            f"ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 "
-            f"and --num-eval-envs 1 (got {num_envs})"
-        )
-    import_maniskill()
-    # Without a Vulkan device SAPIEN's renderer logs three lines (from C++, to file descriptor 2) before it
-    # fails, and the UsageError below says it in one: hold them back, and replay them if the env is made.
-    held = tempfile.TemporaryFile()
-    saved_stderr = os.dup(2)
-    sys.stderr.flush()
-    os.dup2(held.fileno(), 2)
-    try:
-        # render_backend "cpu" without CUDA: the default asks for a CUDA renderer and warns on every env.
-        env = gym.make(
-            env_id,
-            num_envs=num_envs,
-            obs_mode="state",
-            control_mode=control_mode,
-            sim_backend=sim_backend,
-            render_backend="gpu" if device.type == "cuda" else "cpu",
-            render_mode="rgb_array" if render else None,
-        )
-    except RuntimeError as e:
-        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
-            raise UsageError(
-                f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's "
-                "lavapipe >= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)"
-            )
-        raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
-    except Exception as e:  # ManiSkill raises assorted types for bad controller names etc.
-        raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
-    finally:
-        sys.stderr.flush()
-        os.dup2(saved_stderr, 2)
-        os.close(saved_stderr)
-    held.seek(0)
-    sys.stderr.write(held.read().decode(errors="replace"))
-    held.close()
-    return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
 
 
 # ---------------------------------------------------------------------------------------
@@ -1337,7 +1244,9 @@ def evaluate(
     """
     obs = envs.reset(seed=seed)
     window = ContextWindow(obs, context_len)
-    quota = math.ceil(num_episodes / envs.num_envs)
+    # Each env's share is fixed before any episode ends (the first num_episodes % N envs run one more), so short
+    # episodes, early failures on tasks that terminate, are not favoured over long ones.
+    quota = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
     counts = np.zeros(envs.num_envs, dtype=np.int64)
     episodes = []
     frames = [envs.render_first()] if video else None
@@ -1354,7 +1263,7 @@ def evaluate(
                 counts[i] += 1
                 episodes.append(stats)
         window.advance(next_obs, done)
-    return episodes[:num_episodes]
+    return episodes
 
 
 # shared: keep identical across scripts
@@ -1372,9 +1281,9 @@ def mean_stats(episodes: list[dict]) -> dict:
 
 
 # shared: keep identical across scripts
-def eval_metric(family: str, stats: dict) -> float:
-    """What the switch rules compare: the success rate on ManiSkill, the return elsewhere."""
-    return stats["success_once"] if family == "maniskill" else stats["return"]
+def eval_metric(stats: dict) -> float:
+    """What the switch rules compare: the success rate where the task has one (ManiSkill), else the return."""
+    return stats["success_once"] if "success_once" in stats else stats["return"]
 
 
 # ---------------------------------------------------------------------------------------
@@ -1543,7 +1452,7 @@ class Session:
     monitor: LossMonitor
     run: RunState
     rollout: Rollout
-    rb: ReplayBuffer
+    rb: Optional[ReplayBuffer]  # None until a stage that uses one runs
     trajectories: TrajectoryBuffer
     min_fill: int  # transitions rb must hold before updates (more than one batch after a resume that refills)
     writer: object  # torch.utils.tensorboard.SummaryWriter
@@ -1551,6 +1460,7 @@ class Session:
     stop: StopRequest
     speed: Speed
     latest: dict = field(default_factory=dict)  # the last loss of each kind, logged every log_frequency steps
+    derived: list = field(default_factory=list)  # the args derived from others (resolve_args), derived again at resume
 
 
 # shared: keep identical across scripts
@@ -1649,15 +1559,19 @@ def write_checkpoint(s: Session, name: str) -> str:
         "run": asdict(s.run),
         "learner": s.learner.state_dict(),
         "rng": rng,
+        "derived": s.derived,
     }
-    if s.args.save_buffers:
+    # A stage 2 that carried stage-1 transitions saves its (small) buffer always: a resume from an empty one would
+    # bring back the hand-over dip that the carry removes.
+    keep_stage2 = s.run.stage == 2 and bool(s.run.switch_step) and s.args.stage2_carry_transitions > 0
+    if s.rb is not None and (s.args.save_buffers or keep_stage2):  # None: no stage-1 loop ran, no stage 2 yet
         state["buffers"] = {"replay": s.rb.state_dict(), "stage": s.run.stage}
-    elif s.run.stage == 1 and s.args.stage2_carry_transitions > 0 and s.rb.size > 0:
+    elif s.rb is not None and s.run.stage == 1 and s.args.stage2_carry_transitions > 0 and s.rb.size > 0:
         # What the hand-over would carry into stage 2, so that stage 2 can start from this checkpoint.
         state["carry"] = s.rb.newest(s.args.stage2_carry_transitions).state_dict()
     path = os.path.join(s.run_dir, "checkpoints", f"{name}.pt")
     save_checkpoint(path, state)
-    extra = f" (with replay buffer, {s.rb.nbytes() / 2**20:.1f} MiB)" if s.args.save_buffers else ""
+    extra = f" (with replay buffer, {s.rb.nbytes() / 2**20:.1f} MiB)" if "buffers" in state else ""
     if "carry" in state:
         extra = f" (with the newest {int(state['carry']['actions'].shape[0])} stage-1 transitions for the carry)"
     print(f"  checkpoint: {path}{extra}")
@@ -1731,7 +1645,7 @@ def run_stage1(s: Session) -> str:
         if crossed(step - N, step, args.eval_frequency) or step >= args.stage1_steps:
             results = run_evaluation(s, stage1=True)
             if run.bc_steps > 0:  # before the first BC round the transformer is still random
-                run.transformer_evals.append(eval_metric(s.family, results["transformer"]))
+                run.transformer_evals.append(eval_metric(results["transformer"]))
             reason = switch_reason(args, step, run.transformer_evals)
             if reason is not None:
                 run.stage1_done = True
@@ -1750,9 +1664,11 @@ def hand_over(s: Session, reason: str) -> None:
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
     from_scratch = run.global_step == 0
     s.learner.hand_over(stage2_actor_lr(args, from_scratch), keeps_accelerator(args, from_scratch))
-    stage1_rb = s.rb
+    # Without a carry, the stage-1 buffer's memory is free before the stage-2 one takes its own.
+    stage1_rb = s.rb if args.stage2_carry_transitions else None
+    s.rb = None
     s.rb = ReplayBuffer(args.stage2_buffer_size, s.envs.obs_dim, s.envs.act_dim, args.num_envs, s.device)
-    carried = s.rb.copy_newest(stage1_rb, args.stage2_carry_transitions)
+    carried = s.rb.copy_newest(stage1_rb, args.stage2_carry_transitions) if stage1_rb is not None else 0
     del stage1_rb
     s.min_fill = args.stage2_batch_size
     s.trajectories.clear()
@@ -1872,13 +1788,26 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:
         raise UsageError(f"{path} does not match this script's networks ({str(e).splitlines()[0]})")
 
 
+# shared: keep identical across scripts
+def resume_rng(checkpoint: dict, seed: int, reseed: bool, cuda: bool) -> None:
+    """A resume continues the checkpoint's RNG stream, so it replays the uninterrupted run; a --seed given at the
+    resume starts a new stream from that seed instead: runs branched from one checkpoint with different seeds
+    differ in every random number after it (exploration, minibatches, smoothing noise, dropout)."""
+    if reseed:
+        torch.manual_seed(seed)
+    else:
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        if cuda and "cuda" in checkpoint["rng"]:
+            torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
+
+
 def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:
     """--evaluate: the checkpoint's policies on eval_episodes deterministic episodes, one line each; trains
     nothing and writes nothing but the videos asked for."""
     run = RunState.from_dict(checkpoint["run"])
     print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
     mask = observation_mask(args, family)
-    eval_envs = VecEnv(args.env_id, family, args.num_eval_envs, args.control_mode, device, args.capture_video, mask)
+    eval_envs = VecEnv(args.env_id, args.num_eval_envs, device, args.capture_video, mask)
     try:
         learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
         if run.stage == 2:
@@ -1913,7 +1842,8 @@ def plan_line(args: Args) -> str:
     if args.stage2_steps == 0:
         return stage1 + "; stage 2: none (the accelerator alone)"
     stage2 = (
-        f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {args.stage2_actor_lr}, "
+        f"stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, "
+        f"actor lr {stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, "
         f"learning starts {args.stage2_learning_starts}, critic warm-up {args.stage2_critic_warmup}"
     )
     if args.stage2_anchor_steps:
@@ -1950,7 +1880,13 @@ def train(argv: list[str]) -> None:
     given = explicit_flags(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
-    args, family = resolve_args(cli_args, given, checkpoint["args"] if checkpoint else None, cuda)
+    args, family, derived = resolve_args(
+        cli_args,
+        given,
+        checkpoint["args"] if checkpoint else None,
+        cuda,
+        tuple(checkpoint.get("derived", ())) if checkpoint else (),
+    )
     mask = observation_mask(args, family)
     device = torch.device("cuda" if cuda else "cpu")
     run = RunState.from_dict(checkpoint["run"]) if checkpoint else RunState(stage1_done=args.stage1_steps == 0)
@@ -1972,7 +1908,8 @@ def train(argv: list[str]) -> None:
     if checkpoint is not None:
         print(
             f"  resumed from {args.checkpoint} at step {run.global_step} (stage {run.stage}); "
-            "settings from the checkpoint unless given as flags"
+            "settings from the checkpoint unless given as flags; "
+            + (f"--seed {args.seed}: a new RNG stream from here" if "seed" in given else "the saved RNG stream continues")
         )
     print("  " + plan_line(args), flush=True)
     show_mujoco_warnings_once()
@@ -1982,8 +1919,8 @@ def train(argv: list[str]) -> None:
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.backends.cudnn.benchmark = not args.torch_deterministic
 
-    envs = VecEnv(args.env_id, family, args.num_envs, args.control_mode, device, mask=mask)
-    eval_envs = VecEnv(args.env_id, family, args.num_eval_envs, args.control_mode, device, args.capture_video, mask)
+    envs = VecEnv(args.env_id, args.num_envs, device, mask=mask)
+    eval_envs = VecEnv(args.env_id, args.num_eval_envs, device, args.capture_video, mask)
     print(f"  {mask.describe()}", flush=True)
     obs_dim, act_dim, N = envs.obs_dim, envs.act_dim, args.num_envs
     learner = Learner(args, obs_dim, act_dim, device)
@@ -1999,31 +1936,35 @@ def train(argv: list[str]) -> None:
             learner.hand_over(stage2_actor_lr(args, from_scratch), keep)
         restore_learner(learner, checkpoint, args.checkpoint)
         learner.set_learning_rates(args, run.stage, from_scratch)
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        if cuda and "cuda" in checkpoint["rng"]:
-            torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
+        resume_rng(checkpoint, args.seed, reseed="seed" in given, cuda=cuda)
 
-    # Replay buffer of the current stage: saved, or empty and refilled before updates resume.
+    # Replay buffer of the stage that runs next, saved or refilled before updates resume; none where no stage-1 loop
+    # runs (the hand-over makes stage 2's), but at the switch the carry's stage-1 transitions from the checkpoint.
     buffer_size, batch_size, learning_starts = (
         (args.buffer_size, args.batch_size, args.learning_starts)
         if run.stage == 1
         else (args.stage2_buffer_size, args.stage2_batch_size, args.stage2_learning_starts)
     )
-    rb = ReplayBuffer(buffer_size, obs_dim, act_dim, N, device)
-    min_fill = batch_size
+    rb, min_fill = None, batch_size
     # A stage-1 checkpoint at (or past) the stage-1 budget goes straight to the hand-over: no stage-1 buffer to refill.
     mid_stage = checkpoint is not None and not (run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps))
     saved = checkpoint.get("buffers") if checkpoint is not None else None
-    loaded = False
-    if mid_stage and saved is not None and saved["stage"] == run.stage:
-        try:
-            rb.load_state_dict(saved["replay"])
-            loaded = True
-        except ValueError as e:
-            print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
-    # ... unless that hand-over carries stage-1 transitions into stage 2. It only reads them, so the buffer takes
-    # the size of what the checkpoint holds: its saved stage-1 buffer, or the newest transitions kept for the carry.
-    if checkpoint is not None and run.stage == 1 and not mid_stage and args.stage2_carry_transitions > 0:
+    if mid_stage or (checkpoint is None and not run.stage1_done):
+        rb = ReplayBuffer(buffer_size, obs_dim, act_dim, N, device)
+        loaded = False
+        if mid_stage and saved is not None and saved["stage"] == run.stage:
+            try:
+                rb.load_state_dict(saved["replay"])
+                loaded = True
+            except ValueError as e:
+                print(f"  warning: {e} (buffer size changed): starting a fresh buffer")
+        if mid_stage and not loaded:
+            # The first updates on a few hundred fresh transitions would overfit them.
+            min_fill = min(rb.capacity, max(learning_starts, 10 * batch_size))
+            print(f"  warning: no saved replay buffer; updates resume once it holds {min_fill} fresh transitions")
+    elif checkpoint is not None and run.stage == 1 and args.stage2_carry_transitions > 0:
+        # It only reads them, so the buffer takes the size of what the checkpoint holds: its saved stage-1 buffer,
+        # or the newest transitions kept for the carry.
         source = saved["replay"] if saved is not None and saved["stage"] == 1 else checkpoint.get("carry")
         if source is None:
             raise UsageError(
@@ -2033,10 +1974,6 @@ def train(argv: list[str]) -> None:
             )
         rb = ReplayBuffer(len(source["actions"]), obs_dim, act_dim, N, device)
         rb.load_state_dict(source)
-    if mid_stage and not loaded:
-        # The first updates on a few hundred fresh transitions would overfit them.
-        min_fill = min(rb.capacity, max(learning_starts, 10 * batch_size))
-        print(f"  warning: no saved replay buffer; updates resume once it holds {min_fill} fresh transitions")
 
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))
@@ -2059,7 +1996,9 @@ def train(argv: list[str]) -> None:
         run_dir=run_dir,
         stop=stop,
         speed=Speed(run.global_step),
+        derived=derived,
     )
+    del rb  # the session holds the only reference: the hand-over frees the stage-1 buffer
     try:
         if run.stage == 1:
             resumed_at_switch = run.stage1_done or run.global_step >= args.stage1_steps

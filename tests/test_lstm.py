@@ -98,7 +98,7 @@ def test_masked_vector_env_has_the_reduced_shape_everywhere():
     """Resets, steps and the true final observation of an episode end: all masked (each env is wrapped before
     it is vectorized)."""
     mask = lstm.ObsMask("Hopper-v4", "velocities", None)
-    envs = lstm.VecEnv("Hopper-v4", "gymnasium", 2, "", CPU, mask=mask)
+    envs = lstm.VecEnv("Hopper-v4", 2, CPU, mask=mask)
     assert envs.obs_dim == 6 and envs.envs.single_observation_space.shape == (6,)
     assert envs.reset(seed=0).shape == (2, 6)
     ended = False

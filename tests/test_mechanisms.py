@@ -7,7 +7,7 @@ import types
 import pytest
 import torch
 
-from tests.conftest import assert_state_equal
+from tests.conftest import assert_state_equal, gym_vec_env
 
 
 def tiny_args(script, **overrides):
@@ -145,7 +145,7 @@ def test_episode_end_stores_true_final_obs_not_reset_obs(script, tmp_path):
     # terminal observation, and the returned next obs the reset one.
     import tests.envs  # noqa: F401
 
-    envs = script.VecEnv("tests.envs:ShortPendulum-v0", "gymnasium", 1, "", torch.device("cpu"))
+    envs = gym_vec_env(script, "tests.envs:ShortPendulum-v0", 1)
     envs.reset(seed=0)
     for t in range(7):
         next_obs, final_obs, _, terminated, done, finished = envs.step(torch.zeros(1, 1))
@@ -275,7 +275,7 @@ def fake_session(script, tmp_path, args):
         args=args, run=script.RunState(), device=device, run_dir=str(tmp_path),
         learner=script.Learner(args, obs_dim=5, act_dim=2, device=device),
         monitor=script.LossMonitor(script.LOSS_NAMES, device), rb=script.ReplayBuffer(10, 5, 2, 1, device),
-        rollout=script.Rollout(envs, args.context_len, seed=0, first_episode_id=0),
+        rollout=script.Rollout(envs, args.context_len, seed=0, first_episode_id=0), derived=[],
     )  # fmt: skip
 
 
@@ -301,7 +301,7 @@ def test_replay_buffer_refuses_a_saved_buffer_of_another_size(script):
 def test_rollout_episode_ids_stay_unique_across_a_restart(script):
     import tests.envs  # noqa: F401
 
-    envs = script.VecEnv("tests.envs:ShortPendulum-v0", "gymnasium", 2, "", torch.device("cpu"))
+    envs = gym_vec_env(script, "tests.envs:ShortPendulum-v0", 2)
     seen = set()
     rollout = script.Rollout(envs, 3, seed=0, first_episode_id=0)
     for restart in range(2):
@@ -365,14 +365,14 @@ def test_resolve_args_takes_checkpoint_settings_and_refuses_conflicts(script):
     from dataclasses import asdict
 
     saved = asdict(script.Args(context_len=5, d_model=64, learning_rate=1e-3, stage1_steps=10))
-    args, _ = script.resolve_args(script.Args(), set(), saved, cuda=False)
+    args, _, _ = script.resolve_args(script.Args(), set(), saved, cuda=False)
     assert args.context_len == 5 and args.d_model == 64 and args.learning_rate == 1e-3
     assert args.stage1_steps == 10  # run length from the checkpoint too, unless given
-    args, _ = script.resolve_args(script.Args(stage1_steps=99), {"stage1_steps"}, saved, cuda=False)
+    args, _, _ = script.resolve_args(script.Args(stage1_steps=99), {"stage1_steps"}, saved, cuda=False)
     assert args.stage1_steps == 99
-    args, _ = script.resolve_args(script.Args(device="cpu"), {"device"}, {**saved, "device": "cuda"}, cuda=False)
+    args, _, _ = script.resolve_args(script.Args(device="cpu"), {"device"}, {**saved, "device": "cuda"}, cuda=False)
     assert args.device == "cpu"  # machine settings always from the command line
-    args, _ = script.resolve_args(script.Args(stage2_actor_lr=1e-5), {"stage2_actor_lr"}, saved, cuda=False)
+    args, _, _ = script.resolve_args(script.Args(stage2_actor_lr=1e-5), {"stage2_actor_lr"}, saved, cuda=False)
     assert args.stage2_actor_lr == 1e-5
     with pytest.raises(script.UsageError, match="context-len 3 conflicts"):
         script.resolve_args(script.Args(context_len=3), {"context_len"}, saved, cuda=False)

@@ -39,6 +39,22 @@ def names(obs):
 # ---------------------------------------------------------------------------------------
 # Windows of frames
 # ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("camera_size, flat", [(32, 2 * 2 * 64), (64, 4 * 4 * 64), (128, 4 * 4 * 64)])
+def test_the_cnn_is_maniskills_baseline_at_every_camera_size(camera_size, flat):
+    """ManiSkill's SAC-RGBD CNN pools first by 2 below 128 pixels and by 4 from 128: 64x64 and 128x128 frames both
+    end on a 4x4x64 map (1024 values into the linear layer)."""
+    encoder = rgb.Encoder(camera_size, features=8)
+    assert encoder.fc[0].in_features == flat
+    convs = [m for m in encoder.cnn if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.in_channels, c.out_channels, c.kernel_size) for c in convs] == [
+        (3, 16, (3, 3)), (16, 32, (3, 3)), (32, 64, (3, 3)), (64, 64, (3, 3)), (64, 64, (1, 1))
+    ]  # fmt: skip
+    pools = [m.kernel_size for m in encoder.cnn if isinstance(m, torch.nn.MaxPool2d)]
+    assert pools == [4 if camera_size == 128 else 2, 2, 2, 2]
+    frames = torch.randint(0, 256, (2, camera_size, camera_size, 3), dtype=torch.uint8)
+    assert encoder(frames).shape == (2, 8)
+
+
 def test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after_reset():
     window = rgb.ContextWindow(frames_of([1, 50]), 3)
     assert names(window.windows) == [[1, 1, 1], [50, 50, 50]]
@@ -75,7 +91,7 @@ def fill(rb, episodes_per_env, num_envs, episode_len):
             expected_next[values[j]] = final[j] if done else values[j] + 1
         rb.add(
             frames_of(values),
-            frames_of(final) if done else frames_of(values),  # final_obs is read only where done
+            frames_of(final) if done else frames_of([v + 1 for v in values]),  # o_{t+1}, as VecEnv.step gives it
             torch.zeros(num_envs, ACT_DIM),
             torch.tensor(values, dtype=torch.float32),  # reward = frame value: names the transition
             torch.zeros(num_envs),
@@ -101,6 +117,42 @@ def test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot():
     assert not finals & set(names(batch.obs))  # final frames are never some slot's o_t
     # The newest step's transitions wait until their o_{t+1} is stored.
     assert rb.size == 3 * 4 * 2 - 2 and not {23, 123} & set(batch.rewards.long().tolist())
+
+
+def add_steps(rb, values, episode_id, first_step, final=None):
+    """One env: steps with frames `values` of one episode; `final`: the episode ends after the last, with this frame."""
+    for k, v in enumerate(values):
+        done = final is not None and k == len(values) - 1
+        nxt = final if done else (values[k + 1] if k + 1 < len(values) else v + 1)
+        rb.add(frames_of([v]), frames_of([nxt]), torch.zeros(1, ACT_DIM), torch.tensor([float(v)]), torch.zeros(1),
+               torch.tensor([done]), torch.tensor([episode_id]), torch.tensor([first_step + k]))  # fmt: skip
+
+
+@pytest.mark.parametrize("through", ["load_state_dict", "copy_newest"])
+def test_a_resume_mid_episode_never_pairs_a_frame_with_the_next_episodes_first(through):
+    """A checkpoint taken mid-episode, then the envs reset (a resume): the newest saved step's o_{t+1} is its true
+    next frame, never the new episode's reset frame that the buffer's next slot holds."""
+    rb = make_buffer(capacity=100, num_envs=1, episode_len=4)
+    add_steps(rb, [10, 11, 12, 13], episode_id=0, first_step=0, final=19)
+    add_steps(rb, [20, 21], episode_id=1, first_step=0)  # checkpoint here: frame 21's o_{t+1} is 22
+    saved = rb.state_dict()
+    resumed = make_buffer(capacity=100, num_envs=1, episode_len=4)
+    if through == "load_state_dict":
+        resumed.load_state_dict(saved)
+    else:  # stage 2 from a stage-1 checkpoint: its carry is loaded, then copied into the stage-2 buffer
+        carry = make_buffer(capacity=len(saved["actions"]), num_envs=1, episode_len=4)
+        carry.load_state_dict(saved)
+        resumed.copy_newest(carry, 100)
+    add_steps(resumed, [200, 201, 202, 203], episode_id=2, first_step=0, final=209)  # the resumed env's new episode
+    add_steps(resumed, [300], episode_id=3, first_step=0)
+    expected = {10: 11, 11: 12, 12: 13, 13: 19, 20: 21, 21: 22, 200: 201, 201: 202, 202: 203, 203: 209}
+    batch = resumed.sample(2000, 3)
+    pairs = dict(zip(batch.rewards.long().tolist(), names(batch.next_obs)))
+    assert pairs == expected  # every transition sampled, each with its own next frame
+    for reward, window in zip(batch.rewards.long().tolist(), names(batch.next_windows)):
+        assert all(v // 100 == reward // 100 and (v >= 100 or v // 10 == reward // 10) for v in window), window
+    # Resumes do not eat into the side store's room: each grows it by the N entries it adds.
+    assert resumed.final_capacity >= make_buffer(capacity=100, num_envs=1, episode_len=4).final_capacity
 
 
 def test_frame_windows_never_cross_episodes_and_next_window_is_shifted():
