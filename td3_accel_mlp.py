@@ -1138,7 +1138,7 @@ def evaluate(
     window = ContextWindow(obs, context_len)
     # Each env's share is fixed before any episode ends (the first num_episodes % N envs run one more), so short
     # episodes, early failures on tasks that terminate, are not favoured over long ones.
-    quota = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
+    quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
     counts = np.zeros(envs.num_envs, dtype=np.int64)
     episodes = []
     frames = [envs.render_first()] if video else None
@@ -1151,7 +1151,7 @@ def evaluate(
             else:
                 frames.append(envs.render_first())
         for i, stats in finished:
-            if counts[i] < quota:
+            if counts[i] < quotas[i]:
                 counts[i] += 1
                 episodes.append(stats)
         window.advance(next_obs, done)

@@ -349,6 +349,63 @@ def test_the_start_line_names_a_baseline_instead_of_its_unused_settings(script):
     scratch = script.plan_line(script.Args(stage1_steps=0, stage2_steps=50, stage2_carry_transitions=7))
     assert scratch.startswith("stage 1: none (the transformer learns from scratch); stage 2: 50 steps")
     assert "carries" not in scratch
+    # Each says the actor learning rate it trains at: the pretrained transformer's, or learning_rate from scratch.
+    args = dict(learning_rate=1e-3, stage2_actor_lr=2e-5, stage2_carry_transitions=7)
+    assert "actor lr 2e-05" in script.plan_line(script.Args(stage1_steps=100, stage2_steps=50, **args))
+    assert "actor lr 0.001" in script.plan_line(script.Args(stage1_steps=0, stage2_steps=50, **args))
+
+
+class ScriptedEnvs:
+    """Eval envs whose env i ends an episode every period[i] steps; episode k of env i has return 100 * i + k."""
+
+    def __init__(self, periods, obs_dim=3):
+        self.num_envs, self.periods, self.obs_dim, self.t = len(periods), periods, obs_dim, 0
+        self.episodes = [0] * len(periods)
+
+    def reset(self, seed):
+        self.t = 0
+        return torch.zeros(self.num_envs, self.obs_dim)
+
+    def step(self, actions, host_actions=None):
+        self.t += 1
+        done = torch.tensor([self.t % p == 0 for p in self.periods])
+        finished = []
+        for i in done.nonzero().flatten().tolist():
+            finished.append((i, {"return": float(100 * i + self.episodes[i]), "length": self.periods[i]}))
+            self.episodes[i] += 1
+        obs = torch.zeros(self.num_envs, self.obs_dim)
+        return obs, obs, torch.zeros(self.num_envs), torch.zeros(self.num_envs), done, finished
+
+
+def test_evaluation_runs_each_envs_share_fixed_in_advance_not_the_first_episodes_to_end(script):
+    """5 episodes on 3 envs: envs 0 and 1 run 2, env 2 runs 1, however fast env 2's episodes end (keeping the first
+    to finish would favour short episodes: early failures on a task that terminates)."""
+    if script.SCRIPT_NAME == "sac_accel_rgb":
+        pytest.skip("frames: tests/test_rgb.py evaluates on ManiSkill")
+    envs = ScriptedEnvs(periods=[5, 3, 1])
+    episodes = script.evaluate(lambda windows: torch.zeros(len(windows), 1), envs, 5, 2, seed=0)
+    assert sorted(e["return"] for e in episodes) == [0, 1, 100, 101, 200]
+
+
+def test_a_maniskill_task_without_a_success_signal_is_evaluated_by_return(script):
+    """ManiSkill's episode metrics hold success_* only for tasks that define success: the stats then carry the
+    return and length alone, and the switch rules compare returns."""
+    if not hasattr(script.VecEnv, "_step_maniskill"):
+        pytest.skip(f"{script.SCRIPT_NAME} steps no state-vector ManiSkill env (tests/test_rgb.py has its own)")
+
+    class NoSuccessEnvs:
+        def step(self, actions):
+            done = torch.tensor([True, False])
+            info = {"final_info": {"episode": {"return": torch.tensor([3.0, 0.0]), "episode_len": torch.tensor([50, 0])}},
+                    "_final_info": done, "final_observation": torch.ones(2, 4)}  # fmt: skip
+            return torch.zeros(2, 4), torch.zeros(2), torch.zeros(2, dtype=torch.bool), done, info
+
+    envs = object.__new__(script.VecEnv)
+    envs.envs, envs.device = NoSuccessEnvs(), torch.device("cpu")
+    *_, finished = envs._step_maniskill(torch.zeros(2, 1))
+    assert finished == [(0, {"return": 3.0, "length": 50})]
+    assert script.eval_metric(finished[0][1]) == 3.0
+    assert script.eval_metric({"return": 3.0, "success_once": 0.5}) == 0.5
 
 
 def test_stage1_evaluates_the_transformer_only_once_bc_has_trained_it(script):

@@ -55,6 +55,22 @@ def test_the_cnn_is_maniskills_baseline_at_every_camera_size(camera_size, flat):
     assert encoder(frames).shape == (2, 8)
 
 
+def test_a_task_without_a_success_signal_is_evaluated_by_return():
+    class NoSuccessEnvs:
+        def step(self, actions):
+            done = torch.tensor([True])
+            obs = {"rgb": torch.zeros(1, H, H, 3, dtype=torch.uint8), "state": torch.zeros(1, STATE_DIM)}
+            info = {"final_info": {"episode": {"return": torch.tensor([3.0]), "episode_len": torch.tensor([50])}},
+                    "_final_info": done, "final_observation": obs}  # fmt: skip
+            return obs, torch.zeros(1), torch.zeros(1, dtype=torch.bool), done, info
+
+    envs = object.__new__(rgb.VecEnv)
+    envs.envs, envs.device = NoSuccessEnvs(), torch.device("cpu")
+    envs.act_low, envs.act_half_range = torch.zeros(ACT_DIM), torch.ones(ACT_DIM)
+    *_, finished = envs.step(torch.zeros(1, ACT_DIM))
+    assert finished == [(0, {"return": 3.0, "length": 50})] and rgb.eval_metric(finished[0][1]) == 3.0
+
+
 def test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after_reset():
     window = rgb.ContextWindow(frames_of([1, 50]), 3)
     assert names(window.windows) == [[1, 1, 1], [50, 50, 50]]
