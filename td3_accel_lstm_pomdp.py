@@ -609,11 +609,13 @@ POMDP_LAYOUTS = {
 }
 
 
-class PomdpObservation(gym.ObservationWrapper):
-    """Keeps the observation entries `indices`, in that order, with the reduced Box space."""
+class PomdpObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
+    """Keeps the observation entries `indices`, in that order, with the reduced Box space. Records its arguments,
+    as gymnasium's own wrappers do, so env.spec rebuilds the masked env."""
 
     def __init__(self, env: gym.Env, indices: tuple[int, ...]):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, indices=tuple(int(i) for i in indices))
+        gym.ObservationWrapper.__init__(self, env)
         self.indices = np.asarray(indices, dtype=np.int64)
         space = env.observation_space
         self.observation_space = gym.spaces.Box(space.low[self.indices], space.high[self.indices], dtype=space.dtype)
@@ -734,8 +736,8 @@ class Actor(nn.Module):
 
 
 class QNetwork(nn.Module):
-    """Critic Q_phi(w_t, a): its own LSTM encodes the window, an MLP reads the last step's output and the action.
-    A 2-D input [B, obs_dim] is a window of one observation."""
+    """Critic Q_phi(w_t, a): its own LSTM encodes the window [B, C, obs_dim], an MLP reads the last step's output and
+    the action."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int, dropout: float):
         super().__init__()
@@ -749,8 +751,8 @@ class QNetwork(nn.Module):
         )
 
     def features(self, windows: torch.Tensor) -> torch.Tensor:
-        if windows.dim() == 2:
-            windows = windows[:, None]
+        if windows.dim() != 3:  # a batch of observations would pass as one window: a critic of o_t alone
+            raise ValueError(f"the LSTM critic reads windows [B, C, obs_dim], got shape {tuple(windows.shape)}")
         return self.lstm(windows)[0][:, -1]
 
     def value(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -1212,7 +1214,10 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args, monit
             losses.append(bc_loss.detach())
             if args.ascent:
                 # Alg. 4, lines 2-5: ascend Q1(w, pi_theta(w)) on the same minibatch.
-                ascent_loss = -learner.qf1(w, transformer(w)).mean()
+                # As in the actor update: the critic's window encoding needs no graph (the LSTM's backward skipped).
+                with torch.no_grad():
+                    critic_features = learner.qf1.features(w)
+                ascent_loss = -learner.qf1.value(critic_features, transformer(w)).mean()
                 monitor.watch("ascent_loss", ascent_loss)
                 learner.ascent_optimizer.zero_grad()
                 ascent_loss.backward()

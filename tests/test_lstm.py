@@ -94,6 +94,22 @@ def test_velocities_are_the_paper_default_and_all_turns_the_mask_off():
     env.close()
 
 
+@pytest.mark.filterwarnings("ignore::UserWarning")  # check_env's advice to check the raw env, not the masked one
+@pytest.mark.parametrize("env_id", list(lstm.POMDP_LAYOUTS))
+def test_every_masked_table_env_passes_gymnasiums_env_checker(env_id):
+    """check_env, whose spec check rebuilds the masked env from env.spec (the wrapper records its arguments)."""
+    from gymnasium.utils.env_checker import check_env
+
+    env = lstm.ObsMask(env_id, "velocities", None)(gym.make(env_id))
+    try:
+        check_env(env, skip_render_check=True)
+        rebuilt = gym.make(env.spec)
+        assert rebuilt.observation_space == env.observation_space
+        rebuilt.close()
+    finally:
+        env.close()
+
+
 def test_masked_vector_env_has_the_reduced_shape_everywhere():
     """Resets, steps and the true final observation of an episode end: all masked (each env is wrapped before
     it is vectorized)."""
@@ -134,6 +150,26 @@ def test_critic_and_actor_read_the_whole_window():
     torch.testing.assert_close(learner.actor(windows.flip(0)).flip(0), a, rtol=0, atol=1e-6)
     assert (learner.qf1.lstm.weight_ih_l0.shape, learner.qf1.lstm.num_layers) == ((4 * 16, 5), 2)
     assert learner.qf1.lstm is not learner.qf2.lstm  # each twin its own LSTM
+
+
+def test_the_critic_refuses_a_batch_of_observations_for_a_window():
+    learner = lstm.Learner(tiny_args(), obs_dim=5, act_dim=2, device=CPU)
+    with pytest.raises(ValueError, match="windows"):
+        learner.qf1(torch.randn(8, 5), torch.rand(8, 2))
+
+
+def test_the_ascent_step_does_not_backpropagate_through_the_critics_lstm():
+    """Alg. 4's ascent, like the actor update, encodes the critic's window without a graph (it does not depend on
+    the transformer): the critic LSTM gets no gradient, the transformer still ascends."""
+    torch.manual_seed(0)
+    args = tiny_args(ascent=True, bc_epochs=1, bc_batch_size=8)
+    learner = lstm.Learner(args, obs_dim=5, act_dim=2, device=CPU)
+    T = lstm.TrajectoryBuffer(8, args.context_len, 5, 2, CPU)
+    T.add(torch.randn(8, args.context_len, 5), torch.rand(8, 2) * 2 - 1)
+    before = [p.clone() for p in learner.transformer.parameters()]
+    stats = lstm.bc_round(learner, T, args, lstm.LossMonitor(lstm.LOSS_NAMES, CPU))
+    assert "ascent_loss" in stats and any(not torch.equal(a, b) for a, b in zip(before, learner.transformer.parameters()))
+    assert all(p.grad is None for p in learner.qf1.lstm.parameters()), "the ascent backpropagated into the critic LSTM"
 
 
 def test_accelerator_buffer_windows_never_cross_episodes(tmp_path, monkeypatch):
