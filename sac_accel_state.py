@@ -135,12 +135,12 @@ class Args:
     gymnasium eval_episodes; ManiSkill 16 on a GPU, 1 on CPU)"""
 
     # --- run length and logging ---
-    stage1_steps: int = 300_000
-    """stage-1 budget in env steps; 0 skips stage 1 (transformer from scratch) (default depends on the env
-    family: 300_000; ManiSkill 100_000)"""
-    stage2_steps: int = 200_000
-    """stage-2 env steps after the switch; 0 runs the accelerator alone, switch rules off (default depends
-    on the env family: 200_000; ManiSkill 100_000)"""
+    stage1_steps: int = 100_000
+    """stage-1 budget in env steps; 0 skips stage 1 (transformer from scratch) (the paper's SAC HalfCheetah
+    run: 100_000; ManiSkill 100_000)"""
+    stage2_steps: int = 50_000
+    """stage-2 env steps after the switch; 0 runs the accelerator alone, switch rules off (the paper's SAC
+    HalfCheetah run: 50_000; ManiSkill 100_000)"""
     eval_frequency: int = 5_000
     """env steps between evaluations of both policies"""
     dense_eval_steps: int = 10_000

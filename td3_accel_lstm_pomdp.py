@@ -62,7 +62,8 @@ What the LSTM and partial observability change (against td3_accel_mlp.py):
   learning starts 0 / 0 (the LSTM acts with exploration noise from step 0; the from-scratch
   baseline has no random warm-up either), batch 256 / 256, C 5 for the LSTM and the
   transformer (1 layer, d_model 256, 2 heads, ff 512, dropout 0.05). `stage2_actor_lr` 3e-5 is
-  carried over from the MDP measurement (README, "The hand-over dip"), pending one on POMDP.
+  carried over from the MDP measurement (README, "The hand-over dip"); a short POMDP check from one
+  stage-1 checkpoint agreed (README; one training stream, not two seeds).
 - Tags and progress lines: the TD3 script's.
 
 Unchanged from td3_accel_mlp.py, in short (docs/method.md has the reasons and measurements):
