@@ -67,6 +67,8 @@ RGB_ONLY = ("sac_accel_rgb",)
 RGB = "tests/test_rgb.py::"
 ANCHOR = "tests/test_anchor.py::"
 CARRY = "tests/test_carry.py::"
+RESUME = "tests/test_resume.py::"
+LSTM = "tests/test_lstm.py::"
 
 Text = str | tuple[str, ...]
 
@@ -602,7 +604,7 @@ MUTATIONS = [
     Mutation(
         "M55",
         "the hand-over ignores --stage2-carry-transitions and starts an empty buffer",
-        old="    carried = s.rb.copy_newest(stage1_rb, args.stage2_carry_transitions)\n",
+        old="    carried = s.rb.copy_newest(stage1_rb, args.stage2_carry_transitions) if stage1_rb is not None else 0\n",
         new="    carried = 0\n",
         tests=(CARRY + "test_a_real_hand_over_carries_the_newest_stage1_transitions",),
     ),
@@ -654,6 +656,101 @@ MUTATIONS = [
             E2E + "test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer",
         ),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
+    ),
+    # The review findings (issue 19): each break restores the defect a fix removed.
+    Mutation(
+        "M62",
+        "a --seed given at resume is ignored: the saved RNG stream always continues",
+        old="    if reseed:\n        torch.manual_seed(seed)",
+        new="    if False:\n        torch.manual_seed(seed)",
+        tests=(RESUME + "test_a_seed_given_at_resume_starts_a_new_rng_stream_and_none_continues_the_saved_one",),
+    ),
+    Mutation(
+        "M63",
+        "a derived default is frozen into the checkpoint (the carry keeps the first run's value)",
+        old=" and name not in derived_before:",
+        new=":",
+        tests=(
+            RESUME + "test_resolve_args_derives_again_only_what_the_run_derived",
+            RESUME + "test_a_derived_default_is_derived_again_at_resume_unless_it_was_given",
+        ),
+    ),
+    Mutation(
+        "M64",
+        "a stage 2 that carried stage-1 transitions saves no buffer (a resume restarts it empty)",
+        old="    keep_stage2 = s.run.stage == 2 and bool(s.run.switch_step) and s.args.stage2_carry_transitions > 0\n",
+        new="    keep_stage2 = False\n",
+        tests=(RESUME + "test_a_stage2_resume_keeps_the_carried_transitions",),
+    ),
+    Mutation(
+        "M65",
+        "evaluation keeps the first episodes to end (each env's share not fixed in advance)",
+        old="    quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)\n",
+        new="    quotas = np.full(envs.num_envs, math.ceil(num_episodes / envs.num_envs))\n",
+        tests=(MECH + "test_evaluation_runs_each_envs_share_fixed_in_advance_not_the_first_episodes_to_end",),
+    ),
+    Mutation(
+        "M66",
+        "a ManiSkill task without a success signal raises a KeyError",
+        old='for k in ("success_once", "success_at_end") if k in episode}',
+        new='for k in ("success_once", "success_at_end")}',
+        tests=(MECH + "test_a_maniskill_task_without_a_success_signal_is_evaluated_by_return",),
+        scripts=("td3_accel_mlp", "sac_accel_state"),
+    ),
+    Mutation(
+        "M67",
+        "the start line gives the from-scratch baseline the pretrained transformer's actor lr",
+        old='f"actor lr {stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, "',
+        new='f"actor lr {args.stage2_actor_lr}, "',
+        tests=(MECH + "test_the_start_line_names_a_baseline_instead_of_its_unused_settings",),
+        scripts=("td3_accel_mlp", "sac_accel_state", "td3_accel_lstm_pomdp", "sac_accel_rgb"),
+    ),
+    Mutation(
+        "M68",
+        "a resumed RGB buffer pairs the newest saved frame with the next episode's reset frame (no seal)",
+        old="            self.seal()\n",
+        new="            pass\n",
+        tests=(RGB + "test_a_resume_mid_episode_never_pairs_a_frame_with_the_next_episodes_first",),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M69",
+        "the RGB CNN pools by 4 first at every camera size (a 2x2 map at 64x64)",
+        old="            nn.MaxPool2d(4, 4) if camera_size >= 128 else nn.MaxPool2d(2, 2),\n",
+        new="            nn.MaxPool2d(4, 4),\n",
+        tests=(RGB + "test_the_cnn_is_maniskills_baseline_at_every_camera_size",),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M70",
+        "the LSTM ascent step backpropagates through the critic's LSTM",
+        old="                ascent_loss = -learner.qf1.value(critic_features, transformer(w)).mean()\n",
+        new="                ascent_loss = -learner.qf1(w, transformer(w)).mean()\n",
+        tests=(LSTM + "test_the_ascent_step_does_not_backpropagate_through_the_critics_lstm",),
+        scripts=("td3_accel_lstm_pomdp",),
+    ),
+    Mutation(
+        "M71",
+        "the LSTM critic takes a batch of observations as one-step windows",
+        old='            raise ValueError(f"the LSTM critic reads windows [B, C, obs_dim], got shape {tuple(windows.shape)}")\n',
+        new="            windows = windows[:, None]\n",
+        tests=(LSTM + "test_the_critic_refuses_a_batch_of_observations_for_a_window",),
+        scripts=("td3_accel_lstm_pomdp",),
+    ),
+    Mutation(
+        "M72",
+        "the POMDP wrapper records no constructor args (env.spec cannot rebuild the masked env)",
+        old="        gym.utils.RecordConstructorArgs.__init__(self, indices=tuple(int(i) for i in indices))\n",
+        new="",
+        tests=(LSTM + "test_every_masked_table_env_passes_gymnasiums_env_checker",),
+        scripts=("td3_accel_lstm_pomdp",),
+    ),
+    Mutation(
+        "M73",
+        "a run whose stage 1 never runs still allocates the stage-1 buffer",
+        old="    if mid_stage or (checkpoint is None and not run.stage1_done):\n",
+        new="    if mid_stage or checkpoint is None:\n",
+        tests=(CARRY + "test_a_run_allocates_only_the_buffers_of_the_stages_it_runs",),
     ),
 ]
 

@@ -9,7 +9,7 @@ import os
 import pytest
 import torch
 
-from tests.conftest import load_checkpoint_file, run_script
+from tests.conftest import Capture, load_checkpoint_file, run_script
 from tests.test_mechanisms import check_windows, fill_buffer
 
 FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")
@@ -122,3 +122,40 @@ def test_carrying_more_than_the_stage2_buffer_holds_is_refused(script, spec, tmp
                          tmp_path, monkeypatch)  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "is more than --stage2-buffer-size 500 holds" in err[0], err
+
+
+def test_a_run_allocates_only_the_buffers_of_the_stages_it_runs(script, spec, tmp_path, monkeypatch):
+    """From scratch: only the stage-2 buffer. Stage 2 from a stage-1 checkpoint: the carry's transitions as the
+    checkpoint holds them, then the stage-2 buffer, never a stage-1-sized one. The hand-over frees the stage-1
+    buffer (nothing else holds it)."""
+    if spec["gym_env"] is None:
+        pytest.skip(f"{script.SCRIPT_NAME}: no gymnasium env (tests/test_rgb.py checks its buffers)")
+    import gc
+    import weakref
+
+    sizes, buffers = [], []
+    original = script.ReplayBuffer.__init__
+
+    def recording_init(self, capacity, *args, **kwargs):
+        original(self, capacity, *args, **kwargs)
+        sizes.append(capacity)
+        buffers.append(weakref.ref(self))
+
+    monkeypatch.setattr(script.ReplayBuffer, "__init__", recording_init)
+    base = ["--env-id", spec["gym_env"], "--buffer-size", "3000", "--stage2-buffer-size", "500", *spec["tiny"]]
+    (tmp_path / "scratch").mkdir()
+    code, _ = run_script(script, [*base, "--stage1-steps", "0", "--stage2-steps", "100"], tmp_path / "scratch", monkeypatch)
+    assert code == 0 and sizes == [500]
+    sizes.clear()
+    freed = Capture(monkeypatch, script, "run_stage2", lambda s: (gc.collect(), buffers[0]() is None)[1])
+    (tmp_path / "two").mkdir()
+    code, run_dir = run_script(
+        script, [*base, "--stage1-steps", "200", "--stage2-steps", "100"], tmp_path / "two", monkeypatch
+    )
+    assert code == 0 and sizes[0] == 3000 and sizes[-1] == 500
+    assert freed.calls[-1], "the stage-1 buffer outlived the hand-over"
+    sizes.clear()
+    (tmp_path / "from_stage1").mkdir()
+    ck = os.path.join(run_dir, "checkpoints", "stage1.pt")
+    code, _ = run_script(script, ["--checkpoint", ck], tmp_path / "from_stage1", monkeypatch)
+    assert code == 0 and sizes == [200, 500]  # the 200 stage-1 transitions the checkpoint holds, then stage 2's
