@@ -201,19 +201,19 @@ class Args:
     """stage-2 env steps after learning starts with critic updates only"""
     stage2_actor_lr: float = 3e-5
     """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); measured with TD3 and re-checked
-    with SAC on HalfCheetah-v4 (README). The from-scratch baseline uses learning_rate"""
+    with SAC on HalfCheetah-v4 (docs/results.md). The from-scratch baseline uses learning_rate"""
     stage2_anchor_steps: int = 0
     """stage-2 env steps over which a BC anchor to the frozen accelerator's Gaussian decays linearly to 0 (0: off;
     never for the from-scratch baseline): the transformer's actor loss gains lambda_t * mean|Q| / stage2_anchor_alpha
     * (MSE of the pre-tanh means + MSE of the log-stds, the BC loss), lambda_t = 1 - stage2_step / stage2_anchor_steps.
-    Off by default: on HalfCheetah-v4 (TD3) it held the transformer while it acted, and the dip came when it ended (README)"""
+    Off by default: on HalfCheetah-v4 (TD3) it held the transformer while it acted, and the dip came when it ended (docs/results.md)"""
     stage2_anchor_alpha: float = 2.5
     """TD3+BC's alpha for the anchor: at lambda_t 1 the policy term weighs alpha / mean|Q| against the BC term"""
     stage2_carry_transitions: Optional[int] = None
     """stage-1 transitions, the newest, copied into the stage-2 replay buffer at the hand-over, so the critics
     keep training on the data they were fit to while the transformer's own arrives (default: half of
     stage2_buffer_size; 0: an empty buffer, the paper's stage 2). Measured on HalfCheetah-v4 to remove the
-    hand-over dip (README). Stage-1 checkpoints hold these transitions, so stage 2 can start from them"""
+    hand-over dip (docs/results.md). Stage-1 checkpoints hold these transitions, so stage 2 can start from them"""
 
     # --- checkpoints ---
     checkpoint: Optional[str] = None

@@ -62,8 +62,8 @@ What the LSTM and partial observability change (against td3_accel_mlp.py):
   learning starts 0 / 0 (the LSTM acts with exploration noise from step 0; the from-scratch
   baseline has no random warm-up either), batch 256 / 256, C 5 for the LSTM and the
   transformer (1 layer, d_model 256, 2 heads, ff 512, dropout 0.05). `stage2_actor_lr` 3e-5 is
-  carried over from the MDP measurement (README, "The hand-over dip"); a short POMDP check from one
-  stage-1 checkpoint agreed (README; one training stream, not two seeds).
+  carried over from the MDP measurement (docs/results.md, "The hand-over dip"); a short POMDP check from one
+  stage-1 checkpoint agreed (docs/results.md; one training stream, not two seeds).
 - Tags and progress lines: the TD3 script's.
 
 Unchanged from td3_accel_mlp.py, in short (docs/method.md has the reasons and measurements):
@@ -246,20 +246,20 @@ class Args:
     """stage-2 env steps after learning starts with critic updates only"""
     stage2_actor_lr: float = 3e-5
     """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer); measured to shrink the
-    hand-over dip against 3e-4 on (fully observed) HalfCheetah-v4 with td3_accel_mlp.py (README). The from-scratch
+    hand-over dip against 3e-4 on (fully observed) HalfCheetah-v4 with td3_accel_mlp.py (docs/results.md). The from-scratch
     baseline uses learning_rate"""
     stage2_anchor_steps: int = 0
     """stage-2 env steps over which a BC anchor to the frozen accelerator actor decays linearly to 0 (0: off;
     never for the from-scratch baseline): the transformer's actor loss gains lambda_t * mean|Q| / stage2_anchor_alpha
     * MSE(pi_theta(w_t), pi_phi(o_t)), lambda_t = 1 - stage2_step / stage2_anchor_steps. Off by default:
-    on HalfCheetah-v4 it held the transformer while it acted, and the dip came when it ended (README)"""
+    on HalfCheetah-v4 it held the transformer while it acted, and the dip came when it ended (docs/results.md)"""
     stage2_anchor_alpha: float = 2.5
     """TD3+BC's alpha for the anchor: at lambda_t 1 the loss is TD3+BC's, alpha / mean|Q| * Q against the MSE"""
     stage2_carry_transitions: Optional[int] = None
     """stage-1 transitions, the newest, copied into the stage-2 replay buffer at the hand-over, so the critics
     keep training on the data they were fit to while the transformer's own arrives (default: half of
     stage2_buffer_size; 0: an empty buffer, the paper's stage 2). Measured on HalfCheetah-v4 to remove the
-    hand-over dip (README). Stage-1 checkpoints hold these transitions, so stage 2 can start from them"""
+    hand-over dip (docs/results.md). Stage-1 checkpoints hold these transitions, so stage 2 can start from them"""
 
     # --- checkpoints ---
     checkpoint: Optional[str] = None

@@ -13,7 +13,7 @@ each repetition, so that the noise of shared cores hits all of them alike.
     python benchmarks/sps.py --stage2-from runs/RUN/checkpoints/final.pt  # stage 2 from a stage-1 checkpoint:
                                   # plain, with the BC anchor, and (with --carry N) N carried stage-1 transitions
 
-Measured (see README, "Speed") with OMP_NUM_THREADS=1 taskset -c 1 on the 2-core CI machine.
+Measured (docs/speed.md) with OMP_NUM_THREADS=1 taskset -c 1 on the 2-core CI machine.
 """
 
 import argparse

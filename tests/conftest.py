@@ -236,11 +236,28 @@ def maniskill_ok(request):
     if problem is not None:
         message = (
             f"NO VULKAN DEVICE: ManiSkill test not run ({problem}). Install Mesa lavapipe >= 24.3 "
-            "(see README, 'ManiSkill without a GPU')."
+            "(see docs/usage.md, 'ManiSkill without a GPU')."
         )
         if os.environ.get("ACCEL_REQUIRE_MANISKILL") == "1":
             pytest.fail(message)
         pytest.skip(message)
+
+
+# The two tiers. A test is `slow` when it runs a script end to end: its module says so (test_end_to_end.py,
+# test_resume.py), or it takes tmp_path and monkeypatch (what run_script needs), a shared run fixture (mujoco_run,
+# rgb_run) or ManiSkill. The fast tier
+# (`-m "not slow"`) is every unit test of the mechanisms and updates plus tests/test_smoke.py: the smallest real run
+# of each script, marked `smoke` so that the rule leaves it in the fast tier.
+SLOW_FIXTURES = ({"tmp_path", "monkeypatch"}, {"mujoco_run"}, {"rgb_run"}, {"maniskill_ok"})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("smoke") or item.get_closest_marker("slow"):
+            continue
+        names = set(getattr(item, "fixturenames", ()))
+        if any(needed <= names for needed in SLOW_FIXTURES):
+            item.add_marker(pytest.mark.slow)
 
 
 def pytest_terminal_summary(terminalreporter):
@@ -248,7 +265,7 @@ def pytest_terminal_summary(terminalreporter):
     skipped = [r for r in terminalreporter.stats.get("skipped", []) if "NO VULKAN DEVICE" in str(r.longrepr)]
     if skipped:
         terminalreporter.write_line(
-            f"NO VULKAN DEVICE: {len(skipped)} ManiSkill test(s) skipped; see README, 'ManiSkill without a GPU'.",
+            f"NO VULKAN DEVICE: {len(skipped)} ManiSkill test(s) skipped; see docs/usage.md, 'ManiSkill without a GPU'.",
             yellow=True,
             bold=True,
         )

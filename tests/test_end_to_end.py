@@ -29,6 +29,9 @@ from tests.conftest import (
 )
 
 
+pytestmark = pytest.mark.slow
+
+
 def params_differ(a, b):
     return any(not torch.equal(a[k], b[k]) for k in a)
 

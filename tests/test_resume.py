@@ -10,6 +10,9 @@ import torch
 from tests.conftest import Capture, learner_snapshot, load_checkpoint_file, run_script
 
 
+pytestmark = pytest.mark.slow
+
+
 @pytest.fixture
 def gym_spec(spec, script):
     if spec["gym_env"] is None:
