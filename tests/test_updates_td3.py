@@ -37,7 +37,8 @@ def is_lstm(m):
 
 
 def make_args(m, **overrides):
-    # policy_noise 1 with noise_clip 1.2: some draws are clipped, and some smoothed actions leave [-1, 1].
+    # policy_noise 1 with noise_clip 0.8: some draws are clipped, some smoothed actions leave [-1, 1], and some of
+    # the clipped ones stay inside (there the clip shows in the target).
     values = {
         "context_len": C,
         "d_model": 32,
@@ -49,7 +50,7 @@ def make_args(m, **overrides):
         "gamma": 0.9,
         "tau": 0.3,
         "policy_noise": 1.0,
-        "noise_clip": 1.2,
+        "noise_clip": 0.8,
         "learning_rate": 1e-3,
         "bc_learning_rate": 1e-3,
         "stage2_actor_lr": 2e-3,
@@ -117,15 +118,20 @@ def stage_actor(m, learner, batch, stage):
     return learner.transformer, learner.transformer_optimizer, batch.windows
 
 
-def hand_target(learner, target_actor, next_actor_input, next_critic_input, batch, args, seed=SEED):
+def hand_target(
+    learner, target_actor, next_actor_input, next_critic_input, batch, args, seed=SEED, clip_noise=True, clamp_action=True
+):
     """y = r + gamma (1 - term) min(Q1'(s', a'), Q2'(s', a')), a' = clip(pi'(s') + clip(eps * sigma, -c, c), -1, 1),
-    eps the first normal draw after seeding (what the update draws first)."""
+    eps the first normal draw after seeding (what the update draws first). clip_noise / clamp_action False: the
+    wrong targets without either clip, to show that the batch tells them apart."""
     with torch.no_grad():
         torch.manual_seed(seed)
         raw_noise = torch.randn(batch.actions.shape) * args.policy_noise
         noise = torch.maximum(torch.minimum(raw_noise, torch.tensor(args.noise_clip)), torch.tensor(-args.noise_clip))
-        smoothed = target_actor(next_actor_input) + noise
+        smoothed = target_actor(next_actor_input) + (noise if clip_noise else raw_noise)
         next_actions = torch.maximum(torch.minimum(smoothed, torch.tensor(1.0)), torch.tensor(-1.0))
+        if not clamp_action:
+            next_actions = smoothed
         q1 = learner.qf1_target(next_critic_input, next_actions)
         q2 = learner.qf2_target(next_critic_input, next_actions)
         y = batch.rewards + args.gamma * (1.0 - batch.terminations) * torch.minimum(q1, q2)
@@ -204,11 +210,14 @@ def test_critic_update_matches_clipped_double_q_by_hand(m, stage, monkeypatch):
     learner = make_learner(m, args, stage)
     batch = make_batch(m)
     target_actor, next_actor_input = stage_target_actor(m, learner, batch, stage)
-    y, parts = hand_target(learner, target_actor, next_actor_input, critic_next_input(m, batch), batch, args)
-    # The batch exercises every part of the target: clipped and unclipped noise, smoothed actions outside
-    # [-1, 1], the min taking either twin, terminal and non-terminal transitions.
-    assert (parts["raw_noise"].abs() > args.noise_clip).any() and (parts["raw_noise"].abs() < args.noise_clip).any()
-    assert (parts["smoothed"].abs() > 1).any()
+    next_critic = critic_next_input(m, batch)
+    y, parts = hand_target(learner, target_actor, next_actor_input, next_critic, batch, args)
+    # The batch exercises every part of the target: the noise clip and the action clamp each change y (a noise
+    # clipped to c that the clamp to [-1, 1] cuts anyway would not), the min takes either twin, some transitions
+    # are terminal and some not.
+    for off in ({"clip_noise": False}, {"clamp_action": False}):
+        wrong, _ = hand_target(learner, target_actor, next_actor_input, next_critic, batch, args, **off)
+        assert (wrong - y).abs().max() > 1e-4, off
     assert (parts["q1"] < parts["q2"]).any() and (parts["q2"] < parts["q1"]).any()
     assert batch.terminations.min() == 0 and batch.terminations.max() == 1
 
