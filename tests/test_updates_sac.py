@@ -27,7 +27,7 @@ CPU = torch.device("cpu")
 B, C, A = 16, 3, 2  # batch, context length, action dim
 OBS_DIM = 5  # state script: observation width
 STATE_DIM = 4  # RGB script: proprioceptive state width
-H = 32  # RGB frames: 32x32, the CNN's smallest
+H = 32  # RGB frames: 32x32, the CNN's smallest (or the script's MIN_CAMERA_SIZE, should its CNN pool more)
 LOG_ALPHA = -0.7  # alpha 0.497: neither 1 (alpha and alpha^2 alike) nor log_alpha 0 (entropy term gone)
 TOL = dict(rtol=1e-5, atol=1e-6)
 
@@ -77,8 +77,9 @@ class Setup:
         self.m = importlib.import_module(name)
         self.rgb = name == "sac_accel_rgb"
         values = dict(context_len=C, d_model=32, d_ff=64, hidden_dim=64, n_layers=2, n_heads=2, dropout=0.0, gamma=0.9)
+        self.h = max(H, getattr(self.m, "MIN_CAMERA_SIZE", H))
         if self.rgb:
-            values.update(camera_size=H, cnn_features=32)
+            values.update(camera_size=self.h, cnn_features=32)
         values.update(overrides)
         self.args = self.m.Args(**values)
         torch.manual_seed(0)
@@ -88,6 +89,7 @@ class Setup:
             # Targets apart from the online critics (as after some soft updates): Q' is not Q.
             for p in [*self.learner.qf1_target.parameters(), *self.learner.qf2_target.parameters()]:
                 p.add_(0.05 * torch.randn_like(p))
+        self.balance_critics(self.batch())
         self.monitor = self.m.LossMonitor(self.m.LOSS_NAMES, CPU)
         # What the critic step moves: the encoder (RGB) and the twin critics; everything else is held.
         self.critic_modules = ("encoder", "qf1", "qf2") if self.rgb else ("qf1", "qf2")
@@ -101,17 +103,25 @@ class Setup:
             "temperature",
         )
 
+    @torch.no_grad()
+    def balance_critics(self, batch):
+        """Shift Q2's (and Q2''s) output bias so that on average it equals Q1 (Q1'): fresh critics are all but
+        constant, and one of a pair may lie below the other everywhere, where min(Q1, Q2) cannot be told from it."""
+        learner = self.learner
+        for q1, q2, obs in [(learner.qf1, learner.qf2, batch.obs), (learner.qf1_target, learner.qf2_target, batch.next_obs)]:
+            encoded = self.encode(learner, obs)
+            *_, bias = q2.parameters()  # the output layer's bias [1]
+            assert bias.shape == (1,)
+            bias.add_((q1(encoded, batch.actions) - q2(encoded, batch.actions)).mean())
+
     # --- observations ---
     def sequences(self, n, seed):
         """n runs of C + 1 consecutive observations: w_t = [:, :C], w_{t+1} = [:, 1:]."""
         g = torch.Generator().manual_seed(seed)
         if self.rgb:
-            rgb = torch.randint(0, 256, (n, C + 1, H, H, 3), generator=g, dtype=torch.uint8)
+            rgb = torch.randint(0, 256, (n, C + 1, self.h, self.h, 3), generator=g, dtype=torch.uint8)
             return self.m.Obs(rgb, torch.randn(n, C + 1, STATE_DIM, generator=g))
         return torch.randn(n, C + 1, OBS_DIM, generator=g)
-
-    def slots(self, seq, index):
-        return seq[:, index]
 
     def batch(self, seed=1):
         g = torch.Generator().manual_seed(seed + 1000)
@@ -168,7 +178,7 @@ class Setup:
     def trajectories(self, n, seed):
         m = self.m
         if self.rgb:
-            T = m.TrajectoryBuffer(n, C, (H, H, 3), STATE_DIM, 2 * A, CPU)
+            T = m.TrajectoryBuffer(n, C, (self.h, self.h, 3), STATE_DIM, 2 * A, CPU)
         else:
             T = m.TrajectoryBuffer(n, C, OBS_DIM, 2 * A, CPU)
         windows = self.sequences(n, seed)[:, :C]
@@ -227,9 +237,10 @@ def test_sample_action_is_tanh_of_a_reparameterised_normal_with_the_tanh_correct
     assert log_pi.shape == (64,)
     # Reparameterised: the same gradients through the sample, for the actor loss.
     weights = torch.randn(64, A, generator=g)
-    got = torch.autograd.grad((action * weights).sum() + log_pi.sum(), (mean, log_std))
+    got = torch.autograd.grad((action * weights).sum() + log_pi.sum(), (mean, log_std), allow_unused=True)
     wanted = torch.autograd.grad((expected_action * weights).sum() + expected_log_pi.sum(), (mean, log_std))
-    for a, b in zip(got, wanted):
+    for a, b, what in zip(got, wanted, ("mean", "log_std")):
+        assert a is not None, f"no gradient reaches the {what} through the sample"
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
 
 
@@ -318,7 +329,9 @@ def test_actor_update_matches_the_plain_actor_and_temperature_losses(name, stage
     with torch.no_grad():
         encoded = s.encode(ref, batch.obs)
     log_alpha = ref.temperature.log_alpha
-    q = torch.min(ref.qf1(encoded, actions), ref.qf2(encoded, actions))
+    q1, q2 = ref.qf1(encoded, actions), ref.qf2(encoded, actions)
+    assert (q1 < q2).any() and (q2 < q1).any()  # min(Q1, Q2) is neither critic alone
+    q = torch.min(q1, q2)
     actor_loss = (log_alpha.exp().detach() * log_pi - q).mean()
     actor_grads = torch.autograd.grad(actor_loss, list(actor.parameters()))
     # Temperature: E[-alpha (log pi + target entropy)] on the same sample, log pi a constant (the scripts' form,
@@ -458,7 +471,7 @@ def test_bc_round_ascent_step_is_the_plain_sac_actor_loss_on_the_windows_last_ob
     # Alg. 4: SAC's actor loss of pi_theta(w), alpha fixed, with the critics on o_t, the window's last observation.
     actions, log_pi = squashed_gaussian(*transformer(w), torch.randn(16, A))
     with torch.no_grad():
-        encoded = s.encode(ref, s.slots(w, -1))
+        encoded = s.encode(ref, w[:, -1])
     q = torch.min(ref.qf1(encoded, actions), ref.qf2(encoded, actions))
     ascent_loss = (ref.temperature.log_alpha.exp().detach() * log_pi - q).mean()
     replay_step(ascent_optimizer, ascent_loss, ascent_steps[0], "ascent step")
