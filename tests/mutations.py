@@ -21,6 +21,7 @@ of all their tests on the unmutated copy must pass (a test that fails anyway "ca
     python tests/mutations.py --only M3 M12   # some mutations
     python tests/mutations.py --list          # the mutations, and whether each one's text still matches
     python tests/mutations.py --jobs 2        # mutations in parallel (on a machine with cores to spare)
+    python tests/mutations.py --scripts sac_accel_rgb   # one script's runs
 
 Measured: 42 mutations (66 runs over the two scripts) plus the baseline, all caught, in 1405 s on one of the 2 CPU
 cores while learning runs and tests used the other (an earlier 31-mutation TD3-only set took 357 s on 2 idle cores). Each
@@ -1628,7 +1629,7 @@ def check(mutation: Mutation, script: str, template: str, timeout: float, script
         with open(os.path.join(workdir, f"{script}.py"), "w") as f:
             f.write(mutated)
         # The other scripts are unmutated: their runs of the same tests would only pass, and cost time.
-        result = run_pytest(workdir, mutation.tests, timeout, tuple(s for s in scripts if s != script))
+        result = run_pytest(workdir, mutation.tests, timeout, tuple(s for s in ALL_SCRIPTS if s != script))
     if result.code == 1:
         return Outcome("caught", "failed " + ", ".join(failed_tests(result.output)), result.seconds, result.output)
     if result.code == 0:
@@ -1644,6 +1645,7 @@ def check(mutation: Mutation, script: str, template: str, timeout: float, script
 # Command line
 # ---------------------------------------------------------------------------------------
 STATE: list[str] = []  # the state-vector scripts of SCRIPTS (filled by main)
+ALL_SCRIPTS: list[str] = []  # every script of SCRIPTS, mutated or not (filled by main)
 
 
 def applies(m: Mutation, script: str) -> bool:
@@ -1681,6 +1683,7 @@ def list_mutations(mutations: list[Mutation], scripts: list[str]) -> int:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", nargs="+", metavar="NAME", help="run only these mutations (M1 M12 ...)")
+    parser.add_argument("--scripts", nargs="+", metavar="SCRIPT", help="mutate only these scripts (default: all of SCRIPTS)")
     parser.add_argument("--list", action="store_true", help="list the mutations and whether their text matches")
     parser.add_argument("--jobs", type=int, default=1, help="mutations run in parallel (default 1)")
     parser.add_argument("--timeout", type=float, default=600, help="seconds per pytest run (default 600)")
@@ -1696,17 +1699,22 @@ def main() -> int:
     sys.path.insert(0, REPO)
     from tests.conftest import SCRIPTS
 
-    scripts = list(SCRIPTS)
-    STATE[:] = [s for s in scripts if SCRIPTS[s]["gym_env"] is not None]
+    STATE[:] = [s for s in SCRIPTS if SCRIPTS[s]["gym_env"] is not None]
+    ALL_SCRIPTS[:] = list(SCRIPTS)
+    unknown = set(options.scripts or ()) - set(SCRIPTS)
+    if unknown:
+        sys.exit(f"error: --scripts {', '.join(sorted(unknown))}: not in tests.conftest.SCRIPTS")
+    scripts = [s for s in SCRIPTS if s in (options.scripts or SCRIPTS)]
     mutations = selected(options.only)
     for m in mutations:  # a malformed mutation fails here, before anything runs
         m.edits()
         pytest_args(m.tests)
-        missing = set(m.scripts or ()) - set(scripts)
+        missing = set(m.scripts or ()) - set(SCRIPTS)
         if missing:  # else the mutation would silently run nowhere
             sys.exit(f"error: {m.id} names {', '.join(sorted(missing))}, not in tests.conftest.SCRIPTS")
     if len({m.id for m in MUTATIONS}) != len(MUTATIONS):
         sys.exit("error: two mutations share an id")
+    mutations = [m for m in mutations if any(applies(m, s) for s in scripts)]
     if options.list:
         return list_mutations(mutations, scripts)
 
