@@ -42,35 +42,48 @@ RGB_TINY = SAC_TINY + ["--camera-size", "32", "--cnn-features", "32"]
 # versions of the mechanisms they check. A key "name[part]" skips only the parametrisations whose id has `part`.
 FLAT = "state-vector observations; tests/test_rgb.py checks the frame-and-state version"
 NO_GYM = "needs a gymnasium env; ManiSkill RGB steps ~15/s on CPU: tests/test_rgb.py covers it in a few shared runs"
+COVERED = {  # the generic test -> its image version in tests/test_rgb.py
+    "test_critic_target_stops_bootstrapping_only_at_terminal_states": "test_critic_target_bootstraps_from_o_t1_and_stops_only_at_terminal_states",
+    "test_bc_reduces_loss_on_fixed_data": "test_bc_rounds_reduce_the_loss_on_fixed_frame_windows",
+    "test_every_target_network_moves_by_tau_per_update": "test_every_critic_target_moves_by_tau_per_update_in_the_rgb_run",
+    "test_resume_restores_networks_optimizers_rng_buffer_and_run_length": "test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length",
+    "test_sigterm_saves_and_the_printed_command_continues_the_same_run": "test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length",
+    "test_rollout_episode_ids_stay_unique_across_a_restart": "test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length",
+    "test_transformer_from_scratch_baseline": "test_transformer_from_scratch_allocates_only_the_stage2_buffer",
+    "test_bc_state_noise_and_ascent": "test_bc_state_noise_noises_only_the_states_of_pushed_windows_and_ascent_steps",
+    "test_non_finite_loss_stops_the_run": "test_non_finite_loss_stops_the_rgb_run_without_saving_the_poisoned_state",
+    "test_write_checkpoint_refuses_a_non_finite_state": "test_non_finite_loss_stops_the_rgb_run_without_saving_the_poisoned_state",
+    "test_switch_rules_in_a_real_run": "test_switch_threshold_ends_stage1_early_in_an_rgb_run",
+    "test_stage2_from_a_stage1_checkpoint_restores_it": "test_stage2_from_a_mid_episode_stage1_checkpoint_pairs_no_frame_with_another_episode",
+    "test_episode_end_stores_true_final_obs_not_reset_obs": "test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot",
+    "test_replay_windows_never_cross_episodes_and_pad_at_start": "test_frame_windows_never_cross_episodes_and_next_window_is_shifted",
+    "test_replay_sample_next_window_is_shifted_window": "test_frame_windows_never_cross_episodes_and_next_window_is_shifted",
+    "test_replay_wraparound_pads_with_earliest_surviving_obs": "test_ring_wraparound_keeps_windows_and_final_frames_valid",
+    "test_context_window_pads_with_first_obs_and_restarts_after_reset": "test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after_reset",
+    "test_trajectory_buffer_overflow_is_an_error": "test_trajectory_buffer_keeps_uint8_windows_and_refuses_overflow",
+    "test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor": "test_hand_over_keeps_encoder_critics_and_temperature_and_drops_the_actor",
+    "test_replay_buffer_refuses_a_saved_buffer_of_another_size": "test_buffer_state_round_trips_and_a_buffer_of_another_size_is_refused",
+    "test_copy_newest_takes_the_newest_whole_steps_in_order": "test_carried_frames_keep_their_next_frames_final_frames_and_windows",
+    "test_carried_windows_never_cross_episodes_and_continue_into_stage2": "test_carried_frames_keep_their_next_frames_final_frames_and_windows",
+    "test_windows_and_episode_ends_in_a_real_run": "test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start",
+    "test_real_switch_keeps_critics_their_targets_and_adam_state": "test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch",
+    "test_mujoco_runs_both_stages_with_updates": "test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch",
+    "test_same_seed_same_logged_numbers": "test_same_seed_same_rgb_run",
+    "test_evaluate_a_checkpoint_trains_and_writes_nothing": "test_stage2_from_the_rgb_stage1_checkpoint_and_evaluate",
+}  # fmt: skip
+# Generic tests that have no image version, each with the reason.
+NOT_FOR_IMAGES = "state-vector buffers or a gymnasium env; the RGB script's own code for this has no separate test"
 RGB_COVERED_ELSEWHERE = {
+    **{name: f"covered by tests/test_rgb.py::{image}" for name, image in COVERED.items()},
     **dict.fromkeys(
-        """test_context_window_pads_with_first_obs_and_restarts_after_reset
-        test_replay_windows_never_cross_episodes_and_pad_at_start test_replay_wraparound_pads_with_earliest_surviving_obs
-        test_replay_wraparound_with_several_envs_keeps_episode_ids test_replay_capacity_rounds_up_to_a_multiple_of_num_envs
-        test_replay_sample_next_window_is_shifted_window test_episode_end_stores_true_final_obs_not_reset_obs
-        test_bc_round_trains_transformer_updates_target_per_step_and_clears_T test_bc_reduces_loss_on_fixed_data
-        test_trajectory_buffer_overflow_is_an_error test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor
-        test_replay_buffer_refuses_a_saved_buffer_of_another_size test_rollout_episode_ids_stay_unique_across_a_restart
-        test_replay_wraparound_never_joins_episodes_whose_steps_line_up
-        test_critic_target_stops_bootstrapping_only_at_terminal_states test_write_checkpoint_refuses_a_non_finite_state
-        test_copy_newest_takes_the_newest_whole_steps_in_order test_carried_windows_never_cross_episodes_and_continue_into_stage2
-        """.split(),
-        FLAT,
-    ),
-    **dict.fromkeys(
-        """test_a_signal_during_a_bc_round_is_handled_after_it test_a_signal_during_the_hand_over_saves_a_complete_stage2_start
+        """test_replay_wraparound_with_several_envs_keeps_episode_ids test_replay_capacity_rounds_up_to_a_multiple_of_num_envs
+        test_bc_round_trains_transformer_updates_target_per_step_and_clears_T test_replay_wraparound_never_joins_episodes_whose_steps_line_up
+        test_a_signal_during_a_bc_round_is_handled_after_it test_a_signal_during_the_hand_over_saves_a_complete_stage2_start
         test_accelerator_alone_baseline test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer
-        test_acting_labels_modes_and_noise test_bc_state_noise_and_ascent
-        test_capture_video_mujoco test_checkpoint_with_conflicting_architecture_is_refused
-        test_evaluate_a_checkpoint_trains_and_writes_nothing test_every_target_network_moves_by_tau_per_update
-        test_mujoco_runs_both_stages_with_updates test_non_finite_loss_stops_the_run test_quiet_start_own_lines_first
-        test_real_switch_keeps_critics_their_targets_and_adam_state test_resume_flags_win_and_a_refilled_buffer_waits
-        test_resume_restores_networks_optimizers_rng_buffer_and_run_length test_same_seed_same_logged_numbers
-        test_sigterm_saves_and_the_printed_command_continues_the_same_run test_stage2_from_a_stage1_checkpoint_restores_it
-        test_stage2_resume_takes_a_new_actor_lr test_switch_rules_in_a_real_run test_transformer_from_scratch_baseline
-        test_windows_and_episode_ends_in_a_real_run
+        test_acting_labels_modes_and_noise test_capture_video_mujoco test_checkpoint_with_conflicting_architecture_is_refused
+        test_quiet_start_own_lines_first test_resume_flags_win_and_a_refilled_buffer_waits test_stage2_resume_takes_a_new_actor_lr
         """.split(),
-        NO_GYM,
+        NOT_FOR_IMAGES + " (ManiSkill RGB steps about 15 per second on CPU)",
     ),
     "test_bad_input_one_line_exit_2[continuous]": "CartPole is refused earlier, as not a ManiSkill id (tests/test_rgb.py)",
 }

@@ -6,15 +6,33 @@ or gymnasium envs are here in their image form.
 """
 
 import contextlib
+import copy
 import importlib
 import io
 import os
+import queue
 import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import types
 
 import pytest
 import torch
 
-from tests.conftest import RGB_TINY, Capture, assert_state_equal, learner_snapshot, load_checkpoint_file, run_script, scalars
+from tests.conftest import (
+    REPO,
+    RGB_TINY,
+    Capture,
+    assert_state_equal,
+    learner_snapshot,
+    load_checkpoint_file,
+    run_script,
+    scalars,
+    steps_of,
+)
 
 rgb = importlib.import_module("sac_accel_rgb")
 Obs = rgb.Obs
@@ -320,6 +338,92 @@ def test_transformer_embeds_each_frame_with_one_cnn_and_reads_the_whole_window()
     assert len(convs) == 5  # one CNN for all C slots
 
 
+def windows_of(values):
+    """Obs windows [n, C, H, W, 3]: slot j of window i holds the frame values[i][j] (see frames_of)."""
+    slots = [frames_of(column) for column in torch.as_tensor(values).T]
+    return Obs(torch.stack([o.rgb for o in slots], 1), torch.stack([o.state for o in slots], 1))
+
+
+def plain_squashed_gaussian(mean, log_std, eps):
+    """a = tanh(u), u = mean + std * eps; log pi(a) = log N(u; mean, std) - sum log(1 - a^2 + 1e-6)."""
+    std = log_std.exp()
+    u = mean + std * eps
+    action = torch.tanh(u)
+    log_pi = torch.distributions.Normal(mean, std).log_prob(u).sum(1) - torch.log(1 - action.pow(2) + 1e-6).sum(1)
+    return action, log_pi
+
+
+@pytest.mark.parametrize("actor_name", ["actor", "transformer"])
+def test_critic_target_bootstraps_from_o_t1_and_stops_only_at_terminal_states(actor_name, monkeypatch):
+    """y = r + gamma (1 - terminated) (min(Q1', Q2')(o_{t+1}, a') - alpha log pi(a')), a' drawn at o_{t+1} by the
+    accelerator (stage 1) or at w_{t+1} by the transformer (stage 2), on frames and states built by hand. Rows 0
+    and 4 end in a terminal state: their target is the reward alone. Rows 2 and 6 end at the time limit, ManiSkill's
+    every episode end (ignore_terminations: truncated, terminated 0): they bootstrap like any other row."""
+    args, learner = small_learner(gamma=0.8)
+    with torch.no_grad():
+        learner.temperature.log_alpha.fill_(-0.7)  # alpha 0.5: neither 1 nor an entropy term that vanishes
+        for p in [*learner.qf1_target.parameters(), *learner.qf2_target.parameters()]:
+            p.add_(0.05 * torch.randn_like(p))  # targets apart from the online critics, as after soft updates
+    values = torch.arange(8) * 25 + 10  # frames 10, 35, ..., 185; o_{t+1} is frame value + 7
+    obs, next_obs = frames_of(values), frames_of(values + 7)
+    windows = windows_of(torch.stack([values - 2, values - 1, values], 1))
+    next_windows = windows_of(torch.stack([values - 1, values, values + 7], 1))
+    terminated = torch.tensor([1.0, 0, 0, 0, 1, 0, 0, 0])
+    g = torch.Generator().manual_seed(3)
+    actions, rewards = torch.rand(8, ACT_DIM, generator=g) * 2 - 1, torch.randn(8, generator=g)
+    batch = rgb.Batch(obs, next_obs, actions, rewards, terminated, windows, next_windows)
+    ref = copy.deepcopy(learner)
+    targets, real_mse = [], torch.nn.functional.mse_loss
+    monkeypatch.setattr(rgb, "F", types.SimpleNamespace(mse_loss=lambda x, y: targets.append(y) or real_mse(x, y)))
+    torch.manual_seed(11)
+    loss, _, _ = rgb.sac_critic_update(
+        learner, batch, getattr(learner, actor_name), args, rgb.LossMonitor(rgb.LOSS_NAMES, torch.device("cpu"))
+    )
+    torch.manual_seed(11)
+    eps = torch.randn(8, ACT_DIM)  # the update's one draw: a' at o_{t+1}
+
+    @torch.no_grad()
+    def plain_target(next_o, next_w):
+        encoded = ref.encode(next_o)
+        mean, log_std = ref.actor(encoded) if actor_name == "actor" else ref.transformer(next_w)
+        next_actions, log_pi = plain_squashed_gaussian(mean, log_std, eps)
+        q = torch.min(ref.qf1_target(encoded, next_actions), ref.qf2_target(encoded, next_actions))
+        return rewards + 0.8 * (1 - terminated) * (q - ref.temperature.log_alpha.exp() * log_pi)
+
+    y = plain_target(next_obs, next_windows)
+    assert len(targets) == 2 and targets[0] is targets[1]  # one target for both critics
+    torch.testing.assert_close(targets[0], y, rtol=1e-5, atol=1e-6)
+    assert torch.equal(targets[0][terminated == 1], rewards[terminated == 1])  # terminal: the reward alone
+    assert (targets[0] - rewards)[terminated == 0].abs().min() > 1e-3  # truncated and mid-episode rows bootstrap
+    assert (plain_target(obs, windows) - y)[terminated == 0].abs().min() > 1e-4  # the batch tells o_t from o_{t+1}
+    with torch.no_grad():
+        encoded = ref.encode(obs)
+        expected = real_mse(ref.qf1(encoded, actions), y) + real_mse(ref.qf2(encoded, actions), y)
+    torch.testing.assert_close(loss, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_bc_rounds_reduce_the_loss_on_fixed_frame_windows():
+    """Three BC rounds on the same T of frame windows: the held-out figure of each round (the loss on T before the
+    round trains on it) falls."""
+    torch.manual_seed(0)
+    args, learner = small_learner(bc_epochs=3, bc_batch_size=16, bc_frequency=64)
+    g = torch.Generator().manual_seed(1)
+    frame_values = torch.randint(0, 256, (64, 3), generator=g)
+    windows = windows_of(frame_values)
+    windows = Obs(windows.rgb, torch.randn(64, 3, STATE_DIM, generator=g))
+    mean = torch.tanh(windows.state[:, -1, :ACT_DIM] + (frame_values[:, :1] / 255 - 0.5))
+    log_std = -1 + 0.5 * torch.tanh(windows.state[:, 0, -1:]).expand(-1, ACT_DIM)
+    labels = torch.cat([mean, log_std], 1)
+    losses = []
+    for _ in range(3):
+        T = rgb.TrajectoryBuffer(65, 3, (H, H, 3), STATE_DIM, 2 * ACT_DIM, torch.device("cpu"))
+        T.add(windows, labels)
+        stats = rgb.bc_round(learner, T, args, rgb.LossMonitor(rgb.LOSS_NAMES, torch.device("cpu")))
+        assert T.size == 0 and stats["bc_steps"] == 3 * 4
+        losses.append(stats["bc_loss_fresh"].item())
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
 # ---------------------------------------------------------------------------------------
 # Bad input
 # ---------------------------------------------------------------------------------------
@@ -338,27 +442,42 @@ def test_bad_image_settings_are_one_line_exit_2(argv, message, tmp_path, monkeyp
 # ---------------------------------------------------------------------------------------
 # Tiny real runs on PullCube-v1 rgb (ManiSkill's CPU simulation, one env)
 # ---------------------------------------------------------------------------------------
-RUN = ["--env-id", "PullCube-v1", "--stage1-steps", "250", "--stage2-steps", "100", "--buffer-size", "1000",
-       "--stage2-buffer-size", "500", "--context-len", "3", *RGB_TINY]  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def rgb_run(tmp_path_factory):
-    """Both stages; records every window pushed into T with the frame the accelerator acted on, and the
-    learner when stage 2 begins."""
+def require_vulkan():
+    """What maniskill_ok does, for the module-scoped runs (set up before any function-scoped fixture)."""
     from tests.conftest import vulkan_problem
 
     problem = vulkan_problem()
     if problem is not None:
         if os.environ.get("ACCEL_REQUIRE_MANISKILL") == "1":
             pytest.fail(f"NO VULKAN DEVICE: {problem}")
-        pytest.skip(f"NO VULKAN DEVICE: ManiSkill test not run ({problem}); see README, 'ManiSkill without a GPU'")
+        pytest.skip(f"NO VULKAN DEVICE: ManiSkill test not run ({problem}); see docs/usage.md, 'ManiSkill without a GPU'")
+
+
+RUN = ["--env-id", "PullCube-v1", "--stage1-steps", "250", "--stage2-steps", "100", "--buffer-size", "1000",
+       "--stage2-buffer-size", "500", "--context-len", "3", *RGB_TINY]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def rgb_run(tmp_path_factory):
+    """Both stages; records every window pushed into T with the frame the accelerator acted on, the learner
+    when stage 2 begins, and every soft update of a target (whether it moved the target by exactly tau)."""
+    require_vulkan()
     tmp = tmp_path_factory.mktemp("rgb")
     mp = pytest.MonkeyPatch()
-    sessions, pushed = [], []
+    sessions, pushed, soft_updates = [], [], []
     try:
         Capture(mp, rgb, "run_stage1", sessions.append)
         stage2_entry = Capture(mp, rgb, "run_stage2", learner_snapshot)
+        original_soft_update = rgb.soft_update
+
+        def checked_soft_update(target, online, tau):
+            expected = [t + tau * (o - t) for t, o in zip(target, online)]
+            original_soft_update(target, online, tau)
+            exact = all(torch.allclose(t, e, rtol=0, atol=1e-6) for t, e in zip(target, expected))
+            names = [n for n, v in vars(sessions[0].learner).items() if v is target]
+            soft_updates.append((names[0] if names else "?", tau, exact))
+
+        mp.setattr(rgb, "soft_update", checked_soft_update)
         original_add = rgb.TrajectoryBuffer.add
 
         def recording_add(self, windows, labels):
@@ -374,10 +493,10 @@ def rgb_run(tmp_path_factory):
     finally:
         mp.undo()
     assert code == 0
-    return dict(run_dir=run_dir, pushed=pushed, stage2_entry=stage2_entry.calls, out=out.getvalue())
+    return dict(run_dir=run_dir, pushed=pushed, stage2_entry=stage2_entry.calls, out=out.getvalue(), soft_updates=soft_updates)
 
 
-def test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start(rgb_run):
+def test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start(maniskill_ok, rgb_run):
     pushed = rgb_run["pushed"]
     assert len(pushed) == 250 - 100  # every step after the random phase
     distinct_last_two = 0
@@ -395,7 +514,7 @@ def test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_star
     assert distinct_last_two > 0.5 * sum(step >= 1 for _, _, step, _ in pushed)
 
 
-def test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch(rgb_run):
+def test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch(maniskill_ok, rgb_run):
     run_dir = rgb_run["run_dir"]
     stage1, final = load_checkpoint_file(run_dir, "stage1"), load_checkpoint_file(run_dir, "final")
     at_switch = rgb_run["stage2_entry"][0]["learner"]
@@ -409,7 +528,7 @@ def test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch(
     assert final["run"]["global_step"] == 350
 
 
-def test_start_line_reports_about_one_frame_plus_the_state_per_transition(rgb_run):
+def test_start_line_reports_about_one_frame_plus_the_state_per_transition(maniskill_ok, rgb_run):
     out = rgb_run["out"]
     match = re.search(r"replay buffer: (\d+) bytes per transition, ([\d.]+) MiB for (\d+) transitions", out)
     assert match, out
@@ -467,12 +586,27 @@ def test_anchor_pulls_the_transformer_toward_the_frozen_accelerator_and_moves_no
     assert anchored < 0.5 * start and anchored < 0.5 * free, (start, anchored, free)
 
 
-def test_stage2_from_the_rgb_stage1_checkpoint_and_evaluate(rgb_run, tmp_path, monkeypatch, capsys):
+def record_buffer_capacities(monkeypatch):
+    """The capacity of every replay buffer a run allocates, in order."""
+    capacities, original = [], rgb.make_replay_buffer
+
+    def recording(capacity, envs, device):
+        capacities.append(capacity)
+        return original(capacity, envs, device)
+
+    monkeypatch.setattr(rgb, "make_replay_buffer", recording)
+    return capacities
+
+
+def test_stage2_from_the_rgb_stage1_checkpoint_and_evaluate(maniskill_ok, rgb_run, tmp_path, monkeypatch, capsys):
     stage1 = os.path.join(rgb_run["run_dir"], "checkpoints", "stage1.pt")
     assert "stage-2 buffer starts with the newest 250 stage-1 transitions" in rgb_run["out"]  # the in-run carry
     capsys.readouterr()
+    capacities = record_buffer_capacities(monkeypatch)
     code, run_dir = run_script(rgb, ["--checkpoint", stage1, "--stage2-steps", "50", "--save-buffers"], tmp_path, monkeypatch)
     assert code == 0 and "stage-2 buffer starts with the newest 250 stage-1 transitions" in capsys.readouterr().out
+    # The carry's own 250 slots to read it, then the 500-slot stage-2 buffer: never the 1000-slot stage-1 one.
+    assert capacities == [250, 500]
     final = load_checkpoint_file(run_dir, "final")
     assert final["run"]["global_step"] == 300 and final["run"]["switch_step"] == 250
     # The default carry (half of the 500-slot stage-2 buffer) came from the checkpoint's own share of stage 1.
@@ -486,3 +620,285 @@ def test_stage2_from_the_rgb_stage1_checkpoint_and_evaluate(rgb_run, tmp_path, m
     code, _ = run_script(rgb, ["--checkpoint", final_path, "--evaluate"], tmp_path, monkeypatch)
     out = capsys.readouterr().out
     assert code == 0 and "transformer: return mean" in out and "success_once" in out, out
+
+
+# ---------------------------------------------------------------------------------------
+# The image versions of the generic end-to-end tests (conftest.RGB_COVERED_ELSEWHERE), on short real runs
+# ---------------------------------------------------------------------------------------
+def test_every_critic_target_moves_by_tau_per_update_in_the_rgb_run(maniskill_ok, rgb_run):
+    """SAC has no target actors: the critic targets move by exactly tau after every gradient step, of both stages."""
+    updates = rgb_run["soft_updates"]
+    stage1 = load_checkpoint_file(rgb_run["run_dir"], "stage1")
+    final = load_checkpoint_file(rgb_run["run_dir"], "final")
+    assert 0 < stage1["run"]["update_count"] < final["run"]["update_count"]  # updates in both stages
+    assert all(exact for *_, exact in updates), "a soft update did not move its target by exactly tau"
+    assert {tau for _, tau, _ in updates} == {final["args"]["tau"]} == {0.005}  # ManiSkill's default
+    assert [name for name, *_ in updates] == ["critic_target_params"] * final["run"]["update_count"]
+
+
+def test_maniskill_episode_ends_are_time_limits_stored_as_not_terminated(maniskill_ok, rgb_run):
+    """ignore_terminations: every PullCube episode ends at its 50-step limit, stored with terminated 0 (the
+    critics bootstrap through it; test_critic_target_bootstraps_from_o_t1_and_stops_only_at_terminal_states)."""
+    saved = load_checkpoint_file(rgb_run["run_dir"], "final")["buffers"]["replay"]
+    ends = saved["dones"].nonzero().squeeze(1)
+    assert len(ends) >= 6 and torch.equal(saved["episode_steps"][ends], torch.full_like(ends, 49))
+    assert not saved["terminations"].any()
+
+
+SHORT = ["--env-id", "PullCube-v1", "--buffer-size", "1000", "--stage2-buffer-size", "500", "--context-len", "3",
+         *RGB_TINY, "--learning-starts", "40"]  # fmt: skip
+
+
+def assert_no_slot_pairs_two_episodes(rb):
+    """Every sampleable slot k whose episode goes on finds its o_{t+1} in slot k + N: the same episode, one step on.
+    Returns the sampleable slots."""
+    N = rb.num_envs
+    slots = (rb.pos - N - 1 - torch.arange(rb.size)) % rb.capacity
+    going_on = slots[~rb.dones[slots]]
+    following = (going_on + N) % rb.capacity
+    bad = (rb.episode_ids[following] != rb.episode_ids[going_on]) | (
+        rb.episode_steps[following] != rb.episode_steps[going_on] + 1
+    )
+    assert not bad.any(), f"slots {going_on[bad].tolist()} pair a frame with another episode's"
+    return slots
+
+
+def read_lines(stream, lines):
+    for line in stream:
+        lines.put(line)
+    lines.put(None)
+
+
+def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length(
+    maniskill_ok, tmp_path, monkeypatch, capsys
+):
+    """An accelerator-only run with --save-buffers gets SIGTERM after its checkpoint at step 60; the command it
+    prints (run here in-process, to look inside) goes on from exactly the saved state to the run's own 120 steps."""
+    argv = [*SHORT, "--stage1-steps", "120", "--stage2-steps", "0", "--bc-frequency", "50",
+            "--checkpoint-frequency", "60", "--save-buffers"]  # fmt: skip
+    proc = subprocess.Popen([sys.executable, os.path.join(REPO, "sac_accel_rgb.py"), *argv], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+    lines, errors = queue.Queue(), queue.Queue()
+    threading.Thread(target=read_lines, args=(proc.stdout, lines), daemon=True).start()
+    threading.Thread(target=read_lines, args=(proc.stderr, errors), daemon=True).start()
+    deadline = time.time() + 300
+    try:
+        while True:
+            line = lines.get(timeout=max(deadline - time.time(), 0.1))  # a silent hang fails here (queue.Empty)
+            assert line is not None, "the run ended before its checkpoint at step 60"
+            if "checkpoints/latest.pt" in line:
+                break
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
+    finally:
+        proc.kill()
+    err = "".join(iter(errors.get, None))
+    assert proc.returncode == 143, err
+    path = err.split("resume with: python sac_accel_rgb.py --checkpoint ")[1].split()[0]
+    saved = torch.load(os.path.join(tmp_path, path), weights_only=True)
+    step, saved_rb = saved["run"]["global_step"], saved["buffers"]["replay"]
+    assert 60 <= step < 120 and saved["run"]["stage"] == 1 and saved_rb["stored"] == step
+    assert saved["run"]["update_count"] > 0 and saved["run"]["bc_steps"] > 0
+    for name in rgb.Learner.OPTIMIZERS:
+        if name != "ascent_optimizer":  # exists only with --ascent
+            assert len(saved["learner"][name]["state"]) > 0, f"{name} saved without its state"
+
+    sessions, added_ids = [], []
+
+    def snapshot(s):
+        sessions.append(s)
+        return {**learner_snapshot(s), "rb": copy.deepcopy(s.rb.state_dict())}
+
+    entry = Capture(monkeypatch, rgb, "run_stage1", snapshot)
+    original_add = rgb.ReplayBuffer.add
+
+    def spy_add(self, obs, final_obs, actions, rewards, terminations, done, episode_ids, episode_steps):
+        added_ids.extend(episode_ids.tolist())
+        return original_add(self, obs, final_obs, actions, rewards, terminations, done, episode_ids, episode_steps)
+
+    monkeypatch.setattr(rgb.ReplayBuffer, "add", spy_add)
+    capsys.readouterr()
+    code, run_dir = run_script(rgb, ["--checkpoint", path], tmp_path, monkeypatch)
+    out = capsys.readouterr().out
+    assert code == 0
+    assert f"resumed from {path} at step {step}" in out and "the saved RNG stream continues" in out
+    (state,) = entry.calls
+    assert_state_equal(state["learner"], saved["learner"], "learner")  # every network and optimizer
+    assert torch.equal(state["rng"], saved["rng"]["torch"])
+    assert state["rb_size"] == step - 1 and state["min_fill"] == saved["args"]["batch_size"]  # nothing to refill
+    # The saved buffer, slot for slot; its newest step sealed (the envs restart), with the saved o_{t+1}.
+    loaded = state["rb"]
+    for k in rgb.ReplayBuffer.KEYS:
+        if k != "dones":
+            assert torch.equal(loaded[k], saved_rb[k]), k
+    assert torch.equal(loaded["dones"][: step - 1], saved_rb["dones"][: step - 1]) and loaded["dones"][step - 1]
+    rb = sessions[0].rb
+    sealed = rb.next_obs_of(torch.tensor([step - 1]))
+    assert torch.equal(sealed.rgb, saved_rb["pending_rgb"]) and torch.equal(sealed.state, saved_rb["pending_state"])
+    assert_no_slot_pairs_two_episodes(rb)
+    # Episode ids continue: no new episode can be joined to a saved one in a window.
+    saved_ids = saved_rb["episode_ids"][:step]
+    assert min(added_ids) > saved_ids.max() >= 1
+    # Run length from the checkpoint: the accelerator-only run stays one, to its own budget.
+    assert "== stage 2" not in out and "done: 120 steps" in out
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["run"]["global_step"] == 120 and final["run"]["stage"] == 1 and final["args"]["stage2_steps"] == 0
+
+
+SWITCH = [*SHORT, "--stage1-steps", "1000", "--stage2-steps", "10", "--eval-frequency", "60", "--bc-frequency", "60",
+          "--switch-threshold", "-1e9", "--ascent", "--bc-state-noise", "0.05"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def switch_run(tmp_path_factory):
+    """Stage 1 with --ascent and --bc-state-noise 0.05, ended by --switch-threshold at its first evaluation after a
+    BC round: step 60, mid-episode (PullCube's episodes last 50 steps); then 10 stage-2 steps. Records every window
+    pushed into T with the rollout's own window and the labels of both, T at the BC round, and the stage-2 session."""
+    require_vulkan()
+    tmp = tmp_path_factory.mktemp("rgb_switch")
+    mp = pytest.MonkeyPatch()
+    sessions, pushed, bc_rounds = [], [], []
+    try:
+        Capture(mp, rgb, "run_stage1", sessions.append)
+        stage2 = Capture(mp, rgb, "run_stage2", lambda s: s)
+        original_add, original_bc_round = rgb.TrajectoryBuffer.add, rgb.bc_round
+
+        def recording_add(self, windows, labels):
+            learner, seen = sessions[0].learner, sessions[0].rollout.window.windows
+            with torch.no_grad():
+                label_of = lambda w: torch.cat(learner.actor(learner.encode(w[:, -1])), 1)
+                pushed.append({"windows": Obs(windows.rgb.clone(), windows.state.clone()),
+                               "seen": Obs(seen.rgb.clone(), seen.state.clone()), "labels": labels.clone(),
+                               "label_of_pushed": label_of(windows), "label_of_seen": label_of(seen)})  # fmt: skip
+            original_add(self, windows, labels)
+
+        def recording_bc_round(learner, trajectories, args, monitor):
+            bc_rounds.append(trajectories.windows.rgb[: trajectories.size].clone())
+            return original_bc_round(learner, trajectories, args, monitor)
+
+        mp.setattr(rgb.TrajectoryBuffer, "add", recording_add)
+        mp.setattr(rgb, "bc_round", recording_bc_round)
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            code, run_dir = run_script(rgb, SWITCH, tmp, mp)
+    finally:
+        mp.undo()
+    assert code == 0
+    return {"run_dir": run_dir, "pushed": pushed, "bc_rounds": bc_rounds, "stage2": stage2.calls, "out": out.getvalue()}
+
+
+def test_bc_state_noise_noises_only_the_states_of_pushed_windows_and_ascent_steps(maniskill_ok, switch_run):
+    """--bc-state-noise: each pushed window's states carry exactly the requested noise, its frames are the ones the
+    rollout saw, and the label is the accelerator's on the noised window. --ascent: its steps run, with their own
+    optimizer."""
+    pushed = switch_run["pushed"]
+    assert len(pushed) == 60 - 40  # every step after the random phase, up to the BC round at 60
+    for p in pushed:
+        assert torch.equal(p["windows"].rgb, p["seen"].rgb)  # frames as seen
+        torch.testing.assert_close(p["labels"], p["label_of_pushed"], rtol=0, atol=1e-6)  # labelled on the noised state
+        assert not torch.allclose(p["labels"], p["label_of_seen"], rtol=0, atol=1e-4)
+    noise = torch.cat([(p["windows"].state - p["seen"].state).flatten() for p in pushed])
+    assert len(noise) == 20 * 3 * 28  # every state entry of every slot (PullCube-v1: 28)
+    assert abs(noise.std().item() - 0.05) < 0.0075 and abs(noise.mean().item()) < 0.01
+    (in_T,) = switch_run["bc_rounds"]
+    assert torch.equal(in_T, torch.cat([p["seen"].rgb for p in pushed]))  # T keeps the frames, uint8, as seen
+    tags = scalars(switch_run["run_dir"])
+    assert steps_of(tags, "losses/ascent_loss") == steps_of(tags, "losses/bc_loss") == [60]
+    stage1 = load_checkpoint_file(switch_run["run_dir"], "stage1")
+    assert len(stage1["learner"]["ascent_optimizer"]["state"]) > 0
+
+
+def test_switch_threshold_ends_stage1_early_in_an_rgb_run(maniskill_ok, switch_run):
+    """The threshold is reached by any eval, but counts only from the first BC round on: the eval at step 60."""
+    stage1 = load_checkpoint_file(switch_run["run_dir"], "stage1")
+    assert stage1["run"]["global_step"] == 60 and stage1["run"]["bc_steps"] == 2
+    assert len(stage1["run"]["transformer_evals"]) == 1
+    assert "== stage 2 at step 60" in switch_run["out"]
+    final = load_checkpoint_file(switch_run["run_dir"], "final")
+    assert "threshold" in final["run"]["switch_reason"] and final["run"]["switch_step"] == 60
+    assert final["run"]["global_step"] == 70 and final["args"]["stage1_steps"] == 1000
+    assert_no_slot_pairs_two_episodes(switch_run["stage2"][0].rb)  # the in-run hand-over: one rollout goes on
+
+
+def test_stage2_from_a_mid_episode_stage1_checkpoint_pairs_no_frame_with_another_episode(
+    maniskill_ok, switch_run, tmp_path, monkeypatch
+):
+    """stage1.pt at step 60 ends mid-episode (step 9 of the second); stage 2 from it resets the envs, so the newest
+    carried step's next slot holds another episode's first frame. The buffer seals that step with its true
+    o_{t+1}, and reads it with the carry's own size, not the stage-1 buffer's."""
+    ck = os.path.join(switch_run["run_dir"], "checkpoints", "stage1.pt")
+    carry = torch.load(ck, weights_only=True)["carry"]
+    assert carry["stored"] == 60 and carry["episode_steps"][59] == 9 and not carry["dones"][59]
+    capacities = record_buffer_capacities(monkeypatch)
+    entry = Capture(monkeypatch, rgb, "run_stage2", lambda s: s)
+    code, run_dir = run_script(rgb, ["--checkpoint", ck, "--stage2-steps", "10"], tmp_path, monkeypatch)
+    assert code == 0
+    assert capacities == [60, 500]  # the carry's size, then the stage-2 buffer: no 1000-slot stage-1 buffer
+    rb = entry.calls[0].rb
+    assert len(assert_no_slot_pairs_two_episodes(rb)) == 60 + 10 - 1
+    assert rb.episode_ids[60:70].min() > rb.episode_ids[:60].max()  # the resumed envs' new episode
+    assert rb.dones[59]  # the newest carried step, sealed
+    sealed = rb.next_obs_of(torch.tensor([59]))
+    true_next = switch_run["stage2"][0].rb  # the in-run hand-over stored o_60 in slot 60
+    assert torch.equal(sealed.rgb[0], true_next.rgb[60]) and torch.equal(sealed.state[0], true_next.state[60])
+    assert not torch.equal(rb.rgb[60], true_next.rgb[60])  # this run's slot 60: the reset frame
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["run"]["switch_step"] == 60 and final["run"]["global_step"] == 70
+
+
+def test_transformer_from_scratch_allocates_only_the_stage2_buffer(maniskill_ok, tmp_path, monkeypatch, capsys):
+    """--stage1-steps 0: stage 2 alone, random actions for learning_starts steps, the random transformer at
+    learning_rate, no accelerator; no stage-1 loop runs, so no stage-1 buffer is allocated or printed."""
+    capacities = record_buffer_capacities(monkeypatch)
+    code, run_dir = run_script(rgb, [*SHORT, "--stage1-steps", "0", "--stage2-steps", "60"], tmp_path, monkeypatch)
+    out = capsys.readouterr().out
+    assert code == 0
+    assert capacities == [500]
+    assert len(re.findall(r"^  stage-2 replay buffer: ", out, re.MULTILINE)) == 1 and not re.search(
+        r"^  replay buffer: ", out, re.MULTILINE
+    )
+    assert "stage 1: none (the transformer learns from scratch)" in out
+    tags = scalars(run_dir)
+    assert {v for _, v in tags["charts/stage"]} == {2.0}
+    assert "eval/accelerator_return" not in tags and "losses/bc_loss" not in tags
+    assert min(steps_of(tags, "losses/actor_loss")) > 40  # random warm-up first
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["run"]["switch_step"] == 0 and final["run"]["global_step"] == 60 and "actor" not in final["learner"]
+    lr = final["learner"]["transformer_optimizer"]["param_groups"][0]["lr"]
+    assert lr == final["args"]["learning_rate"] != final["args"]["stage2_actor_lr"]
+
+
+def test_non_finite_loss_stops_the_rgb_run_without_saving_the_poisoned_state(maniskill_ok, tmp_path, monkeypatch, capsys):
+    """Rewards turn NaN from env step 60 on: the first NaN critic loss is the run's last (no training on NaN), exit
+    1 with the clear message; a checkpoint every step shows the last one holds the state before the NaN update."""
+    sessions, finite = [], []
+    Capture(monkeypatch, rgb, "run_stage1", sessions.append)
+    original_step, original_watch = rgb.VecEnv.step, rgb.LossMonitor.watch
+
+    def nan_step(self, actions, host_actions=None):
+        obs, final_obs, rewards, terminated, done, finished = original_step(self, actions, host_actions)
+        if self is sessions[0].envs and sessions[0].run.global_step >= 60:
+            rewards = torch.full_like(rewards, float("nan"))
+        return obs, final_obs, rewards, terminated, done, finished
+
+    def spy_watch(self, name, loss):
+        if name == "qf_loss":
+            finite.append(bool(torch.isfinite(loss)))
+        return original_watch(self, name, loss)
+
+    monkeypatch.setattr(rgb.VecEnv, "step", nan_step)
+    monkeypatch.setattr(rgb.LossMonitor, "watch", spy_watch)
+    argv = [*SHORT, "--stage1-steps", "200", "--stage2-steps", "0", "--checkpoint-frequency", "1"]
+    code, run_dir = run_script(rgb, argv, tmp_path, monkeypatch)
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "error: non-finite qf_loss" in err and "stopping without saving the poisoned state" in err
+    assert finite.count(False) == 1 and finite[-1] is False  # stopped right after the first NaN loss
+    step = int(err.split("by step ")[1].split(";")[0])
+    assert 61 < step < 200  # a NaN transition is sampled from step 62 on
+    assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == ["latest.pt"]
+    saved = load_checkpoint_file(run_dir, "latest")
+    assert saved["run"]["global_step"] == step - 1  # the state before the NaN update
+    for module in rgb.Learner.MODULES:
+        assert all(torch.isfinite(v).all() for v in saved["learner"][module].values()), module
