@@ -436,7 +436,7 @@ def resolve_args(
                     f"{checkpoint_args[name]}; drop the flag to use the checkpoint's value"
                 )
         for name, value in checkpoint_args.items():
-            if name in values and name not in given and name not in COMMAND_FIELDS and name not in derived_before:
+            if name in values and name not in given and name not in COMMAND_FIELDS:
                 values[name] = value
     family = env_family(values["env_id"])
     if checkpoint_args is None:
