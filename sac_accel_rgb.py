@@ -491,6 +491,7 @@ class Obs:
         return Obs(self.rgb.to(device), self.state.to(device))
 
 
+# own version: ManiSkill with a camera, observations as Obs
 class VecEnv:
     """ManiSkill vector env with a camera, in [-1, 1] action space, returning Obs on `device`.
 
@@ -563,6 +564,7 @@ class VecEnv:
         self.envs.close()
 
 
+# own version: obs_mode rgb with one camera of --camera-size, flattened by ManiSkill
 def make_maniskill_env(
     env_id: str, num_envs: int, control_mode: str, camera_size: int, device: torch.device, render: bool = False
 ):
@@ -626,6 +628,7 @@ def make_maniskill_env(
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
+# shared: keep identical across scripts
 def gaussian_head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """A head's output [..., 2 * act_dim] -> (pre-tanh mean, log-std), the log-std soft-clamped into
     [LOG_STD_MIN, LOG_STD_MAX] by tanh rescaling (CleanRL's, from SpinUp / Denis Yarats)."""
@@ -633,6 +636,7 @@ def gaussian_head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
 
 
+# shared: keep identical across scripts
 def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """a = tanh(u), u = mean + std * eps (reparameterised), and log pi(a) [B] with the tanh correction
     (CleanRL's formula, its 1e-6 included). Written out: torch.distributions.Normal checks its arguments, a
@@ -694,6 +698,7 @@ class Actor(nn.Module):
         return gaussian_head(self.net(obs))
 
 
+# own version: reads the shared CNN encoder's features and the state
 class QNetwork(nn.Module):
     """Critic head Q_phi(o_t, a) on the encoded last observation of a window (CNN features, state)."""
 
@@ -726,6 +731,7 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
     return y[:, 0]
 
 
+# own version: each frame embedded by its own CNN, joined with its state
 class TransformerActor(nn.Module):
     """Transformer actor pi_theta: window (frames [B, C, H, W, 3], states [B, C, state_dim]) -> (pre-tanh mean,
     log-std) from the last token. Each frame is embedded by the transformer's own CNN, one for all C slots,
@@ -764,6 +770,7 @@ class TransformerActor(nn.Module):
         return gaussian_head(self.head(self.features(windows)))
 
 
+# shared: keep identical across scripts
 class Temperature(nn.Module):
     """SAC's learned temperature alpha = exp(log_alpha), from log_alpha 0 (alpha 1, as CleanRL and ManiSkill)."""
 
@@ -796,6 +803,7 @@ def append_step(window: torch.Tensor, newest: torch.Tensor) -> torch.Tensor:
     return torch.cat([window[:, 1:], newest[:, None]], 1)
 
 
+# own version: windows of Obs (frames and states)
 class ContextWindow:
     """Rolling windows of the last C observations (frames and states) of each env's current episode.
 
@@ -818,6 +826,7 @@ class ContextWindow:
         self.windows = Obs(rgb, state)
 
 
+# own version: uint8 frame windows with their states
 class TrajectoryBuffer:
     """T: (window, label) pairs for behaviour cloning, cleared after each BC round; frames as uint8."""
 
@@ -844,6 +853,7 @@ class TrajectoryBuffer:
         self.size = 0
 
 
+# own version: observations are Obs (frame and state)
 @dataclass
 class Batch:
     obs: Obs  # o_t                     frames [B, H, W, 3], states [B, state_dim]
@@ -855,6 +865,7 @@ class Batch:
     next_windows: Obs  # w_{t+1}                 (the same)
 
 
+# own version: each frame stored once, final frames in a side store
 class ReplayBuffer:
     """Ring buffer of transitions with each frame stored once, as uint8; windows gathered by index.
 
@@ -1310,6 +1321,7 @@ def sac_actor_update(
     return {**stats, **{k: v.detach() for k, v in anchor_stats.items()}}
 
 
+# shared: keep identical across scripts
 def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:
     """Alg. 3's MSE for a Gaussian policy: the pre-tanh mean and the log-std to the accelerator's (labels
     [B, 2 * act_dim]: mean, then log-std)."""
@@ -1796,6 +1808,7 @@ def run_stage1(s: Session) -> str:
 # ---------------------------------------------------------------------------------------
 # The hand-over (Alg. 2, line 1)
 # ---------------------------------------------------------------------------------------
+# own version: keeps the critics' CNN encoder and the temperature
 def hand_over(s: Session, reason: str) -> None:
     """The transformer takes over with the accelerator's critics (their encoder, targets and Adam state), its
     temperature (and Adam state) and a new replay buffer that starts with the newest stage-1 transitions; the accelerator's
@@ -1824,6 +1837,7 @@ def hand_over(s: Session, reason: str) -> None:
 # ---------------------------------------------------------------------------------------
 # Stage 2: online fine-tuning (Alg. 2)
 # ---------------------------------------------------------------------------------------
+# own version: frame windows; the critics encode o_t once per update
 def run_stage2(s: Session) -> None:
     """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for
     stage2_steps.
@@ -1942,6 +1956,7 @@ def resume_rng(checkpoint: dict, seed: int, reseed: bool, cuda: bool) -> None:
             torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
 
 
+# own version: ManiSkill camera envs
 def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:
     """--evaluate: the checkpoint's policies on eval_episodes deterministic episodes, one line each; trains
     nothing and writes nothing but the videos asked for."""

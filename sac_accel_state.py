@@ -665,6 +665,7 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: to
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
+# shared: keep identical across scripts
 def gaussian_head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """A head's output [..., 2 * act_dim] -> (pre-tanh mean, log-std), the log-std soft-clamped into
     [LOG_STD_MIN, LOG_STD_MAX] by tanh rescaling (CleanRL's, from SpinUp / Denis Yarats)."""
@@ -672,6 +673,7 @@ def gaussian_head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
 
 
+# shared: keep identical across scripts
 def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """a = tanh(u), u = mean + std * eps (reparameterised), and log pi(a) [B] with the tanh correction
     (CleanRL's formula, its 1e-6 included). Written out: torch.distributions.Normal checks its arguments, a
@@ -699,6 +701,7 @@ class Actor(nn.Module):
         return gaussian_head(self.net(obs))
 
 
+# shared: keep identical across scripts
 class QNetwork(nn.Module):
     """Critic Q_phi(o_t, a) on the last observation of a window."""
 
@@ -731,6 +734,7 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
     return y[:, 0]
 
 
+# own version: a Gaussian head (pre-tanh mean and log-std) and SAC's 2 layers
 class TransformerActor(nn.Module):
     """Transformer actor pi_theta: window [B, C, obs_dim] -> (pre-tanh mean, log-std) from the last token."""
 
@@ -762,6 +766,7 @@ class TransformerActor(nn.Module):
         return gaussian_head(self.head(self.features(windows)))
 
 
+# shared: keep identical across scripts
 class Temperature(nn.Module):
     """SAC's learned temperature alpha = exp(log_alpha), from log_alpha 0 (alpha 1, as CleanRL and ManiSkill)."""
 
@@ -1148,6 +1153,7 @@ def sac_actor_update(
     return {**stats, **{k: v.detach() for k, v in anchor_stats.items()}}
 
 
+# shared: keep identical across scripts
 def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:
     """Alg. 3's MSE for a Gaussian policy: the pre-tanh mean and the log-std to the accelerator's (labels
     [B, 2 * act_dim]: mean, then log-std)."""
@@ -1623,6 +1629,7 @@ def run_stage1(s: Session) -> str:
 # ---------------------------------------------------------------------------------------
 # The hand-over (Alg. 2, line 1)
 # ---------------------------------------------------------------------------------------
+# own version: SAC keeps the temperature and its Adam state
 def hand_over(s: Session, reason: str) -> None:
     """The transformer takes over with the accelerator's critics (their targets and Adam state), its temperature
     (and Adam state) and a new replay buffer that starts with the newest stage-1 transitions; the accelerator's
@@ -1650,6 +1657,7 @@ def hand_over(s: Session, reason: str) -> None:
 # ---------------------------------------------------------------------------------------
 # Stage 2: online fine-tuning (Alg. 2)
 # ---------------------------------------------------------------------------------------
+# own version: SAC: the transformer samples; no target transformer
 def run_stage2(s: Session) -> None:
     """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for
     stage2_steps.

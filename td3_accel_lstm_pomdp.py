@@ -499,6 +499,7 @@ def validate(a: Args) -> None:
 # ---------------------------------------------------------------------------------------
 # Environments: gymnasium vector envs as torch tensors on the training device
 # ---------------------------------------------------------------------------------------
+# own version: gymnasium envs only, each wrapped by the POMDP mask before vectorization
 class VecEnv:
     """Vector env in [-1, 1] action space returning tensors on `device` (td3_accel_mlp.py's, gymnasium only).
 
@@ -576,6 +577,7 @@ class VecEnv:
         self.envs.close()
 
 
+# own version: applies the POMDP mask to each env
 def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, mask: Optional[Callable] = None):
     def thunk():
         # render_mode only when recording: many custom envs do not take the keyword at all
@@ -736,6 +738,7 @@ class Actor(nn.Module):
         return torch.tanh(self.head(self.lstm(windows)[0][:, -1]))
 
 
+# own version: an LSTM encodes the window w_t
 class QNetwork(nn.Module):
     """Critic Q_phi(w_t, a): its own LSTM encodes the window [B, C, obs_dim], an MLP reads the last step's output and
     the action."""
@@ -778,6 +781,7 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
     return y[:, 0]
 
 
+# shared: keep identical across scripts
 class TransformerActor(nn.Module):
     """Transformer actor pi_theta: window [B, C, obs_dim] -> a in [-1, 1] from the last token."""
 
@@ -1663,6 +1667,7 @@ def run_stage1(s: Session) -> str:
 # ---------------------------------------------------------------------------------------
 # The hand-over (Alg. 2, line 1)
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 def hand_over(s: Session, reason: str) -> None:
     """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new
     replay buffer that starts with the newest stage-1 transitions; the accelerator's actor is dropped."""
@@ -1689,6 +1694,7 @@ def hand_over(s: Session, reason: str) -> None:
 # ---------------------------------------------------------------------------------------
 # Stage 2: online fine-tuning (Alg. 2)
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 def run_stage2(s: Session) -> None:
     """The transformer acts and is fine-tuned by TD3 with the accelerator's critics, for stage2_steps.
 
@@ -1807,6 +1813,7 @@ def resume_rng(checkpoint: dict, seed: int, reseed: bool, cuda: bool) -> None:
             torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
 
 
+# own version: evaluates on the masked envs
 def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:
     """--evaluate: the checkpoint's policies on eval_episodes deterministic episodes, one line each; trains
     nothing and writes nothing but the videos asked for."""

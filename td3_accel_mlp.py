@@ -645,6 +645,7 @@ class Actor(nn.Module):
         return self.net(obs)
 
 
+# shared: keep identical across scripts
 class QNetwork(nn.Module):
     """Critic Q_phi(o_t, a) on the last observation of a window."""
 
@@ -677,6 +678,7 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
     return y[:, 0]
 
 
+# shared: keep identical across scripts
 class TransformerActor(nn.Module):
     """Transformer actor pi_theta: window [B, C, obs_dim] -> a in [-1, 1] from the last token."""
 
@@ -1547,6 +1549,7 @@ def run_stage1(s: Session) -> str:
 # ---------------------------------------------------------------------------------------
 # The hand-over (Alg. 2, line 1)
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 def hand_over(s: Session, reason: str) -> None:
     """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new
     replay buffer that starts with the newest stage-1 transitions; the accelerator's actor is dropped."""
@@ -1573,6 +1576,7 @@ def hand_over(s: Session, reason: str) -> None:
 # ---------------------------------------------------------------------------------------
 # Stage 2: online fine-tuning (Alg. 2)
 # ---------------------------------------------------------------------------------------
+# shared: keep identical across scripts
 def run_stage2(s: Session) -> None:
     """The transformer acts and is fine-tuned by TD3 with the accelerator's critics, for stage2_steps.
 

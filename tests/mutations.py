@@ -1576,6 +1576,23 @@ MUTATIONS = [
         tests=(RGB + "test_non_finite_loss_stops_the_rgb_run_without_saving_the_poisoned_state",),
         scripts=RGB_ONLY,
     ),
+    # The shared-blocks check (tests/test_shared_blocks.py).
+    Mutation(
+        "M168",
+        "a copy of a shared block neither marked shared nor marked as the script's own",
+        old="# own version: ManiSkill with a camera, observations as Obs\n",
+        new="",
+        tests=("tests/test_shared_blocks.py::test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own",),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M169",
+        "a block marked shared in the two SAC scripts drifts in one of them",
+        old="    return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)\n",
+        new="    return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1.0)\n",
+        tests=("tests/test_shared_blocks.py::test_shared_blocks_are_identical_in_every_script",),
+        scripts=("sac_accel_state",),
+    ),
 ]
 
 

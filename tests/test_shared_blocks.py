@@ -1,8 +1,9 @@
-"""Blocks marked `# shared: keep identical across scripts` are the same code in every script.
+"""Blocks marked `# shared: keep identical across scripts` are the same code in every script that has them.
 
 Like transformers' `# Copied from` check: a fix to a shared mechanism (windows, buffers, checkpoints, the
 switch rules, ...) in one script must reach all of them, and a diff of two scripts shows only what differs
-between their algorithms.
+between their algorithms. A definition whose name another script marks as shared is either marked shared too
+(and then identical) or marked `# own version: <reason>`: no copy drifts unseen.
 """
 
 import ast
@@ -11,28 +12,35 @@ import os
 from tests.conftest import REPO, SCRIPTS
 
 MARKER = "# shared: keep identical across scripts"
+OWN = "# own version: "
+
+
+def definitions(name):
+    """{top-level name: (marker line above it, source)} of one script."""
+    source = open(os.path.join(REPO, f"{name}.py")).read()
+    lines = source.splitlines()
+    found = {}
+    for node in ast.parse(source).body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+            above = lines[first - 2].strip() if first >= 2 else ""
+            found[node.name] = (above, "\n".join(lines[first - 1 : node.end_lineno]))
+    return found
 
 
 def shared_blocks(name):
     """{top-level name: source} of the marked definitions of one script."""
-    path = os.path.join(REPO, f"{name}.py")
-    source = open(path).read()
-    lines = source.splitlines()
-    blocks = {}
-    for node in ast.parse(source).body:
-        if not isinstance(node, (ast.FunctionDef, ast.ClassDef)):
-            continue
-        first = min([node.lineno] + [d.lineno for d in node.decorator_list])
-        if first >= 2 and lines[first - 2].strip() == MARKER:
-            blocks[node.name] = "\n".join(lines[first - 1 : node.end_lineno])
-    return blocks
+    return {n: source for n, (above, source) in definitions(name).items() if above == MARKER}
 
 
 def test_every_marker_stands_before_a_definition():
     for name in SCRIPTS:
         lines = open(os.path.join(REPO, f"{name}.py")).read().splitlines()
+        defs = definitions(name).values()
         markers = sum(line.strip() == MARKER for line in lines)
-        assert markers == len(shared_blocks(name)), f"{name}: a marker is not directly above a def or class"
+        own = sum(line.strip().startswith(OWN) for line in lines)
+        assert markers == sum(above == MARKER for above, _ in defs), f"{name}: a shared marker is not above a def or class"
+        assert own == sum(above.startswith(OWN) for above, _ in defs), f"{name}: an own-version marker is not above a def"
 
 
 def test_the_template_shares_the_mechanisms_every_script_needs():
@@ -44,9 +52,20 @@ def test_the_template_shares_the_mechanisms_every_script_needs():
 
 
 def test_shared_blocks_are_identical_in_every_script():
-    template = shared_blocks("td3_accel_mlp")
+    reference = {}  # name -> (script, source) of the first script that marks it
     for name in SCRIPTS:
-        blocks = shared_blocks(name)
-        for block, source in blocks.items():
-            if block in template:
-                assert source == template[block], f"{name}.{block} differs from td3_accel_mlp.{block}"
+        for block, source in shared_blocks(name).items():
+            first, expected = reference.setdefault(block, (name, source))
+            assert source == expected, f"{name}.{block} differs from {first}.{block} (both marked shared)"
+
+
+def test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own():
+    shared_names = {block for name in SCRIPTS for block in shared_blocks(name)}
+    for name in SCRIPTS:
+        for block, (above, _) in definitions(name).items():
+            if block in shared_names:
+                own = above.startswith(OWN) and len(above) > len(OWN) + 3
+                assert above == MARKER or own, (
+                    f"{name}.{block}: another script marks {block} as shared; mark it shared (identical) "
+                    f"or '{OWN}<why it differs>'"
+                )
