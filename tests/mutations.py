@@ -17,14 +17,14 @@ and a total. The exit code is 0 only if every mutation was caught. Before the mu
 of all their tests on the unmutated copy must pass (a test that fails anyway "catches" every mutation);
 --no-baseline skips it.
 
-    python tests/mutations.py                 # everything: about 25 minutes on a shared 2-core machine
+    python tests/mutations.py --jobs 2        # everything: about 27 minutes on two idle cores
     python tests/mutations.py --only M3 M12   # some mutations
     python tests/mutations.py --list          # the mutations, and whether each one's text still matches
-    python tests/mutations.py --jobs 2        # mutations in parallel (on a machine with cores to spare)
     python tests/mutations.py --scripts sac_accel_rgb   # one script's runs
 
-Measured: 42 mutations (66 runs over the two scripts) plus the baseline, all caught, in 1405 s on one of the 2 CPU
-cores while learning runs and tests used the other (an earlier 31-mutation TD3-only set took 357 s on 2 idle cores). Each
+Measured: 169 mutations, 307 runs over the four scripts, all caught: the state scripts (251 runs) in 1197 s and
+the RGB script (54 runs) in 422 s with --jobs 2 on the two cores of the CI machine, plus M63 re-run (3 runs) and
+M168-M169 (2 runs) after they were rewritten or added. Each
 mutation costs pytest's start (about 6 s: torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
