@@ -203,6 +203,8 @@ class VecEnv:
     terminated, done, finished): next_obs is the reset observation where an episode ended, final_obs the true o_{t+1},
     finished a host-side list of (env index, episode stats)."""
 
+    note = ""  # a start line about these envs, if any
+
     def __init__(self, env_id: str, family: str, num_envs: int, control_mode: str, device: torch.device, render=False):
         self.family, self.num_envs, self.device = family, num_envs, device
         if family == "maniskill":
@@ -262,9 +264,9 @@ class VecEnv:
 
 
 # shared: keep identical across scripts
-def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False):
+def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: Callable = lambda env: env):
     def thunk():  # render_mode only when recording: many custom envs do not take the keyword at all
-        return gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id)
+        return wrap(gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id))
 
     try:  # SAME_STEP autoreset: the step that ends an episode returns the reset observation, o_{t+1} in info
         return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
@@ -276,10 +278,6 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False):
 def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device, render: bool = False):
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-    if device.type != "cuda" and num_envs != 1:
-        raise UsageError(
-            f"ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 and --num-eval-envs 1 (got {num_envs})"
-        )
     with maniskill_errors(env_id):
         env = gym.make(
             env_id,
@@ -957,6 +955,8 @@ def train(argv: list[str]) -> None:
     torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = args.torch_deterministic, not args.torch_deterministic
     envs = make_vec_env(args, family, device, args.num_envs)
     eval_envs = make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)
+    if envs.note:
+        print(envs.note, flush=True)
     learner = Learner(args, envs.obs_dim, envs.act_dim, device)
     stage1_buffer, stage2_buffer = buffer_makers(args, envs, device)
     if checkpoint:  # restore the learner, the RNG stream and the replay buffer of the stage that continues
@@ -1090,13 +1090,15 @@ def main(argv: Optional[list[str]] = None) -> None:
 
 
 # With --checkpoint every field comes from the checkpoint unless given; LOCKED_FIELDS define the envs or the networks,
-# so a conflicting flag is refused; COMMAND_FIELDS belong to this command and machine, never to the checkpoint.
-LOCKED_FIELDS = "env_id num_envs control_mode hidden_dim context_len d_model n_layers n_heads d_ff dropout".split()
+# so a conflicting flag is refused; COMMAND_FIELDS belong to this command and machine, never to the checkpoint. Both
+# lists, and POSITIVE_FIELDS, name the fields of every script (a script checks those it has).
+LOCKED_FIELDS = """env_id num_envs control_mode pomdp_keep obs_indices camera_size hidden_dim lstm_layers lstm_dropout
+    cnn_features context_len d_model n_layers n_heads d_ff dropout""".split()
 COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video", "video_frequency")
 POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
-    stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate bc_learning_rate stage2_actor_lr utd tau
-    video_frequency""".split()
+    stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate
+    bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features""".split()
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v1"
 
 
@@ -1193,9 +1195,19 @@ def validate(a: Args) -> None:
         (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency, "--bc-batch-size is larger than the windows of a BC round (--bc-frequency)"),
         (not a.evaluate or a.checkpoint is not None, "--evaluate needs --checkpoint PATH (the policies to evaluate)"),
         (a.device != "cuda" or torch.cuda.is_available(), "--device cuda, but torch sees no CUDA device"),
+        *own_checks(a),
     ]:  # fmt: skip
         if not ok:
             raise UsageError(message)
+
+
+# shared: keep identical across scripts
+def own_checks(a: Args) -> list[tuple[bool, str]]:
+    """This script's checks beyond validate's: (condition that must hold, the line that says why not)."""
+    on_cpu = a.device == "cpu" or not torch.cuda.is_available()
+    maniskill_cpu = on_cpu and env_family(a.env_id) == "maniskill"
+    message = "ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 and --num-eval-envs 1"
+    return [(not maniskill_cpu or a.num_envs == a.num_eval_envs == 1, message)]
 
 
 # shared: keep identical across scripts
