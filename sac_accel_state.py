@@ -933,17 +933,18 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
     return VecEnv(args.env_id, family, num_envs, args.control_mode, device, render)
 
 
-def label_dim(envs: VecEnv) -> int:
-    return 2 * envs.act_dim  # T's labels: the accelerator's pre-tanh mean and log-std
+def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
+    """T, for one BC round of (window, label) pairs (labels: the accelerator's pre-tanh mean and log-std), and the makers of the
+    replay buffers of stage 1 and stage 2."""
 
-
-def buffer_makers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Callable, Callable]:
-    """Makers of the stage-1 and the stage-2 replay buffer (a size given overrides the stage's)."""
-
-    def make(size: int) -> ReplayBuffer:
+    def stage1_buffer(size: int = args.buffer_size) -> ReplayBuffer:
         return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
 
-    return (lambda size=args.buffer_size: make(size)), (lambda size=args.stage2_buffer_size: make(size))
+    def stage2_buffer(size: int = args.stage2_buffer_size) -> ReplayBuffer:
+        return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
+
+    T = TrajectoryBuffer(args.bc_frequency + args.num_envs, args.context_len, envs.obs_dim, 2 * envs.act_dim, device)
+    return T, stage1_buffer, stage2_buffer
 
 
 # shared: keep identical across scripts
@@ -958,12 +959,11 @@ def train(argv: list[str]) -> None:
     if envs.note:
         print(envs.note, flush=True)
     learner = Learner(args, envs.obs_dim, envs.act_dim, device)
-    stage1_buffer, stage2_buffer = buffer_makers(args, envs, device)
+    trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, device)
     if checkpoint:  # restore the learner, the RNG stream and the replay buffer of the stage that continues
         rb = resume(args, checkpoint, learner, run, stage1_buffer, stage2_buffer, reseed)
     else:  # Alg. 1, line 3: the stage-1 replay buffer (none where no stage-1 loop runs)
         rb = None if run.stage1_done else stage1_buffer()
-    trajectories = TrajectoryBuffer(args.bc_frequency + args.num_envs, args.context_len, envs.obs_dim, label_dim(envs), device)
     rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
     log = Logger(run_dir, args, run.global_step)
 
@@ -1274,6 +1274,8 @@ def maniskill_errors(env_id: str):
     os.dup2(held.fileno(), 2)
     try:
         yield
+    except UsageError:
+        raise
     except Exception as e:  # ManiSkill raises assorted types for bad controller names, missing Vulkan, ...
         if "vk" in str(e).lower() or "vulkan" in str(e).lower():
             raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
@@ -1341,7 +1343,10 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     checkpoint without the buffer keeps the newest transitions the carry needs, so stage 2 can start from it."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
-    rng = {"torch": torch.get_rng_state(), **({"cuda": torch.cuda.get_rng_state()} if rollout.obs.is_cuda else {})}
+    rng = {
+        "torch": torch.get_rng_state(),
+        **({"cuda": torch.cuda.get_rng_state()} if rollout.obs.device.type == "cuda" else {}),
+    }
     learner_state = {
         n: getattr(learner, n).state_dict() for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None
     }
