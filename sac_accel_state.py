@@ -511,6 +511,8 @@ class TrajectoryBuffer:
 
     def add(self, windows: torch.Tensor, labels: torch.Tensor) -> None:
         n = windows.shape[0]
+        if self.size + n > self.windows.shape[0]:
+            raise RuntimeError("trajectory buffer overflow: BC rounds must clear T every bc_frequency steps")
         self.windows[self.size : self.size + n], self.labels[self.size : self.size + n] = windows, labels
         self.size += n
 
@@ -979,7 +981,11 @@ def train(argv: list[str]) -> None:
                     save("stage1")
             else:
                 run.stage1_done = True
-                reason = "stage 1 skipped (--stage1-steps 0)" if run.global_step == 0 else "stage 2 from a stage-1 checkpoint"
+                reason = (
+                    "stage 1 skipped (--stage1-steps 0)"
+                    if run.global_step == 0
+                    else "stage 2 started from a stage-1 checkpoint"
+                )
             if args.stage2_steps > 0:
                 rb = hand_over(args, learner, rb, run, log, stage2_buffer, reason)
                 if at_switch and run.global_step > 0:
@@ -1189,10 +1195,13 @@ def validate(a: Args) -> None:
         (a.d_model % a.n_heads == 0, f"--d-model {a.d_model} must be divisible by --n-heads {a.n_heads}"),
         (a.switch_patience is None or a.switch_patience > 0, f"--switch-patience must be > 0 (got {a.switch_patience})"),
         (a.stage1_steps + a.stage2_steps > 0, "--stage1-steps 0 and --stage2-steps 0 leave nothing to run"),
-        (a.batch_size <= a.buffer_size, f"--batch-size {a.batch_size} is larger than --buffer-size can ever hold"),
-        (a.stage2_batch_size <= a.stage2_buffer_size, "--stage2-batch-size is larger than --stage2-buffer-size can ever hold"),
-        (a.stage2_carry_transitions <= a.stage2_buffer_size, "--stage2-carry-transitions is more than --stage2-buffer-size holds"),
-        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency, "--bc-batch-size is larger than the windows of a BC round (--bc-frequency)"),
+        (a.batch_size <= a.buffer_size, f"--batch-size {a.batch_size} is larger than --buffer-size {a.buffer_size} can ever hold"),
+        (a.stage2_batch_size <= a.stage2_buffer_size,
+         f"--stage2-batch-size {a.stage2_batch_size} is larger than --stage2-buffer-size {a.stage2_buffer_size} can ever hold"),
+        (a.stage2_carry_transitions <= a.stage2_buffer_size,
+         f"--stage2-carry-transitions {a.stage2_carry_transitions} is more than --stage2-buffer-size {a.stage2_buffer_size} holds"),
+        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency,
+         f"--bc-batch-size {a.bc_batch_size} is larger than the {a.bc_frequency} windows a BC round collects (--bc-frequency)"),
         (not a.evaluate or a.checkpoint is not None, "--evaluate needs --checkpoint PATH (the policies to evaluate)"),
         (a.device != "cuda" or torch.cuda.is_available(), "--device cuda, but torch sees no CUDA device"),
         *own_checks(a),
@@ -1388,8 +1397,12 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
                              "transitions; pass --stage2-carry-transitions 0 to start stage 2 with an empty buffer")  # fmt: skip
         return load_buffer(stage1_buffer(len(source["actions"])), source) if args.stage2_carry_transitions else None
     rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
-    if saved is not None and saved["stage"] == run.stage and len(saved["replay"]["actions"]) == rb.capacity:
-        return load_buffer(rb, saved["replay"])
+    if saved is not None and saved["stage"] == run.stage:
+        if (slots := len(saved["replay"]["actions"])) == rb.capacity:
+            return load_buffer(rb, saved["replay"])
+        print(
+            f"  warning: saved buffer holds {slots} slots, this one {rb.capacity} (buffer size changed): starting a fresh buffer"
+        )
     # Without the saved buffer, updates wait for more than a few hundred fresh transitions: they would overfit them.
     batch_size, starts = (
         (args.batch_size, args.learning_starts) if run.stage == 1 else (args.stage2_batch_size, args.stage2_learning_starts)

@@ -2,8 +2,10 @@
 
 import glob
 import importlib
+import inspect
 import os
 import subprocess
+import types
 import sys
 
 import pytest
@@ -122,7 +124,7 @@ def sac_soft_updates(stage1, final):
 #   resume_lr_flags        (flag, value, optimizers it sets): every stage-1 optimizer, each rate a flag
 #   maniskill_defaults     args a ManiSkill run on CPU gets from the env-family defaults
 #   bc_labels(learner, w)  the noise-free label that stage 1 pushes into T for windows w [N, C, obs_dim]
-#   critic_update(module, learner, batch, args, monitor)   one accelerator critic update (stage 1)
+#   critic_update(module, learner, batch, args)   one accelerator critic update (stage 1)
 SCRIPTS = {
     "td3_accel_mlp": dict(
         gym_env="Pendulum-v1",
@@ -139,8 +141,8 @@ SCRIPTS = {
         ],
         maniskill_defaults=dict(gamma=0.8, tau=0.01, num_envs=1),
         bc_labels=lambda learner, windows: learner.actor(windows[:, -1]),
-        critic_update=lambda m, learner, batch, args, monitor: m.td3_critic_update(
-            learner, batch, learner.actor_target, batch.next_obs, args, monitor
+        critic_update=lambda m, learner, batch, args: m.td3_critic_update(
+            learner, batch, learner.actor_target, batch.next_obs, args
         ),
     ),
     "sac_accel_state": dict(
@@ -160,9 +162,7 @@ SCRIPTS = {
         ],
         maniskill_defaults=dict(gamma=0.99, tau=0.005, num_envs=1, utd=0.5),
         bc_labels=lambda learner, windows: torch.cat(learner.actor(windows[:, -1]), 1),
-        critic_update=lambda m, learner, batch, args, monitor: m.sac_critic_update(
-            learner, batch, learner.actor, batch.next_obs, args, monitor
-        ),
+        critic_update=lambda m, learner, batch, args: m.sac_critic_update(learner, batch, learner.actor, batch.next_obs, args),
     ),
     "td3_accel_lstm_pomdp": dict(
         gym_env="Pendulum-v1",
@@ -179,8 +179,8 @@ SCRIPTS = {
         ],
         maniskill_defaults=None,
         bc_labels=lambda learner, windows: learner.actor(windows),  # the LSTM labels the whole window
-        critic_update=lambda m, learner, batch, args, monitor: m.td3_critic_update(
-            learner, batch, learner.actor_target, batch.next_windows, args, monitor
+        critic_update=lambda m, learner, batch, args: m.td3_critic_update(
+            learner, batch, learner.actor_target, batch.next_windows, args
         ),
     ),
     "sac_accel_rgb": dict(
@@ -201,9 +201,7 @@ SCRIPTS = {
         ],
         maniskill_defaults=dict(gamma=0.99, tau=0.005, num_envs=1, utd=0.25),
         bc_labels=lambda learner, windows: torch.cat(learner.actor(learner.encode(windows[:, -1])), 1),
-        critic_update=lambda m, learner, batch, args, monitor: m.sac_critic_update(
-            learner, batch, learner.actor, args, monitor
-        ),
+        critic_update=lambda m, learner, batch, args: m.sac_critic_update(learner, batch, learner.actor, args),
     ),
 }
 
@@ -338,30 +336,39 @@ def assert_state_equal(a, b, where=""):
 
 
 class Capture:
-    """Record the session when a script's function is entered (run_stage1, run_stage2, hand_over ...)."""
+    """Record a snapshot of the objects a script's function is given when it is entered (run_stage1, run_stage2,
+    hand_over ...): snapshot(ns) reads them by their parameter names (ns.learner, ns.run, ns.rb, ...)."""
 
     def __init__(self, monkeypatch, module, name, snapshot):
         self.calls = []
         original = getattr(module, name)
+        signature = inspect.signature(original)
 
-        def wrapper(s, *args, **kwargs):
-            self.calls.append(snapshot(s))
-            return original(s, *args, **kwargs)
+        def wrapper(*args, **kwargs):
+            self.calls.append(snapshot(types.SimpleNamespace(**signature.bind(*args, **kwargs).arguments)))
+            return original(*args, **kwargs)
 
         monkeypatch.setattr(module, name, wrapper)
 
 
+def learner_state(learner):
+    """{name: state dict} of every network and optimizer a learner holds (what its checkpoints save)."""
+    parts = learner.MODULES + learner.OPTIMIZERS
+    return {n: getattr(learner, n).state_dict() for n in parts if getattr(learner, n) is not None}
+
+
 def learner_snapshot(s):
-    """Deep copies of everything a resume must restore, taken from a live session."""
+    """Deep copies of everything a resume must restore, taken from a live run's loop arguments."""
     import copy
 
     return {
-        "learner": copy.deepcopy(s.learner.state_dict()),
+        "learner": copy.deepcopy(learner_state(s.learner)),
         "rng": torch.get_rng_state().clone(),
         "run": copy.deepcopy(vars(s.run)),
         "rb_size": s.rb.size,
         "rb_obs": (s.rb.obs if hasattr(s.rb, "obs") else s.rb.state)[: s.rb.size].clone(),  # the RGB buffer: states
-        "min_fill": s.min_fill,
+        # what the loop's gate waits for: its batch, or more after a resume that refills the buffer
+        "min_fill": max(s.rb.min_fill, s.args.batch_size if s.run.stage == 1 else s.args.stage2_batch_size),
         "lrs": {
             name: getattr(s.learner, name).param_groups[0]["lr"]
             for name in s.learner.OPTIMIZERS

@@ -301,9 +301,9 @@ def test_a_signal_during_a_bc_round_is_handled_after_it(script, spec, tmp_path, 
 def test_a_signal_during_the_hand_over_saves_a_complete_stage2_start(script, spec, tmp_path, monkeypatch):
     original = script.hand_over
 
-    def signalling_hand_over(s, reason):
+    def signalling_hand_over(*args):
         os.kill(os.getpid(), signal.SIGTERM)
-        return original(s, reason)
+        return original(*args)
 
     monkeypatch.setattr(script, "hand_over", signalling_hand_over)
     argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "300", *spec["tiny"]]
@@ -452,12 +452,12 @@ def test_windows_and_episode_ends_in_a_real_run(script, spec, tmp_path, monkeypa
     ends = {1: set(), 2: set()}  # (kind, stored termination) per stage
     original_bc_round, original_sample, original_add = script.bc_round, script.ReplayBuffer.sample, script.ReplayBuffer.add
 
-    def spy_bc_round(learner, trajectories, args, monitor):
+    def spy_bc_round(learner, trajectories, args):
         windows = trajectories.windows[: trajectories.size]
         check_counter_windows(windows)
         assert (windows[:, -1, 1] == 0).any() and (windows[:, -1, 1] >= 2).any()
         seen["T"] += len(windows)
-        return original_bc_round(learner, trajectories, args, monitor)
+        return original_bc_round(learner, trajectories, args)
 
     def spy_sample(self, batch_size, context_len):
         batch = original_sample(self, batch_size, context_len)
@@ -494,11 +494,11 @@ def test_bc_state_noise_and_ascent(script, spec, tmp_path, monkeypatch):
     noise = []
     original = script.bc_round
 
-    def spy_bc_round(learner, trajectories, args, monitor):
+    def spy_bc_round(learner, trajectories, args):
         windows = trajectories.windows[: trajectories.size]
         noise.append(windows[:, :, 2].flatten())
         assert (windows[:, :, :2] - windows[:, :, :2].round()).abs().max() < 0.3  # small noise on the counters too
-        return original(learner, trajectories, args, monitor)
+        return original(learner, trajectories, args)
 
     monkeypatch.setattr(script, "bc_round", spy_bc_round)
     argv = ["--env-id", "tests.envs:Counter-v0", "--stage1-steps", "300", "--stage2-steps", "0", "--ascent",
@@ -685,8 +685,9 @@ def test_evaluate_a_checkpoint_trains_and_writes_nothing(script, spec, tmp_path,
 def test_acting_labels_modes_and_noise(script, spec, tmp_path, monkeypatch):
     """Stage 1 pushes the accelerator's noise-free label of w_t's last observation; stage 2's transformer acts
     in eval mode (dropout off) and explores (its actions differ from its deterministic ones)."""
-    learners, pushes, stage2_steps = [], [], []
-    Capture(monkeypatch, script, "run_stage1", lambda s: learners.append(s))
+    learners, pushes, stage2_steps, live = [], [], [], {}
+    Capture(monkeypatch, script, "run_stage1", lambda s: (learners.append(s), live.update(s=s)))
+    Capture(monkeypatch, script, "run_stage2", lambda s: live.update(s=s))
     original_add, original_env_step = script.TrajectoryBuffer.add, script.env_step
 
     def spy_add(self, windows, labels):
@@ -695,13 +696,14 @@ def test_acting_labels_modes_and_noise(script, spec, tmp_path, monkeypatch):
         pushes.append(torch.allclose(labels, expected, rtol=0, atol=1e-6))
         return original_add(self, windows, labels)
 
-    def spy_env_step(s, actions):
+    def spy_env_step(envs, monitor, actions):
+        s = live["s"]  # the loop's objects
         if s.run.stage == 2:
             training = s.learner.transformer.training  # read first: policies() puts it in eval mode
             with torch.no_grad():
-                deterministic = s.learner.policies(stage1=False)["transformer"](s.rollout.window.windows)
+                deterministic = s.learner.policies(stage1=False, bc_steps=1)["transformer"](s.rollout.window.windows)
             stage2_steps.append((training, torch.equal(actions, deterministic)))
-        return original_env_step(s, actions)
+        return original_env_step(envs, monitor, actions)
 
     monkeypatch.setattr(script.TrajectoryBuffer, "add", spy_add)
     monkeypatch.setattr(script, "env_step", spy_env_step)

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import td3_accel_lstm_pomdp as lstm
-from tests.conftest import REPO, SCRIPTS, load_checkpoint_file, run_script, scalars
+from tests.conftest import REPO, SCRIPTS, Capture, load_checkpoint_file, run_script, scalars
 
 CPU = torch.device("cpu")
 TINY = [flag for flag in SCRIPTS["td3_accel_lstm_pomdp"]["tiny"]]
@@ -45,18 +45,23 @@ def state_parts(env_id, env):
     return positions, velocities
 
 
+def masked_env(env_id, keep, obs_indices=None):
+    """An env wrapped as the script wraps each of its envs, and the entries it keeps."""
+    env = gym.make(env_id)
+    kept = lstm.pomdp_indices(env_id, keep, obs_indices, env.observation_space.shape[0])
+    return lstm.PomdpObservation(env, kept), kept
+
+
 @pytest.mark.parametrize("keep", ["velocities", "positions"])
 @pytest.mark.parametrize("env_id", list(lstm.POMDP_LAYOUTS))
 def test_mask_keeps_exactly_the_table_entries(env_id, keep):
     size, positions, velocities = lstm.POMDP_LAYOUTS[env_id]
     kept = list(velocities if keep == "velocities" else positions)
-    raw, mask = gym.make(env_id), lstm.ObsMask(env_id, keep, None)
-    masked = mask(gym.make(env_id))
-    assert isinstance(masked, lstm.PomdpObservation)
+    raw, (masked, mask_kept) = gym.make(env_id), masked_env(env_id, keep)
     assert raw.observation_space.shape == (size,)
     assert masked.observation_space.shape == (len(kept),)
     assert np.array_equal(masked.observation_space.low, raw.observation_space.low[kept])
-    assert mask.kept == tuple(kept) and mask.original_dim == size
+    assert mask_kept == tuple(kept)
     obs, _ = raw.reset(seed=3)
     masked_obs, _ = masked.reset(seed=3)
     rng = np.random.default_rng(0)
@@ -82,16 +87,13 @@ def test_mask_keeps_exactly_the_table_entries(env_id, keep):
 
 def test_velocities_are_the_paper_default_and_all_turns_the_mask_off():
     assert lstm.Args().pomdp_keep == "velocities"
-    mask = lstm.ObsMask("HalfCheetah-v4", "all", None)
-    env = mask(gym.make("HalfCheetah-v4"))
-    assert not isinstance(env, lstm.PomdpObservation) and mask.kept == tuple(range(17))
-    assert mask.describe() == "observation (--pomdp-keep all): entries 0-16 of 17, size 17 -> 17"
-    env.close()
-    mask = lstm.ObsMask("Walker2d-v5", "velocities", "0,2,3,4,16")  # --obs-indices wins over the table
-    env = mask(gym.make("Walker2d-v5"))
-    assert mask.kept == (0, 2, 3, 4, 16) and env.observation_space.shape == (5,)
-    assert mask.describe() == "observation (--obs-indices): entries 0,2-4,16 of 17, size 17 -> 5"
-    env.close()
+    envs = lstm.make_vec_env(lstm.Args(env_id="HalfCheetah-v4", pomdp_keep="all"), "gymnasium", CPU, 1)
+    assert envs.obs_dim == 17 and envs.note == "  observation (--pomdp-keep all): entries 0-16 of 17, size 17 -> 17"
+    envs.close()
+    args = lstm.Args(env_id="Walker2d-v5", obs_indices="0,2,3,4,16")  # --obs-indices wins over the table
+    envs = lstm.make_vec_env(args, "gymnasium", CPU, 1)
+    assert envs.obs_dim == 5 and envs.note == "  observation (--obs-indices): entries 0,2-4,16 of 17, size 17 -> 5"
+    envs.close()
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")  # check_env's advice to check the raw env, not the masked one
@@ -100,7 +102,7 @@ def test_every_masked_table_env_passes_gymnasiums_env_checker(env_id):
     """check_env, whose spec check rebuilds the masked env from env.spec (the wrapper records its arguments)."""
     from gymnasium.utils.env_checker import check_env
 
-    env = lstm.ObsMask(env_id, "velocities", None)(gym.make(env_id))
+    env, _ = masked_env(env_id, "velocities")
     try:
         check_env(env, skip_render_check=True)
         rebuilt = gym.make(env.spec)
@@ -113,8 +115,7 @@ def test_every_masked_table_env_passes_gymnasiums_env_checker(env_id):
 def test_masked_vector_env_has_the_reduced_shape_everywhere():
     """Resets, steps and the true final observation of an episode end: all masked (each env is wrapped before
     it is vectorized)."""
-    mask = lstm.ObsMask("Hopper-v4", "velocities", None)
-    envs = lstm.VecEnv("Hopper-v4", 2, CPU, mask=mask)
+    envs = lstm.make_vec_env(lstm.Args(env_id="Hopper-v4"), "gymnasium", CPU, 2)
     assert envs.obs_dim == 6 and envs.envs.single_observation_space.shape == (6,)
     assert envs.reset(seed=0).shape == (2, 6)
     ended = False
@@ -167,7 +168,7 @@ def test_the_ascent_step_does_not_backpropagate_through_the_critics_lstm():
     T = lstm.TrajectoryBuffer(8, args.context_len, 5, 2, CPU)
     T.add(torch.randn(8, args.context_len, 5), torch.rand(8, 2) * 2 - 1)
     before = [p.clone() for p in learner.transformer.parameters()]
-    stats = lstm.bc_round(learner, T, args, lstm.LossMonitor(lstm.LOSS_NAMES, CPU))
+    stats = lstm.bc_round(learner, T, args)
     assert "ascent_loss" in stats and any(not torch.equal(a, b) for a, b in zip(before, learner.transformer.parameters()))
     assert all(p.grad is None for p in learner.qf1.lstm.parameters()), "the ascent backpropagated into the critic LSTM"
 
@@ -197,15 +198,15 @@ def test_accelerator_buffer_windows_never_cross_episodes(tmp_path, monkeypatch):
         batches.append(batch)
         return batch
 
-    def spy_critic(learner, batch, target_actor, next_actor_input, args, monitor):
+    def spy_critic(learner, batch, target_actor, next_actor_input, args):
         assert batch is batches[-1] and next_actor_input is batch.next_windows and target_actor is learner.actor_target
         seen["critic"] += 1
-        return original_critic(learner, batch, target_actor, next_actor_input, args, monitor)
+        return original_critic(learner, batch, target_actor, next_actor_input, args)
 
-    def spy_actor(learner, actor, optimizer, batch, actor_input, monitor):
+    def spy_actor(learner, actor, optimizer, batch, actor_input):
         assert actor is learner.actor and actor_input is batch.windows
         seen["actor"] += 1
-        return original_actor(learner, actor, optimizer, batch, actor_input, monitor)
+        return original_actor(learner, actor, optimizer, batch, actor_input)
 
     monkeypatch.setattr(lstm.ReplayBuffer, "sample", spy_sample)
     monkeypatch.setattr(lstm, "td3_critic_update", spy_critic)
@@ -226,10 +227,15 @@ def test_dropout_only_inside_updates_and_critics_always_train(tmp_path, monkeypa
     modes = {"acting": set(), "actor_update": set(), "critic_update": set()}
     original_env_step, original_actor, original_critic = lstm.env_step, lstm.td3_actor_update, lstm.td3_critic_update
 
-    def spy_env_step(s, actions):
+    live = {}
+    Capture(monkeypatch, lstm, "run_stage1", lambda s: live.update(s=s))
+    Capture(monkeypatch, lstm, "run_stage2", lambda s: live.update(s=s))
+
+    def spy_env_step(envs, monitor, actions):
+        s = live["s"]  # the loop's objects
         if s.run.stage == 1:
             modes["acting"].add((s.learner.actor.training, s.learner.actor_target.training, s.learner.qf1.training))
-        return original_env_step(s, actions)
+        return original_env_step(envs, monitor, actions)
 
     def spy_actor(learner, actor, *args):
         modes["actor_update"].add((actor.training, learner.qf1.training))
@@ -271,8 +277,8 @@ def test_max_grad_norm_clips_every_td3_step():
         optimizer.step = checked_step
     monitor = lstm.LossMonitor(lstm.LOSS_NAMES, CPU)
     batch = rb.sample(16, 4)
-    lstm.td3_critic_update(learner, batch, learner.actor_target, batch.next_windows, args, monitor)
-    lstm.td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.windows, monitor)
+    lstm.td3_critic_update(learner, batch, learner.actor_target, batch.next_windows, args)
+    lstm.td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.windows)
     assert len(norms) == 2 and all(0 < n <= 1e-3 * (1 + 1e-4) for n in norms), norms
 
 
@@ -341,4 +347,4 @@ def test_bad_obs_indices_from_the_real_command_line(tmp_path):
 
 def test_maniskill_ids_are_refused():
     with pytest.raises(lstm.UsageError, match="PushCube-v1 is a ManiSkill id: td3_accel_lstm_pomdp.py runs gymnasium"):
-        lstm.observation_mask(lstm.Args(env_id="PushCube-v1"), "maniskill")
+        lstm.validate(lstm.Args(env_id="PushCube-v1", stage2_carry_transitions=0))

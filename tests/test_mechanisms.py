@@ -182,7 +182,7 @@ def test_bc_round_trains_transformer_updates_target_per_step_and_clears_T(script
             target_updates.append(1)
 
     monkeypatch.setattr(script, "soft_update", checked_soft_update)
-    stats = script.bc_round(learner, T, args, script.LossMonitor(script.LOSS_NAMES, torch.device("cpu")))
+    stats = script.bc_round(learner, T, args)
     assert stats["bc_steps"] == 3 * 3  # 3 passes of ceil(10 / 4) minibatches
     # Alg. 3, line 5: after every BC step (SAC has no target actor: nothing to update)
     assert len(target_updates) == (stats["bc_steps"] if spec["bc_target_updates"] else 0)
@@ -203,11 +203,7 @@ def test_bc_reduces_loss_on_fixed_data(script, spec):
     for _ in range(3):
         T = script.TrajectoryBuffer(65, 3, 4, labels.shape[1], torch.device("cpu"))
         T.add(windows, labels)
-        losses.append(
-            script.bc_round(learner, T, args, script.LossMonitor(script.LOSS_NAMES, torch.device("cpu")))[
-                "bc_loss_fresh"
-            ].item()
-        )
+        losses.append(script.bc_round(learner, T, args)["bc_loss_fresh"].item())
     assert losses[-1] < 0.5 * losses[0]
 
 
@@ -258,46 +254,40 @@ def test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor
 # ---------------------------------------------------------------------------------------
 # Checkpoints
 # ---------------------------------------------------------------------------------------
-def test_save_checkpoint_is_atomic_and_loads_weights_only(script, tmp_path):
-    path = str(tmp_path / "ck" / "a.pt")
-    state = {"format": script.CHECKPOINT_FORMAT, "script": script.SCRIPT_NAME, "x": torch.arange(3)}
-    script.save_checkpoint(path, state)
-    assert os.listdir(tmp_path / "ck") == ["a.pt"]  # no temp file left behind
-    assert torch.equal(script.load_checkpoint(path)["x"], torch.arange(3))
+def checkpoint_parts(script, args):
+    """What write_checkpoint reads, for a 5-entry observation and 2 actions."""
+    device = torch.device("cpu")
+    envs = types.SimpleNamespace(reset=lambda seed: torch.zeros(1, 5), num_envs=1)
+    learner = script.Learner(args, obs_dim=5, act_dim=2, device=device)
+    rollout = script.Rollout(envs, args.context_len, seed=0, first_episode_id=0)
+    return script.RunState(), learner, script.ReplayBuffer(10, 5, 2, 1, device), rollout
+
+
+def test_write_checkpoint_is_atomic_loads_weights_only_and_refuses_a_non_finite_state(script, tmp_path):
+    if script.SCRIPT_NAME == "sac_accel_rgb":
+        pytest.skip("frames: tests/test_rgb.py checks the image checkpoints")
+    args = tiny_args(script)
+    run, learner, rb, rollout = checkpoint_parts(script, args)
+    path = script.write_checkpoint(str(tmp_path / "checkpoints" / "ok.pt"), args, run, learner, rb, rollout, [])
+    assert os.listdir(tmp_path / "checkpoints") == ["ok.pt"]  # no temp file left behind
+    assert script.load_checkpoint(path)["run"]["next_episode_id"] == 1
+    learner.monitor.watch("qf_loss", torch.tensor(float("nan")))
+    with pytest.raises(script.NonFiniteLoss):
+        script.write_checkpoint(str(tmp_path / "checkpoints" / "poisoned.pt"), args, run, learner, rb, rollout, [])
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["ok.pt"]
+    state = {"format": script.CHECKPOINT_FORMAT, "script": script.SCRIPT_NAME}
     torch.save({**state, "evil": types.SimpleNamespace()}, tmp_path / "pickled.pt")
     with pytest.raises(script.UsageError, match="cannot read"):  # weights_only refuses arbitrary objects
         script.load_checkpoint(str(tmp_path / "pickled.pt"))
 
 
-def fake_session(script, tmp_path, args):
-    """The parts of a Session that write_checkpoint reads."""
-    device = torch.device("cpu")
-    envs = types.SimpleNamespace(reset=lambda seed: torch.zeros(1, 5), num_envs=1)
-    return types.SimpleNamespace(
-        args=args, run=script.RunState(), device=device, run_dir=str(tmp_path),
-        learner=script.Learner(args, obs_dim=5, act_dim=2, device=device),
-        monitor=script.LossMonitor(script.LOSS_NAMES, device), rb=script.ReplayBuffer(10, 5, 2, 1, device),
-        rollout=script.Rollout(envs, args.context_len, seed=0, first_episode_id=0), derived=[],
-    )  # fmt: skip
-
-
-def test_write_checkpoint_refuses_a_non_finite_state(script, tmp_path):
-    s = fake_session(script, tmp_path, tiny_args(script))
-    assert os.path.isfile(script.write_checkpoint(s, "ok"))
-    s.monitor.watch("qf_loss", torch.tensor(float("nan")))
-    with pytest.raises(script.NonFiniteLoss):
-        script.write_checkpoint(s, "poisoned")
-    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["ok.pt"]
-
-
-def test_replay_buffer_refuses_a_saved_buffer_of_another_size(script):
+def test_replay_buffer_state_round_trips(script):
+    if script.SCRIPT_NAME == "sac_accel_rgb":
+        pytest.skip("frames: tests/test_rgb.py round-trips the image buffer")
     small = fill_buffer(script, capacity=10, episode_lengths=[5, 7])
-    other = script.ReplayBuffer(20, 3, 1, 2, torch.device("cpu"))
-    with pytest.raises(ValueError, match="saved buffer holds 10 slots, this one 20"):
-        other.load_state_dict(small.state_dict())
-    same = script.ReplayBuffer(10, 3, 1, 2, torch.device("cpu"))
-    same.load_state_dict(small.state_dict())
-    assert same.size == small.size and torch.equal(same.obs, small.obs)
+    same = script.load_buffer(script.ReplayBuffer(10, 3, 1, 2, torch.device("cpu")), script.buffer_state(small))
+    assert same.size == small.size and same.pos == small.pos and torch.equal(same.obs, small.obs)
+    assert torch.equal(same.episode_ids, small.episode_ids)
 
 
 def test_rollout_episode_ids_stay_unique_across_a_restart(script):
@@ -312,7 +302,7 @@ def test_rollout_episode_ids_stay_unique_across_a_restart(script):
             _, _, _, _, done, _ = envs.step(torch.zeros(2, 1))
             rollout.advance(torch.zeros(2, 3), done)
             seen |= seen_now
-        first = rollout.next_episode_id()
+        first = int(rollout.episode_ids.max()) + 1  # what write_checkpoint saves as next_episode_id
         assert first > max(seen)
         rollout = script.Rollout(envs, 3, seed=1, first_episode_id=first)  # what a resume does
         assert not set(rollout.episode_ids.tolist()) & seen
@@ -323,9 +313,9 @@ def test_run_state_round_trips_and_reads_older_checkpoints(script):
     from dataclasses import asdict
 
     run = script.RunState(global_step=7, stage=2, transformer_evals=[1.0], next_episode_id=12)
-    assert script.RunState.from_dict(asdict(run)) == run
+    assert script.RunState(**asdict(run)) == run
     older = {k: v for k, v in asdict(run).items() if k != "next_episode_id"}
-    assert script.RunState.from_dict(older).next_episode_id == 0
+    assert script.RunState(**older).next_episode_id == 0
 
 
 def test_load_checkpoint_rejects_missing_and_foreign_files(script, tmp_path):
@@ -403,7 +393,7 @@ def test_a_maniskill_task_without_a_success_signal_is_evaluated_by_return(script
             return torch.zeros(2, 4), torch.zeros(2), torch.zeros(2, dtype=torch.bool), done, info
 
     envs = object.__new__(script.VecEnv)
-    envs.envs, envs.device = NoSuccessEnvs(), torch.device("cpu")
+    envs.envs, envs.device, envs.family = NoSuccessEnvs(), torch.device("cpu"), "maniskill"
     *_, finished = envs._step_maniskill(torch.zeros(2, 1))
     assert finished == [(0, {"return": 3.0, "length": 50})]
     assert script.eval_metric(finished[0][1]) == 3.0
@@ -411,13 +401,12 @@ def test_a_maniskill_task_without_a_success_signal_is_evaluated_by_return(script
 
 
 def test_stage1_evaluates_the_transformer_only_once_bc_has_trained_it(script):
-    class Learner:
-        def policies(self, stage1):
-            return {"transformer": "T", **({"accelerator": "A"} if stage1 else {})}
-
-    assert script.policies_to_evaluate(Learner(), stage1=True, bc_steps=0) == {"accelerator": "A"}
-    assert script.policies_to_evaluate(Learner(), stage1=True, bc_steps=3) == {"transformer": "T", "accelerator": "A"}
-    assert script.policies_to_evaluate(Learner(), stage1=False, bc_steps=0) == {"transformer": "T"}  # from scratch
+    args = tiny_args(script)
+    learner = script.Learner(args, 5 if script.SCRIPT_NAME != "sac_accel_rgb" else 3, 2, torch.device("cpu"))
+    assert list(learner.policies(stage1=True, bc_steps=0)) == ["accelerator"]
+    assert list(learner.policies(stage1=True, bc_steps=3)) == ["transformer", "accelerator"]
+    learner.hand_over(args.stage2_actor_lr)
+    assert list(learner.policies(stage1=False, bc_steps=0)) == ["transformer"]  # from scratch
 
 
 def test_resolve_args_takes_checkpoint_settings_and_refuses_conflicts(script):
@@ -468,13 +457,12 @@ def test_loss_monitor_flags_non_finite_losses(script):
     monitor = script.LossMonitor(script.LOSS_NAMES, torch.device("cpu"))
     monitor.watch("qf_loss", torch.tensor(1.0))
     monitor.watch("actor_loss", torch.tensor(-3.0))
-    assert monitor.bad() == []
     monitor.check()
     monitor.watch("bc_loss", torch.tensor(float("nan")))
     monitor.watch("bc_loss", torch.tensor(2.0))  # a later finite loss does not hide it
-    assert monitor.bad(monitor.sums.numpy()) == ["bc_loss"]
+    with pytest.raises(script.NonFiniteLoss, match="^bc_loss$"):
+        monitor.check(monitor.sums.numpy())
     monitor.watch("qf_loss", torch.tensor(float("inf")))
-    assert monitor.bad() == ["qf_loss", "bc_loss"]
     with pytest.raises(script.NonFiniteLoss, match="qf_loss, bc_loss"):
         monitor.check()
 
@@ -507,32 +495,12 @@ def test_critic_target_stops_bootstrapping_only_at_terminal_states(script, spec,
     targets = []
     real_mse = torch.nn.functional.mse_loss
     monkeypatch.setattr(script, "F", types.SimpleNamespace(mse_loss=lambda x, y: targets.append(y) or real_mse(x, y)))
-    monitor = script.LossMonitor(script.LOSS_NAMES, torch.device("cpu"))
     for terminated in (1.0, 0.0):
         rb.terminations[:] = terminated
         torch.manual_seed(1)
         batch = rb.sample(16, 1)
-        spec["critic_update"](script, learner, batch, args, monitor)
+        spec["critic_update"](script, learner, batch, args)
         if terminated:
             torch.testing.assert_close(targets[-1], batch.rewards, rtol=0, atol=0)
         else:
             assert (targets[-1] - batch.rewards).abs().min() > 1e-4  # the bootstrap term is there
-
-
-def test_maniskill_log_messages_show_once(script):
-    """ManiSkill logs its scene warnings again for every env it builds: each distinct one is shown once."""
-    script.import_maniskill()
-    script.import_maniskill()  # idempotent: one filter, not one per call
-    from mani_skill import logger
-
-    assert sum(isinstance(f, script.OnceFilter) for f in logger.filters) == 1
-    records = []
-    handler = __import__("logging").Handler()
-    handler.emit = records.append
-    logger.addHandler(handler)
-    try:
-        for message in ("no initial pose", "no initial pose", "another one"):
-            logger.warning(f"{script.__name__}: {message}")  # the scripts' filters share ManiSkill's logger here
-    finally:
-        logger.removeHandler(handler)
-    assert [r.getMessage() for r in records] == [f"{script.__name__}: no initial pose", f"{script.__name__}: another one"]

@@ -300,7 +300,7 @@ def test_encoder_is_moved_by_the_critic_loss_and_not_by_the_actor_loss(actor_nam
     monitor = rgb.LossMonitor(rgb.LOSS_NAMES, torch.device("cpu"))
     batch = random_batch()
     before = {k: v.clone() for k, v in learner.encoder.state_dict().items()}
-    _, _, encoded = rgb.sac_critic_update(learner, batch, getattr(learner, actor_name), args, monitor)
+    _, _, encoded = rgb.sac_critic_update(learner, batch, getattr(learner, actor_name), args)
     moved = {k: v.clone() for k, v in learner.encoder.state_dict().items()}
     assert any(not torch.equal(before[k], moved[k]) for k in before), "the critic loss did not train the encoder"
     actor = getattr(learner, actor_name)
@@ -308,7 +308,7 @@ def test_encoder_is_moved_by_the_critic_loss_and_not_by_the_actor_loss(actor_nam
     actor_before = [p.clone() for p in actor.parameters()]
     actor_input = encoded if actor_name == "actor" else batch.windows
     learner.q_optimizer.zero_grad()  # the critic step's gradients are spent
-    rgb.sac_actor_update(learner, actor, optimizer, encoded, actor_input, monitor)
+    rgb.sac_actor_update(learner, actor, optimizer, encoded, actor_input)
     assert any(not torch.equal(a, p) for a, p in zip(actor_before, actor.parameters())), "the actor did not learn"
     assert all(torch.equal(moved[k], v) for k, v in learner.encoder.state_dict().items()), "the actor loss moved it"
     assert all(p.grad is None for p in learner.encoder.parameters())  # no gradient reached it at all
@@ -376,9 +376,7 @@ def test_critic_target_bootstraps_from_o_t1_and_stops_only_at_terminal_states(ac
     targets, real_mse = [], torch.nn.functional.mse_loss
     monkeypatch.setattr(rgb, "F", types.SimpleNamespace(mse_loss=lambda x, y: targets.append(y) or real_mse(x, y)))
     torch.manual_seed(11)
-    loss, _, _ = rgb.sac_critic_update(
-        learner, batch, getattr(learner, actor_name), args, rgb.LossMonitor(rgb.LOSS_NAMES, torch.device("cpu"))
-    )
+    loss, _, _ = rgb.sac_critic_update(learner, batch, getattr(learner, actor_name), args)
     torch.manual_seed(11)
     eps = torch.randn(8, ACT_DIM)  # the update's one draw: a' at o_{t+1}
 
@@ -418,7 +416,7 @@ def test_bc_rounds_reduce_the_loss_on_fixed_frame_windows():
     for _ in range(3):
         T = rgb.TrajectoryBuffer(65, 3, (H, H, 3), STATE_DIM, 2 * ACT_DIM, torch.device("cpu"))
         T.add(windows, labels)
-        stats = rgb.bc_round(learner, T, args, rgb.LossMonitor(rgb.LOSS_NAMES, torch.device("cpu")))
+        stats = rgb.bc_round(learner, T, args)
         assert T.size == 0 and stats["bc_steps"] == 3 * 4
         losses.append(stats["bc_loss_fresh"].item())
     assert losses[-1] < 0.5 * losses[0], losses
@@ -574,7 +572,7 @@ def test_anchor_pulls_the_transformer_toward_the_frozen_accelerator_and_moves_no
         start = distance()
         for _ in range(30):
             stats = rgb.sac_actor_update(learner, learner.transformer, learner.transformer_optimizer, encoded,
-                                         batch.windows, monitor, anchor, args.stage2_anchor_alpha)  # fmt: skip
+                                         batch.windows, anchor, args.stage2_anchor_alpha)  # fmt: skip
         assert ("anchor_loss" in stats) == (anchor > 0)
         after = {**learner.actor.state_dict(), **learner.encoder.state_dict()}
         assert all(torch.equal(v, after[k]) for k, v in frozen.items())
@@ -773,9 +771,9 @@ def switch_run(tmp_path_factory):
                                "label_of_pushed": label_of(windows), "label_of_seen": label_of(seen)})  # fmt: skip
             original_add(self, windows, labels)
 
-        def recording_bc_round(learner, trajectories, args, monitor):
+        def recording_bc_round(learner, trajectories, args):
             bc_rounds.append(trajectories.windows.rgb[: trajectories.size].clone())
-            return original_bc_round(learner, trajectories, args, monitor)
+            return original_bc_round(learner, trajectories, args)
 
         mp.setattr(rgb.TrajectoryBuffer, "add", recording_add)
         mp.setattr(rgb, "bc_round", recording_bc_round)

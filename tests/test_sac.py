@@ -102,7 +102,7 @@ def test_temperature_moves_toward_the_target_entropy(log_std_bias, direction):
     batch, monitor = fixed_batch(), sac.LossMonitor(sac.LOSS_NAMES, CPU)
     alphas = [learner.temperature().item()]
     for _ in range(5):
-        stats = sac.sac_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs, monitor)
+        stats = sac.sac_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs)
         alphas.append(stats["alpha"].item())
         assert stats["alpha"].item() == learner.temperature().item()
     assert alphas[0] == 1.0
@@ -130,7 +130,7 @@ def test_bc_trains_mean_and_log_std():
     for _ in range(2):
         T = sac.TrajectoryBuffer(64, 3, 4, 4, CPU)
         T.add(windows, labels)
-        sac.bc_round(learner, T, args, sac.LossMonitor(sac.LOSS_NAMES, CPU))
+        sac.bc_round(learner, T, args)
     after = errors()
     assert after[0] < 0.5 * before[0] and after[1] < 0.1 * before[1], (before, after)
 
@@ -138,7 +138,7 @@ def test_bc_trains_mean_and_log_std():
 def test_evaluation_is_deterministic_tanh_of_the_mean():
     torch.manual_seed(0)
     learner = sac.Learner(tiny_args(), obs_dim=3, act_dim=1, device=CPU)
-    policies = learner.policies(stage1=True)
+    policies = learner.policies(stage1=True, bc_steps=1)
     windows = torch.randn(8, 3, 3)
     with torch.no_grad():
         assert torch.equal(policies["transformer"](windows), torch.tanh(learner.transformer(windows)[0]))

@@ -46,8 +46,8 @@ def test_every_marker_stands_before_a_definition():
 def test_the_template_shares_the_mechanisms_every_script_needs():
     blocks = shared_blocks("td3_accel_mlp")
     for needed in ("UsageError", "resolve_args", "validate", "ContextWindow", "TrajectoryBuffer", "ReplayBuffer",
-                   "LossMonitor", "evaluate", "save_checkpoint", "load_checkpoint", "switch_reason", "RunState",
-                   "Rollout", "StopRequest", "write_checkpoint", "run_evaluation", "main"):  # fmt: skip
+                   "LossMonitor", "evaluate", "load_checkpoint", "switch_reason", "RunState", "Rollout", "hand_over",
+                   "stopping_safely", "write_checkpoint", "resume", "run_evaluation", "Logger", "train", "main"):  # fmt: skip
         assert needed in blocks, needed
 
 

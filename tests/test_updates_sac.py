@@ -147,10 +147,10 @@ class Setup:
         learner = self.learner
         policy = learner.transformer if stage == 2 else learner.actor
         if self.rgb:
-            out = self.m.sac_critic_update(learner, batch, policy, self.args, self.monitor)
+            out = self.m.sac_critic_update(learner, batch, policy, self.args)
         else:
             next_input = batch.next_windows if stage == 2 else batch.next_obs
-            out = self.m.sac_critic_update(learner, batch, policy, next_input, self.args, self.monitor)
+            out = self.m.sac_critic_update(learner, batch, policy, next_input, self.args)
         return out[0], out[1]
 
     def actor_and_input(self, learner, batch, stage):
@@ -166,7 +166,7 @@ class Setup:
         with torch.no_grad():
             encoded = self.encode(learner, batch.obs)
         first = encoded if self.rgb else batch  # the RGB script takes the critic step's encoded o_t
-        return self.m.sac_actor_update(learner, actor, optimizer, first, actor_input, self.monitor)
+        return self.m.sac_actor_update(learner, actor, optimizer, first, actor_input)
 
     def actor_loss(self, batch, stage):
         learner = self.learner
@@ -360,7 +360,7 @@ def test_actor_loss_holds_alpha_fixed_and_returns_log_pi_of_its_sample(name, sta
         s.to_stage2()
     learner, batch = s.learner, s.batch()
     torch.manual_seed(17)
-    loss, log_pi, _ = s.actor_loss(batch, stage)
+    loss, log_pi = s.actor_loss(batch, stage)
     torch.manual_seed(17)
     actor, actor_input = s.actor_and_input(learner, batch, stage)
     _, expected_log_pi = squashed_gaussian(*actor(actor_input), torch.randn(B, A))
@@ -424,7 +424,7 @@ def test_bc_round_takes_the_plain_gaussian_bc_steps_in_randperm_order(name):
     script_steps = record_steps(learner.transformer_optimizer)
 
     torch.manual_seed(23)
-    stats = s.m.bc_round(learner, T, s.args, s.monitor)
+    stats = s.m.bc_round(learner, T, s.args)
     torch.manual_seed(23)
     transformer = ref.transformer
     with torch.no_grad():
@@ -459,7 +459,7 @@ def test_bc_round_ascent_step_is_the_plain_sac_actor_loss_on_the_windows_last_ob
     bc_steps, ascent_steps = record_steps(learner.transformer_optimizer), record_steps(learner.ascent_optimizer)
 
     torch.manual_seed(29)
-    stats = s.m.bc_round(learner, T, s.args, s.monitor)
+    stats = s.m.bc_round(learner, T, s.args)
     assert len(bc_steps) == len(ascent_steps) == 1
     torch.manual_seed(29)
     transformer = ref.transformer.train()
@@ -520,7 +520,7 @@ def test_state_script_stage_loops_give_the_updates_o_t1_and_w_t1(tmp_path, monke
     critic_update, actor_update = m.sac_critic_update, m.sac_actor_update
     calls = {("critic", 1): 0, ("critic", 2): 0, ("actor", 1): 0, ("actor", 2): 0}
 
-    def checked_critic(learner, batch, policy, next_input, args, monitor):
+    def checked_critic(learner, batch, policy, next_input, args):
         stage = 2 if policy is learner.transformer else 1
         assert policy is (learner.transformer if stage == 2 else learner.actor)
         rng = torch.get_rng_state()
@@ -536,12 +536,12 @@ def test_state_script_stage_loops_give_the_updates_o_t1_and_w_t1(tmp_path, monke
                 learner.qf2(batch.obs, batch.actions), y
             )
         torch.set_rng_state(rng)
-        out = critic_update(learner, batch, policy, next_input, args, monitor)
+        out = critic_update(learner, batch, policy, next_input, args)
         torch.testing.assert_close(out[0], expected, **TOL)
         calls["critic", stage] += 1
         return out
 
-    def checked_actor(learner, actor, optimizer, batch, actor_input, monitor, *rest):
+    def checked_actor(learner, actor, optimizer, batch, actor_input):
         stage = 2 if actor is learner.transformer else 1
         assert optimizer is (learner.transformer_optimizer if stage == 2 else learner.actor_optimizer)
         rng = torch.get_rng_state()
@@ -551,7 +551,7 @@ def test_state_script_stage_loops_give_the_updates_o_t1_and_w_t1(tmp_path, monke
             q = torch.min(learner.qf1(batch.obs, actions), learner.qf2(batch.obs, actions))
             expected = (learner.temperature.log_alpha.exp() * log_pi - q).mean()
         torch.set_rng_state(rng)
-        stats = actor_update(learner, actor, optimizer, batch, actor_input, monitor, *rest)
+        stats = actor_update(learner, actor, optimizer, batch, actor_input)
         torch.testing.assert_close(stats["actor_loss"], expected, **TOL)
         calls["actor", stage] += 1
         return stats

@@ -236,7 +236,7 @@ def test_critic_update_matches_clipped_double_q_by_hand(m, stage, monkeypatch):
     targets = spy_mse_targets(m, monkeypatch)
     seen, hook = grads_at_step(learner.q_optimizer)
     torch.manual_seed(SEED)
-    qf_loss, qf1_values = m.td3_critic_update(learner, batch, target_actor, next_actor_input, args, monitor(m))
+    qf_loss, qf1_values = m.td3_critic_update(learner, batch, target_actor, next_actor_input, args)
     hook.remove()
 
     assert len(targets) == 2
@@ -262,7 +262,7 @@ def test_critic_target_discounts_by_gamma_and_stops_at_terminations(m, stage, mo
         target_actor, next_actor_input = stage_target_actor(m, learner, batch, stage)
         targets = spy_mse_targets(m, monkeypatch)
         torch.manual_seed(SEED)
-        m.td3_critic_update(learner, batch, target_actor, next_actor_input, args, monitor(m))
+        m.td3_critic_update(learner, batch, target_actor, next_actor_input, args)
         ys[gamma] = targets[0]
     torch.testing.assert_close(ys[0.0], batch.rewards, rtol=0, atol=ATOL)
     alive = batch.terminations == 0
@@ -302,7 +302,7 @@ def test_actor_update_ascends_q1_and_changes_only_the_actor(m, stage):
     others = snapshot(learner, [n for n in learner.MODULES if n != actor_name])
     critic_optimizer_state = copy.deepcopy(learner.q_optimizer.state_dict())
     seen, hook = grads_at_step(optimizer)
-    stats = m.td3_actor_update(learner, actor, optimizer, batch, actor_input, monitor(m))
+    stats = m.td3_actor_update(learner, actor, optimizer, batch, actor_input)
     hook.remove()
 
     torch.testing.assert_close(stats["actor_loss"], loss.detach(), rtol=1e-6, atol=ATOL)
@@ -371,7 +371,7 @@ def test_bc_round_matches_plain_bc_steps(m, ascent):
     critics = snapshot(learner, ("qf1", "qf2", "qf1_target", "qf2_target", "actor", "actor_target"))
 
     torch.manual_seed(SEED)
-    stats = m.bc_round(learner, T, args, monitor(m))
+    stats = m.bc_round(learner, T, args)
 
     assert stats["bc_steps"] == len(bc_losses) and T.size == 0
     torch.testing.assert_close(stats["bc_loss_fresh"], fresh, rtol=1e-6, atol=ATOL)
@@ -401,7 +401,7 @@ def test_bc_step_moves_the_target_transformer_by_tau(m, ascent):
             lambda *_: online_after_bc.append([p.clone() for p in learner.transformer.parameters()])
         )
     torch.manual_seed(SEED)
-    stats = m.bc_round(learner, T, args, monitor(m))
+    stats = m.bc_round(learner, T, args)
     assert stats["bc_steps"] == 1
     online = [p.detach() for p in learner.transformer.parameters()]
     if ascent:
@@ -429,7 +429,7 @@ def test_ascent_loss_is_minus_q1_of_the_transformer_action(m, monkeypatch):
         expected = -qf1(windows if is_lstm(m) else windows[:, -1], net(windows)).mean()
         wrong_critic = -learner.qf2(windows if is_lstm(m) else windows[:, -1], net(windows)).mean()
         assert (expected - wrong_critic).abs() > 1e-3
-    stats = m.bc_round(learner, T, args, monitor(m))
+    stats = m.bc_round(learner, T, args)
     torch.testing.assert_close(stats["ascent_loss"], expected, rtol=1e-5, atol=ATOL)
 
 
@@ -473,7 +473,7 @@ def test_critic_target_reads_the_next_window_built_by_hand(m, stage, monkeypatch
         target_actor, next_actor_input = stage_target_actor(m, learner, batch, stage)
         targets = spy_mse_targets(m, monkeypatch)
         torch.manual_seed(SEED)
-        m.td3_critic_update(learner, batch, target_actor, next_actor_input, args, monitor(m))
+        m.td3_critic_update(learner, batch, target_actor, next_actor_input, args)
         y, _ = hand_target(learner, target_actor, next_actor_input, critic_next_input(m, batch), batch, args)
         torch.testing.assert_close(targets[0], y, rtol=1e-6, atol=ATOL)
         return targets[0]
