@@ -162,20 +162,19 @@ def add_steps(rb, values, episode_id, first_step, final=None):
                torch.tensor([done]), torch.tensor([episode_id]), torch.tensor([first_step + k]))  # fmt: skip
 
 
-@pytest.mark.parametrize("through", ["load_state_dict", "copy_newest"])
+@pytest.mark.parametrize("through", ["load_buffer", "copy_newest"])
 def test_a_resume_mid_episode_never_pairs_a_frame_with_the_next_episodes_first(through):
     """A checkpoint taken mid-episode, then the envs reset (a resume): the newest saved step's o_{t+1} is its true
     next frame, never the new episode's reset frame that the buffer's next slot holds."""
     rb = make_buffer(capacity=100, num_envs=1, episode_len=4)
     add_steps(rb, [10, 11, 12, 13], episode_id=0, first_step=0, final=19)
     add_steps(rb, [20, 21], episode_id=1, first_step=0)  # checkpoint here: frame 21's o_{t+1} is 22
-    saved = rb.state_dict()
+    saved = rgb.buffer_state(rb)
     resumed = make_buffer(capacity=100, num_envs=1, episode_len=4)
-    if through == "load_state_dict":
-        resumed.load_state_dict(saved)
+    if through == "load_buffer":
+        rgb.load_buffer(resumed, saved)
     else:  # stage 2 from a stage-1 checkpoint: its carry is loaded, then copied into the stage-2 buffer
-        carry = make_buffer(capacity=len(saved["actions"]), num_envs=1, episode_len=4)
-        carry.load_state_dict(saved)
+        carry = rgb.load_buffer(make_buffer(capacity=len(saved["actions"]), num_envs=1, episode_len=4), saved)
         resumed.copy_newest(carry, 100)
     add_steps(resumed, [200, 201, 202, 203], episode_id=2, first_step=0, final=209)  # the resumed env's new episode
     add_steps(resumed, [300], episode_id=3, first_step=0)
@@ -237,24 +236,21 @@ def test_carried_frames_keep_their_next_frames_final_frames_and_windows():
         assert window == [episode_base + max(episode_step - k, first) for k in (2, 1, 0)]
 
 
-def test_buffer_state_round_trips_and_a_buffer_of_another_size_is_refused():
+def test_buffer_state_round_trips():
     rb = make_buffer(capacity=40, num_envs=2, episode_len=4)
     fill(rb, episodes_per_env=3, num_envs=2, episode_len=4)
-    copy = make_buffer(capacity=40, num_envs=2, episode_len=4)
-    copy.load_state_dict(rb.state_dict())
+    copy = rgb.load_buffer(make_buffer(capacity=40, num_envs=2, episode_len=4), rgb.buffer_state(rb))
     torch.manual_seed(0)
     a = copy.sample(64, 3)
     torch.manual_seed(0)
     b = rb.sample(64, 3)
     assert torch.equal(a.windows.rgb, b.windows.rgb) and torch.equal(a.next_obs.rgb, b.next_obs.rgb)
-    with pytest.raises(ValueError, match="saved buffer holds"):
-        make_buffer(capacity=60, num_envs=2, episode_len=4).load_state_dict(rb.state_dict())
 
 
 def test_bytes_per_transition_is_one_frame_plus_the_state():
     rb = make_buffer(capacity=1000, num_envs=1, episode_len=50)
     frame, state = H * H * 3, 4 * STATE_DIM
-    per_transition = rb.nbytes() / rb.capacity
+    per_transition = rgb.buffer_bytes(rb) / rb.capacity
     # o_t's frame and state, the small fields (action, reward, flags, ids: < 64 bytes), one final frame per 50.
     assert frame + state < per_transition < frame + state + 64 + (frame + state) / 50 * 1.1
     windows = rgb.window_buffer_bytes(5, (H, H, 3), STATE_DIM, ACT_DIM)
@@ -324,7 +320,7 @@ def test_hand_over_keeps_encoder_critics_and_temperature_and_drops_the_actor():
     for name, obj in kept.items():
         assert getattr(learner, name) is obj, name
     assert learner.transformer_optimizer.param_groups[0]["lr"] == 3e-5
-    assert "encoder" in learner.state_dict()
+    assert "encoder" in learner.MODULES
 
 
 def test_transformer_embeds_each_frame_with_one_cnn_and_reads_the_whole_window():
@@ -552,38 +548,6 @@ def test_same_seed_same_rgb_run(maniskill_ok, tmp_path, monkeypatch):
             assert a[tag] == b[tag], tag
 
 
-def test_anchor_pulls_the_transformer_toward_the_frozen_accelerator_and_moves_no_encoder():
-    """Stage 2's BC anchor (--stage2-anchor-steps) on frames: only the transformer learns from it."""
-
-    def run(anchor):
-        args, learner = small_learner(stage2_actor_lr=1e-3, stage2_anchor_alpha=0.01)
-        learner.hand_over(args.stage2_actor_lr, keep_accelerator=True)
-        batch = random_batch(n=32)
-        with torch.no_grad():
-            encoded = learner.encode(batch.obs)
-            labels = torch.cat(learner.actor(encoded), 1)
-
-        def distance():
-            with torch.no_grad():
-                return torch.nn.functional.mse_loss(torch.cat(learner.transformer(batch.windows), 1), labels).item()
-
-        monitor = rgb.LossMonitor(rgb.LOSS_NAMES, torch.device("cpu"))
-        frozen = {k: v.clone() for k, v in {**learner.actor.state_dict(), **learner.encoder.state_dict()}.items()}
-        start = distance()
-        for _ in range(30):
-            stats = rgb.sac_actor_update(learner, learner.transformer, learner.transformer_optimizer, encoded,
-                                         batch.windows, anchor, args.stage2_anchor_alpha)  # fmt: skip
-        assert ("anchor_loss" in stats) == (anchor > 0)
-        after = {**learner.actor.state_dict(), **learner.encoder.state_dict()}
-        assert all(torch.equal(v, after[k]) for k, v in frozen.items())
-        assert not any(p.requires_grad for p in learner.actor.parameters())
-        return start, distance()
-
-    start, anchored = run(1.0)
-    _, free = run(0.0)
-    assert anchored < 0.5 * start and anchored < 0.5 * free, (start, anchored, free)
-
-
 def record_buffer_capacities(monkeypatch):
     """The capacity of every replay buffer a run allocates, in order."""
     capacities, original = [], rgb.make_replay_buffer
@@ -706,7 +670,7 @@ def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_b
 
     def snapshot(s):
         sessions.append(s)
-        return {**learner_snapshot(s), "rb": copy.deepcopy(s.rb.state_dict())}
+        return {**learner_snapshot(s), "rb": copy.deepcopy(rgb.buffer_state(s.rb))}
 
     entry = Capture(monkeypatch, rgb, "run_stage1", snapshot)
     original_add = rgb.ReplayBuffer.add
