@@ -192,9 +192,7 @@ LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
 MIN_CAMERA_SIZE = 32  # the CNN pools by 16 below 128 pixels: smaller frames would leave it a 1x1 map or none
 
 
-# ---------------------------------------------------------------------------------------
-# Environments: ManiSkill with a camera, observations as (frame, state) on the training device
-# ---------------------------------------------------------------------------------------
+# ---- Environments: ManiSkill with a camera, observations as (frame, state) on the training device --------------------
 @dataclass
 class Obs:
     """Observations of a batch (or windows of them): the camera frames and the proprioceptive states.
@@ -291,9 +289,7 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, camera_siz
     return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
 
 
-# ---------------------------------------------------------------------------------------
-# Networks
-# ---------------------------------------------------------------------------------------
+# ---- Networks --------------------------------------------------------------------------------------------------------
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -528,9 +524,7 @@ def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
     return args.learning_rate if from_scratch else args.stage2_actor_lr
 
 
-# ---------------------------------------------------------------------------------------
-# Windows and buffers
-# ---------------------------------------------------------------------------------------
+# ---- Windows and buffers ---------------------------------------------------------------------------------------------
 def repeat_step(obs: torch.Tensor, context_len: int) -> torch.Tensor:
     """[N, ...] -> [N, C, ...]: C copies of each entry (a window padded with its first observation)."""
     return obs[:, None].expand(-1, context_len, *obs.shape[1:]).clone()
@@ -780,9 +774,7 @@ def make_replay_buffer(capacity: int, envs: VecEnv, device: torch.device) -> Rep
     return ReplayBuffer(capacity, *shape, device, storage=storage)
 
 
-# ---------------------------------------------------------------------------------------
-# Updates
-# ---------------------------------------------------------------------------------------
+# ---- Updates ---------------------------------------------------------------------------------------------------------
 def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: Args):
     """Returns the loss, Q1's values and the encoded o_t, detached, for the actor step to reuse."""
     # Alg. 1 lines 10-13 / Alg. 2 lines 5-8, for SAC: clipped double-Q soft target, a' sampled from the policy: the
@@ -885,9 +877,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     return stats
 
 
-# ---------------------------------------------------------------------------------------
-# Evaluation and logging
-# ---------------------------------------------------------------------------------------
+# ---- Evaluation and logging ------------------------------------------------------------------------------------------
 # shared: keep identical across scripts
 @torch.no_grad()
 def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None) -> list[dict]:
@@ -988,9 +978,7 @@ def crossed(previous: int, now: int, every: int) -> bool:
     return now // every > previous // every
 
 
-# ---------------------------------------------------------------------------------------
-# Stage 1: acceleration (Alg. 1)
-# ---------------------------------------------------------------------------------------
+# ---- Stage 1: acceleration (Alg. 1) ----------------------------------------------------------------------------------
 def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save) -> str:
     """The accelerator learns by SAC and trains the transformer by BC, until an evaluation ends stage 1 (one is forced
     once the budget is spent); returns the switch reason."""
@@ -1053,9 +1041,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             save("latest")
 
 
-# ---------------------------------------------------------------------------------------
-# The hand-over (Alg. 2, line 1)
-# ---------------------------------------------------------------------------------------
+# ---- The hand-over (Alg. 2, line 1) ----------------------------------------------------------------------------------
 # shared: keep identical across scripts
 def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):
     """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new replay buffer
@@ -1072,9 +1058,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):
     return rb
 
 
-# ---------------------------------------------------------------------------------------
-# Stage 2: online fine-tuning (Alg. 2)
-# ---------------------------------------------------------------------------------------
+# ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
 # own version: frame windows; the critics encode o_t once per update
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
     """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for stage2_steps.
@@ -1123,9 +1107,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             save("latest")
 
 
-# ---------------------------------------------------------------------------------------
-# train: stage 1 -> hand-over -> stage 2
-# ---------------------------------------------------------------------------------------
+# ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
     return VecEnv(args.env_id, num_envs, args.control_mode, args.camera_size, device, render)
 

@@ -194,9 +194,7 @@ FAMILY_DEFAULTS = {
 LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
 
 
-# ---------------------------------------------------------------------------------------
-# Environments: one adapter gives torch tensors on the training device for both families
-# ---------------------------------------------------------------------------------------
+# ---- Environments: one adapter gives torch tensors on the training device for both families --------------------------
 # shared: keep identical across scripts
 class VecEnv:
     """Vector env with actions in [-1, 1], returning tensors on `device`. step() returns (next_obs, final_obs, reward,
@@ -213,19 +211,14 @@ class VecEnv:
             self.envs = make_gymnasium_env(env_id, num_envs, render)
         low, high = check_spaces(env_id, self.envs.single_observation_space, self.envs.single_action_space)
         self.obs_dim, self.act_dim = self.envs.single_observation_space.shape[0], len(low)
-        self.act_low, self.act_half_range = low, (high - low) / 2  # numpy, and torch on the device for ManiSkill
-        self.act_low_t, self.act_half_range_t = (
-            torch.as_tensor(low, device=device),
-            torch.as_tensor((high - low) / 2, device=device),
-        )
+        self.act_low, self.act_scale = low, (high - low) / 2  # numpy for gymnasium, and on the device for ManiSkill:
+        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
         self.returns, self.lengths = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
 
     def tensor(self, x) -> torch.Tensor:
-        return (
-            torch.as_tensor(np.asarray(x, np.float32), device=self.device)
-            if self.family != "maniskill"
-            else x.to(self.device, torch.float32)
-        )
+        if self.family == "maniskill":
+            return x.to(self.device, torch.float32)
+        return torch.as_tensor(np.asarray(x, np.float32), device=self.device)
 
     def reset(self, seed: int) -> torch.Tensor:
         self.returns[:], self.lengths[:] = 0, 0
@@ -234,9 +227,9 @@ class VecEnv:
     def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
         """actions in [-1, 1]; host_actions: the same actions already on the host (saves a transfer)."""
         if self.family == "maniskill":
-            return self._step_maniskill(self.act_low_t + (actions + 1) * self.act_half_range_t)
+            return self._step_maniskill(self.act_low_t + (actions + 1) * self.act_scale_t)
         host_actions = actions.cpu().numpy() if host_actions is None else host_actions
-        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (host_actions + 1) * self.act_half_range)
+        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (host_actions + 1) * self.act_scale)
         done, final_obs = terminated | truncated, np.array(obs, dtype=np.float32)
         for i in np.flatnonzero(done):
             final_obs[i] = info["final_obs"][i]
@@ -279,21 +272,13 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: to
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
     with maniskill_errors(env_id):
-        env = gym.make(
-            env_id,
-            num_envs=num_envs,
-            obs_mode="state",
-            control_mode=control_mode,
-            sim_backend="physx_cuda" if device.type == "cuda" else "physx_cpu",
-            render_backend="gpu" if device.type == "cuda" else "cpu",  # the default asks for a CUDA renderer
-            render_mode="rgb_array" if render else None,
-        )
+        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
+        env = gym.make(env_id, num_envs=num_envs, obs_mode="state", control_mode=control_mode, render_backend="gpu" if cuda else "cpu",
+                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
     return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
 
 
-# ---------------------------------------------------------------------------------------
-# Networks
-# ---------------------------------------------------------------------------------------
+# ---- Networks --------------------------------------------------------------------------------------------------------
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
@@ -335,13 +320,8 @@ class QNetwork(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(obs_dim + act_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, 1),
-        )
+        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
+                                 nn.ReLU(), nn.Linear(hidden_dim, 1))  # fmt: skip
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([obs, actions], 1)).squeeze(1)
@@ -464,9 +444,7 @@ def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
     return args.learning_rate if from_scratch else args.stage2_actor_lr
 
 
-# ---------------------------------------------------------------------------------------
-# Windows and buffers
-# ---------------------------------------------------------------------------------------
+# ---- Windows and buffers ---------------------------------------------------------------------------------------------
 # shared: keep identical across scripts
 class ContextWindow:
     """Rolling windows of the last C observations of each env's current episode: after a reset all C slots hold the
@@ -598,9 +576,7 @@ class ReplayBuffer:
         return count
 
 
-# ---------------------------------------------------------------------------------------
-# Updates
-# ---------------------------------------------------------------------------------------
+# ---- Updates ---------------------------------------------------------------------------------------------------------
 def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, next_actor_input: torch.Tensor, args: Args):
     # Alg. 1 lines 10-13 / Alg. 2 lines 5-8, for SAC: clipped double-Q soft target, a' sampled from the policy.
     with torch.no_grad():
@@ -687,9 +663,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     return stats
 
 
-# ---------------------------------------------------------------------------------------
-# Evaluation and logging
-# ---------------------------------------------------------------------------------------
+# ---- Evaluation and logging ------------------------------------------------------------------------------------------
 # shared: keep identical across scripts
 @torch.no_grad()
 def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None) -> list[dict]:
@@ -790,9 +764,7 @@ def crossed(previous: int, now: int, every: int) -> bool:
     return now // every > previous // every
 
 
-# ---------------------------------------------------------------------------------------
-# Stage 1: acceleration (Alg. 1)
-# ---------------------------------------------------------------------------------------
+# ---- Stage 1: acceleration (Alg. 1) ----------------------------------------------------------------------------------
 def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save) -> str:
     """The accelerator learns by SAC and trains the transformer by BC, until an evaluation ends stage 1 (one is forced
     once the budget is spent); returns the switch reason."""
@@ -856,9 +828,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             save("latest")
 
 
-# ---------------------------------------------------------------------------------------
-# The hand-over (Alg. 2, line 1)
-# ---------------------------------------------------------------------------------------
+# ---- The hand-over (Alg. 2, line 1) ----------------------------------------------------------------------------------
 # shared: keep identical across scripts
 def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):
     """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new replay buffer
@@ -875,9 +845,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):
     return rb
 
 
-# ---------------------------------------------------------------------------------------
-# Stage 2: online fine-tuning (Alg. 2)
-# ---------------------------------------------------------------------------------------
+# ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
 # own version: SAC: the transformer samples; no target transformer
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
     """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for stage2_steps.
@@ -928,9 +896,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             save("latest")
 
 
-# ---------------------------------------------------------------------------------------
-# train: stage 1 -> hand-over -> stage 2
-# ---------------------------------------------------------------------------------------
+# ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
     return VecEnv(args.env_id, family, num_envs, args.control_mode, device, render)
 

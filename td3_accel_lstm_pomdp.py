@@ -191,9 +191,7 @@ FAMILY_DEFAULTS = {"gymnasium": {}}  # the Args values are the paper's TD3 + LST
 LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
 
 
-# ---------------------------------------------------------------------------------------
-# Environments: gymnasium vector envs, each env masked before it is vectorized, as torch tensors on the device
-# ---------------------------------------------------------------------------------------
+# ---- Environments: gymnasium vector envs, each env masked before it is vectorized, as torch tensors on the device ----
 # own version: gymnasium envs only, each wrapped by the POMDP mask
 class VecEnv:
     """td3_accel_mlp.py's vector env for gymnasium envs, actions in [-1, 1], tensors on `device`, each env wrapped by
@@ -244,9 +242,7 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: C
         raise UsageError(f"cannot make env '{env_id}': {e}")
 
 
-# ---------------------------------------------------------------------------------------
-# Partial observability: which entries of the observation the policies see
-# ---------------------------------------------------------------------------------------
+# ---- Partial observability: which entries of the observation the policies see ----------------------------------------
 # env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs with their default
 # arguments, read off their sources (tests/test_lstm.py checks each against qpos and qvel): qpos without the root's x
 # (Ant: x and y), then qvel. Ant-v5 appends 78 contact forces (27-104): neither, so both masks drop them.
@@ -298,9 +294,7 @@ def pomdp_indices(env_id: str, keep: str, obs_indices: Optional[str], n: int) ->
     return kept
 
 
-# ---------------------------------------------------------------------------------------
-# Networks
-# ---------------------------------------------------------------------------------------
+# ---- Networks --------------------------------------------------------------------------------------------------------
 def window_lstm(obs_dim: int, hidden_dim: int, num_layers: int, dropout: float) -> nn.LSTM:
     """nn.LSTM (cuDNN's fused kernel on a GPU) over a window [B, C, obs_dim], from zero state at every call (no hidden
     state is carried between env steps); dropout acts between layers, so one layer has none."""
@@ -463,9 +457,7 @@ def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
     return args.learning_rate if from_scratch else args.stage2_actor_lr
 
 
-# ---------------------------------------------------------------------------------------
-# Windows and buffers
-# ---------------------------------------------------------------------------------------
+# ---- Windows and buffers ---------------------------------------------------------------------------------------------
 # shared: keep identical across scripts
 class ContextWindow:
     """Rolling windows of the last C observations of each env's current episode: after a reset all C slots hold the
@@ -597,9 +589,7 @@ class ReplayBuffer:
         return count
 
 
-# ---------------------------------------------------------------------------------------
-# Updates
-# ---------------------------------------------------------------------------------------
+# ---- Updates ---------------------------------------------------------------------------------------------------------
 def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, next_actor_input: torch.Tensor, args: Args):
     # Alg. 1 lines 10-13 / Alg. 2 lines 5-8: clipped double-Q target with policy smoothing; the critics read windows.
     with torch.no_grad():
@@ -674,9 +664,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     return stats
 
 
-# ---------------------------------------------------------------------------------------
-# Evaluation and logging
-# ---------------------------------------------------------------------------------------
+# ---- Evaluation and logging ------------------------------------------------------------------------------------------
 # shared: keep identical across scripts
 @torch.no_grad()
 def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None) -> list[dict]:
@@ -777,9 +765,7 @@ def crossed(previous: int, now: int, every: int) -> bool:
     return now // every > previous // every
 
 
-# ---------------------------------------------------------------------------------------
-# Stage 1: acceleration (Alg. 1)
-# ---------------------------------------------------------------------------------------
+# ---- Stage 1: acceleration (Alg. 1) ----------------------------------------------------------------------------------
 def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save) -> str:
     """The accelerator learns by TD3 and trains the transformer by BC, until an evaluation ends stage 1 (one is forced
     once the budget is spent); returns the switch reason."""
@@ -844,9 +830,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             save("latest")
 
 
-# ---------------------------------------------------------------------------------------
-# The hand-over (Alg. 2, line 1)
-# ---------------------------------------------------------------------------------------
+# ---- The hand-over (Alg. 2, line 1) ----------------------------------------------------------------------------------
 # shared: keep identical across scripts
 def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):
     """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new replay buffer
@@ -863,9 +847,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):
     return rb
 
 
-# ---------------------------------------------------------------------------------------
-# Stage 2: online fine-tuning (Alg. 2)
-# ---------------------------------------------------------------------------------------
+# ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
 # shared: keep identical across scripts
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
     """The transformer acts and is fine-tuned by TD3 with the accelerator's critics, for stage2_steps. The
@@ -916,9 +898,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             save("latest")
 
 
-# ---------------------------------------------------------------------------------------
-# train: stage 1 -> hand-over -> stage 2
-# ---------------------------------------------------------------------------------------
+# ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
     """Each env masked as it is made; the envs' note is the start line that says what the mask keeps."""
 

@@ -39,7 +39,6 @@ def main():
     args = td3.Args()
     learner = td3.Learner(args, OBS_DIM, ACT_DIM, torch.device("cpu"))
     learner.hand_over(args.stage2_actor_lr)
-    monitor = td3.LossMonitor(td3.LOSS_NAMES, torch.device("cpu"))
     buffers = {"1.5k transitions": filled_buffer(args.stage2_buffer_size, 1500),
                "51.5k (50k carried)": filled_buffer(args.stage2_buffer_size, 51500)}  # fmt: skip
     times = {name: [] for name in buffers}
@@ -48,12 +47,10 @@ def main():
             start = time.perf_counter()
             for _ in range(a.updates):
                 batch = rb.sample(args.stage2_batch_size, args.context_len)
-                td3.td3_critic_update(learner, batch, learner.transformer_target, batch.next_windows, args, monitor)
-                td3.td3_actor_update(
-                    learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows, monitor
-                )
+                td3.td3_critic_update(learner, batch, learner.transformer_target, batch.next_windows, args)
+                td3.td3_actor_update(learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows)
             times[name].append((time.perf_counter() - start) / a.updates * 1e3)
-    monitor.check()
+    learner.monitor.check()
     for name, ms in times.items():
         print(f"{name:20s} {statistics.median(ms):6.1f} ms per update (median; blocks: {', '.join(f'{x:.1f}' for x in ms)})")
     small, carried = (statistics.median(v) for v in times.values())

@@ -27,7 +27,6 @@ def main():
     args = rgb.Args(camera_size=a.camera_size)
     state_dim, act_dim, B, C, H = 28, 4, args.batch_size, args.context_len, a.camera_size  # PullCube-v1
     learner = rgb.Learner(args, state_dim, act_dim, device)
-    monitor = rgb.LossMonitor(rgb.LOSS_NAMES, device)
 
     def obs(*lead):
         return rgb.Obs(torch.randint(0, 256, (*lead, H, H, 3), dtype=torch.uint8, device=device),
@@ -38,13 +37,13 @@ def main():
     labels = torch.randn(B, 2 * act_dim, device=device)
 
     def stage1_step():
-        _, _, encoded = rgb.sac_critic_update(learner, batch, learner.actor, args, monitor)
-        rgb.sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded, monitor)
+        _, _, encoded = rgb.sac_critic_update(learner, batch, learner.actor, args)
+        rgb.sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded)
 
     def stage2_step():
-        _, _, encoded = rgb.sac_critic_update(learner, batch, learner.transformer, args, monitor)
+        _, _, encoded = rgb.sac_critic_update(learner, batch, learner.transformer, args)
         learner.transformer.train()
-        rgb.sac_actor_update(learner, learner.transformer, learner.transformer_optimizer, encoded, batch.windows, monitor)
+        rgb.sac_actor_update(learner, learner.transformer, learner.transformer_optimizer, encoded, batch.windows)
         learner.transformer.eval()
 
     def bc_step():
@@ -66,7 +65,7 @@ def main():
             times.append(time.perf_counter() - start)
         times.sort()
         print(f"{name:18s} median {times[len(times) // 2]:.3f} s (min {times[0]:.3f}, max {times[-1]:.3f}) on {device}")
-    monitor.check()
+    learner.monitor.check()
 
 
 if __name__ == "__main__":

@@ -25,17 +25,32 @@ SHORT = (
     "--eval-frequency 200 --eval-episodes 2 --dense-eval-steps 0 --log-frequency 100 --seed 7"
 )
 CASES = {
-    "mlp": ("td3_accel_mlp.py", f"--env-id Pendulum-v1 --stage1-steps 600 --stage2-steps 400 --num-eval-envs 2 "
-            f"--buffer-size 1000 --stage2-buffer-size 500 {TINY_TRANSFORMER} {SHORT}", True),
-    "lstm": ("td3_accel_lstm_pomdp.py", f"--env-id Pendulum-v1 --obs-indices 0,1 --stage1-steps 600 --stage2-steps 400 "
-             f"--num-eval-envs 2 --buffer-size 1000 --stage2-buffer-size 500 --lstm-layers 1 {TINY_TRANSFORMER} {SHORT}",
-             False),
-    "sac_state": ("sac_accel_state.py", f"--env-id Pendulum-v1 --stage1-steps 600 --stage2-steps 400 --num-eval-envs 2 "
-                  f"--buffer-size 1000 --stage2-buffer-size 500 {TINY_TRANSFORMER} {SHORT}", True),
-    "rgb": ("sac_accel_rgb.py", "--env-id PullCube-v1 --stage1-steps 120 --stage2-steps 60 --learning-starts 40 "
-            "--bc-frequency 40 --bc-epochs 1 --bc-batch-size 16 --batch-size 16 --stage2-batch-size 16 "
-            "--eval-frequency 60 --eval-episodes 1 --dense-eval-steps 0 --log-frequency 20 --buffer-size 200 "
-            "--stage2-buffer-size 100 --camera-size 32 --d-model 32 --d-ff 64 --seed 7", False),
+    "mlp": (
+        "td3_accel_mlp.py",
+        f"--env-id Pendulum-v1 --stage1-steps 600 --stage2-steps 400 --num-eval-envs 2 "
+        f"--buffer-size 1000 --stage2-buffer-size 500 {TINY_TRANSFORMER} {SHORT}",
+        True,
+    ),
+    "lstm": (
+        "td3_accel_lstm_pomdp.py",
+        f"--env-id Pendulum-v1 --obs-indices 0,1 --stage1-steps 600 --stage2-steps 400 "
+        f"--num-eval-envs 2 --buffer-size 1000 --stage2-buffer-size 500 --lstm-layers 1 {TINY_TRANSFORMER} {SHORT}",
+        False,
+    ),
+    "sac_state": (
+        "sac_accel_state.py",
+        f"--env-id Pendulum-v1 --stage1-steps 600 --stage2-steps 400 --num-eval-envs 2 "
+        f"--buffer-size 1000 --stage2-buffer-size 500 {TINY_TRANSFORMER} {SHORT}",
+        True,
+    ),
+    "rgb": (
+        "sac_accel_rgb.py",
+        "--env-id PullCube-v1 --stage1-steps 120 --stage2-steps 60 --learning-starts 40 "
+        "--bc-frequency 40 --bc-epochs 1 --bc-batch-size 16 --batch-size 16 --stage2-batch-size 16 "
+        "--eval-frequency 60 --eval-episodes 1 --dense-eval-steps 0 --log-frequency 20 --buffer-size 200 "
+        "--stage2-buffer-size 100 --camera-size 32 --d-model 32 --d-ff 64 --seed 7",
+        False,
+    ),
 }
 TIMING_TAGS = ("charts/SPS",)
 
@@ -50,8 +65,9 @@ def scalars(run_dir: str) -> dict:
 
 def run(script: str, flags: str, cwd: str) -> str:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, os.path.join(REPO, script), *flags.split()], cwd=cwd, env=env, check=True,
-                   stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [sys.executable, os.path.join(REPO, script), *flags.split()], cwd=cwd, env=env, check=True, stdout=subprocess.DEVNULL
+    )
     newest = max(glob.glob(os.path.join(cwd, "runs", "*")), key=os.path.getmtime)
     return newest
 
