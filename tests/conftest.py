@@ -5,8 +5,8 @@ import importlib
 import inspect
 import os
 import subprocess
-import types
 import sys
+import types
 
 import pytest
 import torch
@@ -255,7 +255,7 @@ def maniskill_ok(request):
 
 
 # The two tiers. A test is `slow` when it runs a script end to end: its module says so (test_end_to_end.py,
-# test_resume.py), or it takes tmp_path and monkeypatch (what run_script needs), a shared run fixture (mujoco_run,
+# test_checkpoints_and_resume.py), or it takes tmp_path and monkeypatch (what run_script needs), a shared run fixture (mujoco_run,
 # rgb_run) or ManiSkill. The fast tier
 # (`-m "not slow"`) is every unit test of the mechanisms and updates plus tests/test_smoke.py: the smallest real run
 # of each script, marked `smoke` so that the rule leaves it in the fast tier.
@@ -375,3 +375,34 @@ def learner_snapshot(s):
             if getattr(s.learner, name) is not None
         },
     }
+
+
+@pytest.fixture(scope="session", params=list(SCRIPTS))
+def mujoco_run(request, tmp_path_factory):
+    """One tiny run through both stages; records the session at the hand-over and every soft update."""
+    module = importlib.import_module(request.param)
+    spec = SCRIPTS[request.param]
+    if spec["mujoco_env"] is None:
+        pytest.skip(f"{request.param}: no MuJoCo env; tests/test_rgb.py runs its both-stage checks on ManiSkill")
+    tmp = tmp_path_factory.mktemp(request.param)
+    mp = pytest.MonkeyPatch()
+    learners, soft_updates = [], []
+    try:
+        stage2_entry = Capture(mp, module, "run_stage2", learner_snapshot)
+        Capture(mp, module, "run_stage1", lambda s: learners.append(s.learner))
+        original = module.soft_update
+
+        def checked_soft_update(target, online, tau):
+            expected = [t + tau * (o - t) for t, o in zip(target, online)]
+            original(target, online, tau)
+            exact = all(torch.allclose(t, e, rtol=0, atol=1e-6) for t, e in zip(target, expected))
+            names = [n for n, v in vars(learners[0]).items() if v is target]
+            soft_updates.append((names[0] if names else "?", exact))
+
+        mp.setattr(module, "soft_update", checked_soft_update)
+        argv = ["--env-id", spec["mujoco_env"], "--stage1-steps", "400", "--stage2-steps", "200", *spec["tiny"]]
+        code, run_dir = run_script(module, argv, tmp, mp)
+    finally:
+        mp.undo()
+    assert code == 0
+    return dict(module=module, run_dir=run_dir, stage2_entry=stage2_entry.calls, soft_updates=soft_updates)

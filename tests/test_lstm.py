@@ -275,7 +275,7 @@ def test_max_grad_norm_clips_every_td3_step():
             return step()
 
         optimizer.step = checked_step
-    monitor = lstm.LossMonitor(lstm.LOSS_NAMES, CPU)
+
     batch = rb.sample(16, 4)
     lstm.td3_critic_update(learner, batch, learner.actor_target, batch.next_windows, args)
     lstm.td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.windows)

@@ -5,8 +5,16 @@ import pytest
 import torch
 
 import sac_accel_state as sac
-from tests.conftest import SCRIPTS, Capture, assert_state_equal, learner_snapshot, load_checkpoint_file, run_script
-from tests.conftest import scalars, steps_of
+from tests.conftest import (
+    SCRIPTS,
+    Capture,
+    assert_state_equal,
+    learner_snapshot,
+    load_checkpoint_file,
+    run_script,
+    scalars,
+    steps_of,
+)
 
 CPU = torch.device("cpu")
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.conftest import Capture, load_checkpoint_file, run_script
-from tests.test_mechanisms import check_windows, fill_buffer
+from tests.helpers import check_windows, fill_buffer
 
 FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")
 

@@ -5,9 +5,9 @@ every scalar but the timing ones (SPS) identical.
 Each script runs both stages; td3_accel_mlp.py and sac_accel_state.py also start stage 2 a second time from
 the first run's stage-1 checkpoint (a resume at the switch), which must repeat the first run's stage 2.
 
-    python benchmarks/same_behaviour.py record before.json          # run every case (about 3 minutes)
-    python benchmarks/same_behaviour.py record after.json --cases mlp lstm
-    python benchmarks/same_behaviour.py compare before.json after.json
+    python tools/same_behaviour.py record before.json          # run every case (about 3 minutes)
+    python tools/same_behaviour.py record after.json --cases mlp lstm
+    python tools/same_behaviour.py compare before.json after.json
 """
 
 import argparse

@@ -17,10 +17,10 @@ and a total. The exit code is 0 only if every mutation was caught. Before the mu
 of all their tests on the unmutated copy must pass (a test that fails anyway "catches" every mutation);
 --no-baseline skips it.
 
-    python tests/mutations.py --jobs 2        # everything: about 27 minutes on two idle cores
-    python tests/mutations.py --only M3 M12   # some mutations
-    python tests/mutations.py --list          # the mutations, and whether each one's text still matches
-    python tests/mutations.py --scripts sac_accel_rgb   # one script's runs
+    python tools/mutations.py --jobs 2        # everything: about 27 minutes on two idle cores
+    python tools/mutations.py --only M3 M12   # some mutations
+    python tools/mutations.py --list          # the mutations, and whether each one's text still matches
+    python tools/mutations.py --scripts sac_accel_rgb   # one script's runs
 
 Measured: 169 mutations, 307 runs over the four scripts, all caught: the state scripts (251 runs) in 1197 s and
 the RGB script (54 runs) in 422 s with --jobs 2 on the two cores of the CI machine, plus M63 re-run (3 runs) and

@@ -2,8 +2,8 @@
 
 The shared blocks are the same code in every script (tests/test_shared_blocks.py checks it): edit one copy, then
 
-    python benchmarks/sync_shared.py                      # td3_accel_mlp.py -> the three other scripts
-    python benchmarks/sync_shared.py --source sac_accel_state.py sac_accel_rgb.py
+    python tools/sync_shared.py                      # td3_accel_mlp.py -> the three other scripts
+    python tools/sync_shared.py --source sac_accel_state.py sac_accel_rgb.py
 """
 
 import argparse

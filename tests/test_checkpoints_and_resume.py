@@ -1,0 +1,378 @@
+"""Checkpoints and resume: atomic writes, what a checkpoint holds, stage 2 from a stage-1 checkpoint, a resume that
+continues the same experiment (flags given at the resume win), and SIGINT/SIGTERM handled at a safe point.
+"""
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+import types
+
+import pytest
+import torch
+
+from tests.conftest import (
+    REPO,
+    SCRIPTS,
+    Capture,
+    assert_state_equal,
+    gym_vec_env,
+    learner_snapshot,
+    load_checkpoint_file,
+    run_script,
+    scalars,
+    steps_of,
+)
+from tests.helpers import checkpoint_parts, fill_buffer, read_lines, stage1_with_buffers, tiny_args
+
+
+def test_write_checkpoint_is_atomic_loads_weights_only_and_refuses_a_non_finite_state(script, tmp_path):
+    if script.SCRIPT_NAME == "sac_accel_rgb":
+        pytest.skip("frames: tests/test_rgb.py checks the image checkpoints")
+    args = tiny_args(script)
+    run, learner, rb, rollout = checkpoint_parts(script, args)
+    path = script.write_checkpoint(str(tmp_path / "checkpoints" / "ok.pt"), args, run, learner, rb, rollout, [])
+    assert os.listdir(tmp_path / "checkpoints") == ["ok.pt"]  # no temp file left behind
+    assert script.load_checkpoint(path)["run"]["next_episode_id"] == 1
+    learner.monitor.watch("qf_loss", torch.tensor(float("nan")))
+    with pytest.raises(script.NonFiniteLoss):
+        script.write_checkpoint(str(tmp_path / "checkpoints" / "poisoned.pt"), args, run, learner, rb, rollout, [])
+    assert sorted(os.listdir(tmp_path / "checkpoints")) == ["ok.pt"]
+    state = {"format": script.CHECKPOINT_FORMAT, "script": script.SCRIPT_NAME}
+    torch.save({**state, "evil": types.SimpleNamespace()}, tmp_path / "pickled.pt")
+    with pytest.raises(script.UsageError, match="cannot read"):  # weights_only refuses arbitrary objects
+        script.load_checkpoint(str(tmp_path / "pickled.pt"))
+
+
+def test_replay_buffer_state_round_trips(script):
+    if script.SCRIPT_NAME == "sac_accel_rgb":
+        pytest.skip("frames: tests/test_rgb.py round-trips the image buffer")
+    small = fill_buffer(script, capacity=10, episode_lengths=[5, 7])
+    same = script.load_buffer(script.ReplayBuffer(10, 3, 1, 2, torch.device("cpu")), script.buffer_state(small))
+    assert same.size == small.size and same.pos == small.pos and torch.equal(same.obs, small.obs)
+    assert torch.equal(same.episode_ids, small.episode_ids)
+
+
+def test_rollout_episode_ids_stay_unique_across_a_restart(script):
+    import tests.envs  # noqa: F401
+
+    envs = gym_vec_env(script, "tests.envs:ShortPendulum-v0", 2)
+    seen = set()
+    rollout = script.Rollout(envs, 3, seed=0, first_episode_id=0)
+    for restart in range(2):
+        for _ in range(20):
+            seen_now = set(rollout.episode_ids.tolist())
+            _, _, _, _, done, _ = envs.step(torch.zeros(2, 1))
+            rollout.advance(torch.zeros(2, 3), done)
+            seen |= seen_now
+        first = int(rollout.episode_ids.max()) + 1  # what write_checkpoint saves as next_episode_id
+        assert first > max(seen)
+        rollout = script.Rollout(envs, 3, seed=1, first_episode_id=first)  # what a resume does
+        assert not set(rollout.episode_ids.tolist()) & seen
+    envs.close()
+
+
+def test_run_state_round_trips_and_reads_older_checkpoints(script):
+    from dataclasses import asdict
+
+    run = script.RunState(global_step=7, stage=2, transformer_evals=[1.0], next_episode_id=12)
+    assert script.RunState(**asdict(run)) == run
+    older = {k: v for k, v in asdict(run).items() if k != "next_episode_id"}
+    assert script.RunState(**older).next_episode_id == 0
+
+
+def test_load_checkpoint_rejects_missing_and_foreign_files(script, tmp_path):
+    with pytest.raises(script.UsageError, match="not found"):
+        script.load_checkpoint(str(tmp_path / "missing.pt"))
+    torch.save({"hello": 1}, tmp_path / "other.pt")
+    with pytest.raises(script.UsageError, match="not a checkpoint"):
+        script.load_checkpoint(str(tmp_path / "other.pt"))
+    (tmp_path / "garbage.pt").write_text("not a checkpoint")
+    with pytest.raises(script.UsageError, match="cannot read"):
+        script.load_checkpoint(str(tmp_path / "garbage.pt"))
+    torch.save({"format": script.CHECKPOINT_FORMAT, "script": "some_other_script"}, tmp_path / "x.pt")
+    with pytest.raises(script.UsageError, match="written by"):
+        script.load_checkpoint(str(tmp_path / "x.pt"))
+
+
+@pytest.mark.slow
+def test_stage2_from_a_stage1_checkpoint_restores_it(mujoco_run, tmp_path, monkeypatch, capsys):
+    script = mujoco_run["module"]
+    ck = os.path.join(mujoco_run["run_dir"], "checkpoints", "stage1.pt")
+    entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
+    code, run_dir = run_script(script, ["--checkpoint", ck, "--stage2-steps", "100"], tmp_path, monkeypatch)
+    assert code == 0
+    assert "stage 2 started from a stage-1 checkpoint" in capsys.readouterr().out
+    saved = torch.load(ck, weights_only=True)
+    (state,) = entry.calls
+    for part in SCRIPTS[script.SCRIPT_NAME]["kept_at_switch"]:
+        assert_state_equal(state["learner"][part], saved["learner"][part], part)
+    assert torch.equal(state["rng"], saved["rng"]["torch"])  # the random stream continues
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["args"]["d_model"] == 32 and final["args"]["env_id"] == saved["args"]["env_id"]
+    assert final["run"]["switch_step"] == 400 and final["run"]["global_step"] == 500
+    tags = scalars(run_dir)
+    assert steps_of(tags, "eval/transformer_return") == [400, 500]
+    assert any(s > 400 for s in steps_of(tags, "losses/actor_loss"))
+
+
+@pytest.mark.slow
+def test_checkpoint_with_conflicting_architecture_is_refused(mujoco_run, tmp_path, monkeypatch, capsys):
+    script = mujoco_run["module"]
+    ck = os.path.join(mujoco_run["run_dir"], "checkpoints", "stage1.pt")
+    other = str(torch.load(ck, weights_only=True)["args"]["context_len"] + 1)
+    code, _ = run_script(script, ["--checkpoint", ck, "--context-len", other], tmp_path, monkeypatch)
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "conflicts with the checkpoint" in err[0]
+    code, _ = run_script(script, ["--checkpoint", ck, "--env-id", "Hopper-v4"], tmp_path, monkeypatch)
+    assert code == 2
+
+
+@pytest.mark.slow
+def test_resume_restores_networks_optimizers_rng_buffer_and_run_length(script, spec, tmp_path, monkeypatch):
+    ck = stage1_with_buffers(script, spec, tmp_path, monkeypatch)
+    saved = torch.load(ck, weights_only=True)
+    assert saved["run"]["global_step"] == 200 and saved["buffers"]["replay"]["size"] == 200
+    for name in script.Learner.OPTIMIZERS:
+        if name != "ascent_optimizer":  # exists only with --ascent
+            assert len(saved["learner"][name]["state"]) > 0, f"{name} saved without its state"
+    entry = Capture(monkeypatch, script, "run_stage1", learner_snapshot)
+    added_ids = []
+    original_add = script.ReplayBuffer.add
+
+    def spy_add(self, obs, next_obs, actions, rewards, terminations, episode_ids, episode_steps):
+        added_ids.extend(episode_ids.tolist())
+        return original_add(self, obs, next_obs, actions, rewards, terminations, episode_ids, episode_steps)
+
+    monkeypatch.setattr(script.ReplayBuffer, "add", spy_add)
+    (tmp_path / "resume").mkdir()
+    code, run_dir = run_script(script, ["--checkpoint", ck], tmp_path / "resume", monkeypatch)
+    assert code == 0
+    (state,) = entry.calls
+    assert_state_equal(state["learner"], saved["learner"], "learner")  # every network and optimizer
+    assert torch.equal(state["rng"], saved["rng"]["torch"])
+    saved_rb = saved["buffers"]["replay"]
+    assert state["rb_size"] == 200 and torch.equal(state["rb_obs"], saved_rb["obs"][:200])  # the saved buffer
+    assert state["min_fill"] == saved["args"]["batch_size"]  # nothing to refill
+    # Episode ids continue: no new episode can be joined to a saved one in a window.
+    saved_ids = set(saved_rb["episode_ids"][:200].tolist())
+    assert len(saved_ids) > 10 and min(added_ids) > max(saved_ids)
+    # Run length from the checkpoint: the accelerator-only run stays one, to its own budget.
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["run"]["global_step"] == 400 and final["run"]["stage"] == 1 and final["args"]["stage2_steps"] == 0
+
+
+@pytest.mark.slow
+def test_resume_flags_win_and_a_refilled_buffer_waits(script, spec, tmp_path, monkeypatch, capsys):
+    ck = stage1_with_buffers(script, spec, tmp_path, monkeypatch)
+    capsys.readouterr()
+    entry = Capture(monkeypatch, script, "run_stage1", learner_snapshot)
+    sample_sizes = []
+    original_sample = script.ReplayBuffer.sample
+
+    def spy_sample(self, batch_size, context_len):
+        sample_sizes.append(self.size)
+        return original_sample(self, batch_size, context_len)
+
+    monkeypatch.setattr(script.ReplayBuffer, "sample", spy_sample)
+    lr_flags = spec["resume_lr_flags"]
+    argv = ["--checkpoint", ck, "--stage1-steps", "800", "--buffer-size", "5000",
+            *[token for flag, value, _ in lr_flags for token in (flag, value)]]  # fmt: skip
+    (tmp_path / "resume").mkdir()
+    code, _ = run_script(script, argv, tmp_path / "resume", monkeypatch)
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "saved buffer holds 1000 slots, this one 5000" in out and "starting a fresh buffer" in out
+    (state,) = entry.calls
+    assert {name for *_, names in lr_flags for name in names} == set(state["lrs"])  # every optimizer's rate
+    for flag, value, names in lr_flags:
+        for name in names:
+            assert state["lrs"][name] == float(value), f"{flag} {value} did not reach {name}"
+    refill = max(100, 10 * 32)  # max(learning_starts, ten batches) of the tiny settings
+    assert state["min_fill"] == refill and f"updates resume once it holds {refill}" in out
+    assert sample_sizes and min(sample_sizes) >= refill
+
+
+@pytest.mark.slow
+def test_stage2_resume_takes_a_new_actor_lr(script, spec, tmp_path, monkeypatch):
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "400",
+            "--checkpoint-frequency", "400", *spec["tiny"]]  # fmt: skip
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 0
+    ck = os.path.join(run_dir, "checkpoints", "latest.pt")
+    assert torch.load(ck, weights_only=True)["run"]["stage"] == 2
+    entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
+    for flags in ([], ["--stage2-actor-lr", "1e-5"]):
+        (tmp_path / str(len(flags))).mkdir()
+        code, _ = run_script(script, ["--checkpoint", ck, *flags], tmp_path / str(len(flags)), monkeypatch)
+        assert code == 0
+    assert [c["lrs"]["transformer_optimizer"] for c in entry.calls] == [3e-5, 1e-5]
+
+
+@pytest.mark.slow
+def test_sigterm_saves_and_the_printed_command_continues_the_same_run(script, spec, tmp_path):
+    cmd = [sys.executable, os.path.join(REPO, f"{script.SCRIPT_NAME}.py"), "--env-id", spec["gym_env"],
+           "--stage1-steps", "1200", "--stage2-steps", "0", *spec["tiny"], "--eval-frequency", "200"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
+    lines = queue.Queue()
+    threading.Thread(target=read_lines, args=(proc.stdout, lines), daemon=True).start()
+    deadline = time.time() + 240
+    try:
+        while True:
+            line = lines.get(timeout=max(deadline - time.time(), 0.1))  # a silent hang fails here (queue.Empty)
+            assert line is not None, "the run ended before step 400"
+            if line.startswith("step") and int(line.split()[1]) >= 400:
+                break
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=120)
+        err = proc.stderr.read()
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err
+    resume = f"resume with: python {script.SCRIPT_NAME}.py --checkpoint "
+    assert resume in err
+    path = err.split("--checkpoint ")[1].split()[0]
+    saved = torch.load(os.path.join(tmp_path, path), weights_only=True)
+    step = saved["run"]["global_step"]
+    assert 400 <= step < 1200 and saved["run"]["stage"] == 1
+    # Exactly the printed command: the accelerator-only run of 1200 steps goes on, nothing else.
+    result = subprocess.run([sys.executable, os.path.join(REPO, f"{script.SCRIPT_NAME}.py"), "--checkpoint", path],
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert f"resumed from {path} at step {step}" in result.stdout
+    assert "== stage 2" not in result.stdout and "done: 1200 steps" in result.stdout
+
+
+@pytest.mark.slow
+def test_a_signal_during_a_bc_round_is_handled_after_it(script, spec, tmp_path, monkeypatch):
+    original = script.bc_round
+
+    def signalling_bc_round(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(script, "bc_round", signalling_bc_round)
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "1000", "--stage2-steps", "100", *spec["tiny"]]
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 143
+    saved = load_checkpoint_file(run_dir, "latest")
+    # The first round (at step 200) completed and counts; nothing after it ran.
+    assert saved["run"]["global_step"] == 200 and saved["run"]["bc_steps"] == 2 * 4
+
+
+@pytest.mark.slow
+def test_a_signal_during_the_hand_over_saves_a_complete_stage2_start(script, spec, tmp_path, monkeypatch):
+    original = script.hand_over
+
+    def signalling_hand_over(*args):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return original(*args)
+
+    monkeypatch.setattr(script, "hand_over", signalling_hand_over)
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "300", *spec["tiny"]]
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 143
+    saved = load_checkpoint_file(run_dir, "latest")
+    assert saved["run"]["stage"] == 2 and saved["run"]["switch_step"] == 300 and saved["run"]["global_step"] == 300
+    assert "actor" not in saved["learner"] and saved["learner"]["transformer_optimizer"]["state"] == {}
+
+
+@pytest.fixture
+def gym_spec(spec, script):
+    if spec["gym_env"] is None:
+        pytest.skip(f"{script.SCRIPT_NAME}: no gymnasium env (tests/test_rgb.py has its resume tests)")
+    return spec
+
+
+def stage1_checkpoint(script, spec, tmp_path, monkeypatch, *flags):
+    """stage1.pt of a tiny two-stage run that switches at step 200."""
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "100", *spec["tiny"], *flags]
+    (tmp_path / "first").mkdir()
+    code, run_dir = run_script(script, argv, tmp_path / "first", monkeypatch)
+    assert code == 0
+    return os.path.join(run_dir, "checkpoints", "stage1.pt")
+
+
+@pytest.mark.slow
+def test_a_seed_given_at_resume_starts_a_new_rng_stream_and_none_continues_the_saved_one(
+    script, gym_spec, tmp_path, monkeypatch, capsys
+):
+    ck = stage1_checkpoint(script, gym_spec, tmp_path, monkeypatch)
+    saved = torch.load(ck, weights_only=True)["rng"]["torch"]
+    entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
+    outs = []
+    for flags in ([], ["--seed", "7"], ["--seed", "8"]):
+        capsys.readouterr()
+        (tmp_path / f"resume{len(outs)}").mkdir()
+        code, _ = run_script(script, ["--checkpoint", ck, *flags], tmp_path / f"resume{len(outs)}", monkeypatch)
+        assert code == 0
+        outs.append(capsys.readouterr().out)
+    same, seven, eight = (call["rng"] for call in entry.calls)
+    assert torch.equal(same, saved) and "the saved RNG stream continues" in outs[0]
+    assert torch.equal(seven, torch.manual_seed(7).get_state()) and "--seed 7: a new RNG stream from here" in outs[1]
+    assert not torch.equal(seven, saved) and not torch.equal(seven, eight)
+
+
+@pytest.mark.slow
+def test_a_derived_default_is_derived_again_at_resume_unless_it_was_given(script, gym_spec, tmp_path, monkeypatch):
+    """The paper's buffer-size study from one stage-1 checkpoint: --stage2-buffer-size at the resume resizes the
+    carry it derives (half the buffer); a carry the first run gave explicitly stays."""
+    ck = stage1_checkpoint(script, gym_spec, tmp_path, monkeypatch)
+    assert torch.load(ck, weights_only=True)["derived"] == ["stage2_carry_transitions"]
+    (tmp_path / "small").mkdir()
+    code, run_dir = run_script(script, ["--checkpoint", ck, "--stage2-buffer-size", "64"], tmp_path / "small", monkeypatch)
+    assert code == 0
+    final = load_checkpoint_file(run_dir, "final")
+    assert final["args"]["stage2_buffer_size"] == 64 and final["args"]["stage2_carry_transitions"] == 32
+    (tmp_path / "given").mkdir()
+    given = stage1_checkpoint(script, gym_spec, tmp_path / "given", monkeypatch, "--stage2-carry-transitions", "40")
+    assert torch.load(given, weights_only=True)["derived"] == []
+    (tmp_path / "given" / "resume").mkdir()
+    code, run_dir = run_script(script, ["--checkpoint", given, "--stage2-buffer-size", "64"], tmp_path / "given" / "resume", monkeypatch)  # fmt: skip
+    assert code == 0 and load_checkpoint_file(run_dir, "final")["args"]["stage2_carry_transitions"] == 40
+
+
+def test_resolve_args_derives_again_only_what_the_run_derived(script):
+    saved = {**vars(script.Args(env_id="Pendulum-v1", eval_episodes=10, stage2_buffer_size=1000)), "num_eval_envs": 10}
+    saved["stage2_carry_transitions"] = 500
+    derived = ("stage2_carry_transitions", "num_eval_envs")
+    if script.SCRIPT_NAME == "sac_accel_rgb":
+        pytest.skip("ManiSkill ids only: tests/test_rgb.py")
+    args, _, now = script.resolve_args(
+        script.Args(eval_episodes=4, stage2_buffer_size=600), {"eval_episodes", "stage2_buffer_size"}, saved, False, derived
+    )
+    assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (4, 300, list(derived))
+    args, _, now = script.resolve_args(script.Args(stage2_buffer_size=600), {"stage2_buffer_size"}, saved, False, ())
+    assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (10, 500, [])  # given when the run began
+
+
+@pytest.mark.slow
+def test_a_stage2_resume_keeps_the_carried_transitions(script, gym_spec, tmp_path, monkeypatch, capsys):
+    """Without --save-buffers, a stage-2 checkpoint of a run that carried stage-1 transitions still holds its
+    stage-2 buffer, so the resume keeps them (an empty buffer would bring back the hand-over dip); without a carry
+    it holds none and the buffer refills."""
+    entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
+    for carry in ("100", "0"):
+        argv = ["--env-id", gym_spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "400",
+                "--checkpoint-frequency", "400", "--stage2-carry-transitions", carry, *gym_spec["tiny"]]  # fmt: skip
+        (tmp_path / carry).mkdir()
+        code, run_dir = run_script(script, argv, tmp_path / carry, monkeypatch)
+        assert code == 0
+        ck = os.path.join(run_dir, "checkpoints", "latest.pt")
+        saved = torch.load(ck, weights_only=True)
+        assert saved["run"]["stage"] == 2 and ("buffers" in saved) == (carry != "0")
+        (tmp_path / carry / "resume").mkdir()
+        capsys.readouterr()
+        code, _ = run_script(script, ["--checkpoint", ck], tmp_path / carry / "resume", monkeypatch)
+        assert code == 0
+        resumed = entry.calls[-1]
+        if carry != "0":
+            assert resumed["rb_size"] == saved["buffers"]["replay"]["size"] == 300  # 100 carried + 200 of stage 2
+            assert resumed["min_fill"] == 32 and "no saved replay buffer" not in capsys.readouterr().out
+        else:
+            assert resumed["rb_size"] == 0 and "no saved replay buffer" in capsys.readouterr().out
