@@ -30,8 +30,6 @@ from tests.helpers import checkpoint_parts, fill_buffer, read_lines, stage1_with
 
 
 def test_write_checkpoint_is_atomic_loads_weights_only_and_refuses_a_non_finite_state(script, tmp_path):
-    if script.SCRIPT_NAME == "sac_accel_rgb":
-        pytest.skip("frames: tests/test_rgb.py checks the image checkpoints")
     args = tiny_args(script)
     run, learner, rb, rollout = checkpoint_parts(script, args)
     path = script.write_checkpoint(str(tmp_path / "checkpoints" / "ok.pt"), args, run, learner, rb, rollout, [])
@@ -48,8 +46,6 @@ def test_write_checkpoint_is_atomic_loads_weights_only_and_refuses_a_non_finite_
 
 
 def test_replay_buffer_state_round_trips(script):
-    if script.SCRIPT_NAME == "sac_accel_rgb":
-        pytest.skip("frames: tests/test_rgb.py round-trips the image buffer")
     small = fill_buffer(script, capacity=10, episode_lengths=[5, 7])
     same = script.load_buffer(script.ReplayBuffer(10, 3, 1, 2, torch.device("cpu")), script.buffer_state(small))
     assert same.size == small.size and same.pos == small.pos and torch.equal(same.obs, small.obs)

@@ -17,24 +17,23 @@ and a total. The exit code is 0 only if every mutation was caught. Before the mu
 of all their tests on the unmutated copy must pass (a test that fails anyway "catches" every mutation);
 --no-baseline skips it.
 
-    python tools/mutations.py --jobs 2        # everything: about 27 minutes on two idle cores
+    python tools/mutations.py --jobs 2        # everything (time: not yet measured on the restructured scripts)
     python tools/mutations.py --only M3 M12   # some mutations
     python tools/mutations.py --list          # the mutations, and whether each one's text still matches
     python tools/mutations.py --scripts sac_accel_rgb   # one script's runs
 
-Measured: 169 mutations, 307 runs over the four scripts, all caught: the state scripts (251 runs) in 1197 s and
-the RGB script (54 runs) in 422 s with --jobs 2 on the two cores of the CI machine, plus M63 re-run (3 runs) and
-M168-M169 (2 runs) after they were rewritten or added. Each
-mutation costs pytest's start (about 6 s: torch, gymnasium, tensorboard) plus its tests, so the tests of
+Measured: not yet measured on the restructured scripts (runs, times and how many are caught). Each
+mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
 
 The replacements match code, not comments, with enough context to match exactly once; when a change to a
 script moves or rewrites the matched code, the mutation reports an error instead of silently testing
 nothing. A mutation of several edits gives tuples for `old` and `new` (each `old` must match once). A
-mutation applies to every script of SCRIPTS unless it names its scripts (code only TD3 has: TD3_ONLY; code
-only SAC has: SAC_ONLY); with several scripts, each run leaves out the other scripts' runs of its tests
-(-k "not OTHER"), so a test of one script's own file (tests/test_sac.py, not parametrized) still runs.
+mutation applies to every state-vector script of SCRIPTS unless it names its scripts (code only TD3 has:
+TD3_ONLY; code only SAC has: SAC_ONLY; the RGB script: RGB_ONLY); with several scripts, each run leaves out the
+other scripts' runs of its tests (-k "not OTHER"), so a test of one script's own file (tests/test_sac.py, not
+parametrized) still runs.
 """
 
 from __future__ import annotations
@@ -54,8 +53,16 @@ from dataclasses import dataclass
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RUNNING: set[subprocess.Popen] = set()  # the pytest runs in progress, to stop on Ctrl-C
-MECH = "tests/test_mechanisms.py::"
+# The test files, one constant each (a mutation names its tests as FILE + "test_name").
+BUFFERS = "tests/test_buffers_and_windows.py::"
+UPDATES = "tests/test_updates.py::"
+HANDOVER = "tests/test_handover.py::"
+CARRY = "tests/test_handover_carry.py::"
+RESUME = "tests/test_checkpoints_and_resume.py::"
+CLI = "tests/test_cli.py::"
+EVALUATION = "tests/test_evaluation_and_switch.py::"
 E2E = "tests/test_end_to_end.py::"
+SHARED = "tests/test_shared_blocks.py::"
 # Mutations of code only TD3 has (delayed target updates, a deterministic actor with exploration noise, a target
 # transformer): another algorithm's script needs its own variant of each, with its own text.
 TD3_ONLY = ("td3_accel_mlp", "td3_accel_lstm_pomdp")
@@ -63,12 +70,10 @@ TD3_ONLY = ("td3_accel_mlp", "td3_accel_lstm_pomdp")
 SAC_ONLY = ("sac_accel_state",)
 SAC = "tests/test_sac.py::"
 # Code only the RGB script has (frames, the CNN encoder, the final-frame store); the mutations without `scripts`
-# apply to the state-vector scripts (the RGB script's versions of those mechanisms are its own code).
+# apply to the state-vector scripts: the RGB script's versions of those mechanisms are its own code, or shared code
+# whose generic tests it skips (tests.conftest.RGB_COVERED_ELSEWHERE), broken again for it with its tests/test_rgb.py.
 RGB_ONLY = ("sac_accel_rgb",)
 RGB = "tests/test_rgb.py::"
-ANCHOR = "tests/test_anchor.py::"
-CARRY = "tests/test_carry.py::"
-RESUME = "tests/test_resume.py::"
 LSTM = "tests/test_lstm.py::"
 TD3_UPDATES = "tests/test_updates_td3.py::"
 SAC_UPDATES = "tests/test_updates_sac.py::"
@@ -104,58 +109,58 @@ MUTATIONS = [
         new="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)\n"
         '        self.q_optimizer = adam(self.critic_params, self.q_optimizer.param_groups[0]["lr"])',
         tests=(
-            MECH + "test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor",
-            E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",
+            HANDOVER + "test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor",
+            HANDOVER + "test_real_switch_keeps_critics_their_targets_and_adam_state",
         ),
     ),
     Mutation(
         "M2",
         "critics re-initialised at the real switch",
-        old="    s.learner.hand_over(stage2_actor_lr(args, from_scratch), keeps_accelerator(args, from_scratch))",
-        new="    s.learner.hand_over(stage2_actor_lr(args, from_scratch), keeps_accelerator(args, from_scratch))\n"
-        "    for layer in (*s.learner.qf1.net, *s.learner.qf2.net):\n"
+        old="    learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))\n",
+        new="    learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))\n"
+        "    for layer in (*learner.qf1.net, *learner.qf2.net):\n"
         "        if isinstance(layer, nn.Linear):\n"
-        "            layer.reset_parameters()",
-        tests=(E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",),
+        "            layer.reset_parameters()\n",
+        tests=(HANDOVER + "test_real_switch_keeps_critics_their_targets_and_adam_state",),
     ),
     Mutation(
         # Broken where every load goes through (a resume's and --evaluate's restore_learner): the stable code.
         "M3",
         "resume skips loading the learner (its networks and optimizers)",
-        old="                obj.load_state_dict(state[name])",
-        new="                pass",
-        tests=(E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
+        old='                part.load_state_dict(checkpoint["learner"][name])\n',
+        new="                pass\n",
+        tests=(RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
     ),
     Mutation(
         "M4",
         "BC target soft-updated once per round instead of per step",
         old="            learner.transformer_optimizer.step()\n"
-        "            soft_update(target_params, transformer_params, args.tau)",
+        "            soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
         new="            learner.transformer_optimizer.step()\n"
         "            if _ == args.bc_epochs - 1 and start + args.bc_batch_size >= trajectories.size:  # the last step\n"
-        "                soft_update(target_params, transformer_params, args.tau)",
+        "                soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
         tests=(
-            MECH + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
-            E2E + "test_every_target_network_moves_by_tau_per_update",
+            BUFFERS + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
+            HANDOVER + "test_every_target_network_moves_by_tau_per_update",
         ),
         scripts=TD3_ONLY,
     ),
     Mutation(
         "M5",
         "checkpoint omits the critic and actor optimizers",
-        old="        return {n: m.state_dict() for n, m in items.items() if m is not None}",
-        new="        skipped = ('q_optimizer', 'actor_optimizer')\n"
-        "        return {n: m.state_dict() for n, m in items.items() if m is not None and n not in skipped}",
-        tests=(E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
+        old="for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None\n",
+        new="for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None "
+        'and n not in ("q_optimizer", "actor_optimizer")\n',
+        tests=(RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
     ),
     Mutation(
         "M6",
         "truncation stored as termination",
-        old="np.stack([reward, terminated, done], 1)",
-        new="np.stack([reward, done, done], 1)",
+        old="t(reward), t(terminated), torch.as_tensor(done, device=self.device)",
+        new="t(reward), t(done), torch.as_tensor(done, device=self.device)",
         tests=(
-            MECH + "test_episode_end_stores_true_final_obs_not_reset_obs",
-            E2E + "test_windows_and_episode_ends_in_a_real_run",
+            BUFFERS + "test_episode_end_stores_true_final_obs_not_reset_obs",
+            BUFFERS + "test_windows_and_episode_ends_in_a_real_run",
         ),
     ),
     Mutation(
@@ -166,36 +171,39 @@ MUTATIONS = [
             "soft_update(learner.critic_target_params, learner.critic_params, args.tau)",
         ),
         new=("pass", "pass"),
-        tests=(E2E + "test_every_target_network_moves_by_tau_per_update",),
+        tests=(HANDOVER + "test_every_target_network_moves_by_tau_per_update",),
         scripts=TD3_ONLY,
     ),
     Mutation(
         "M8",
         "--save-buffers buffer ignored on resume",
-        old='rb.load_state_dict(saved["replay"])',
-        new="pass",
-        tests=(E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
+        old='            return load_buffer(rb, saved["replay"])\n',
+        new="            return rb\n",
+        tests=(RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
     ),
     Mutation(
         "M9",
         "--bc-state-noise ignored (the noised window equals the clean one)",
         old="noised = rollout.window.windows + torch.randn_like(rollout.window.windows) * args.bc_state_noise",
         new="noised = rollout.window.windows.clone()",
-        tests=(E2E + "test_bc_state_noise_and_ascent",),
+        tests=(BUFFERS + "test_bc_state_noise_and_ascent",),
     ),
     Mutation(
         "M10",
         "write_checkpoint skips its finite-loss check",
-        old="    s.monitor.check()",
-        new="    pass",
-        tests=(MECH + "test_write_checkpoint_refuses_a_non_finite_state", E2E + "test_non_finite_loss_stops_the_run"),
+        old="    learner.monitor.check()  # never save a poisoned state\n",
+        new="    pass  # never save a poisoned state\n",
+        tests=(
+            RESUME + "test_write_checkpoint_is_atomic_loads_weights_only_and_refuses_a_non_finite_state",
+            UPDATES + "test_non_finite_loss_stops_the_run",
+        ),
     ),
     Mutation(
         "M11",
         "evaluations before the first BC round count toward the switch",
         old="            if run.bc_steps > 0:",
         new="            if True:",
-        tests=(E2E + "test_switch_rules_in_a_real_run",),
+        tests=(EVALUATION + "test_switch_rules_in_a_real_run",),
     ),
     Mutation(
         "M12",
@@ -203,8 +211,8 @@ MUTATIONS = [
         old='        torch.set_rng_state(checkpoint["rng"]["torch"])',
         new="        pass",
         tests=(
-            E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",
-            E2E + "test_stage2_from_a_stage1_checkpoint_restores_it",
+            RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",
+            RESUME + "test_stage2_from_a_stage1_checkpoint_restores_it",
         ),
     ),
     Mutation(
@@ -215,8 +223,8 @@ MUTATIONS = [
         "        )",
         new="        valid = torch.ones_like(candidates, dtype=torch.bool)",
         tests=(
-            MECH + "test_replay_windows_never_cross_episodes_and_pad_at_start",
-            E2E + "test_windows_and_episode_ends_in_a_real_run",
+            BUFFERS + "test_replay_windows_never_cross_episodes_and_pad_at_start",
+            BUFFERS + "test_windows_and_episode_ends_in_a_real_run",
         ),
     ),
     Mutation(
@@ -224,14 +232,14 @@ MUTATIONS = [
         "T not cleared after a BC round",
         old="\n    trajectories.clear()",
         new="\n    pass",
-        tests=(MECH + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",),
+        tests=(BUFFERS + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",),
     ),
     Mutation(
         "M15",
         "stage 2 never updates the transformer (its loss is computed, a dummy optimizer steps)",
-        old="                            learner.transformer_optimizer,\n                            batch,\n",
-        new="                            torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0),\n"
-        "                            batch,\n",
+        old="latest.update(td3_actor_update(learner, transformer, optimizer, batch, batch.windows))",
+        new="latest.update(td3_actor_update(learner, transformer, "
+        "torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0), batch, batch.windows))",
         tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
         scripts=TD3_ONLY,
     ),
@@ -239,11 +247,11 @@ MUTATIONS = [
         "M16",
         "BC target never soft-updated",
         old="            learner.transformer_optimizer.step()\n"
-        "            soft_update(target_params, transformer_params, args.tau)",
-        new="            learner.transformer_optimizer.step()",
+        "            soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
+        new="            learner.transformer_optimizer.step()\n",
         tests=(
-            MECH + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
-            E2E + "test_every_target_network_moves_by_tau_per_update",
+            BUFFERS + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
+            HANDOVER + "test_every_target_network_moves_by_tau_per_update",
         ),
         scripts=TD3_ONLY,
     ),
@@ -254,56 +262,60 @@ MUTATIONS = [
         old="self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=self.obs.device)",
         new="self.episode_ids = torch.arange(envs.num_envs, device=self.obs.device)",
         tests=(
-            MECH + "test_rollout_episode_ids_stay_unique_across_a_restart",
-            E2E + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",
+            RESUME + "test_rollout_episode_ids_stay_unique_across_a_restart",
+            RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",
         ),
     ),
     Mutation(
         "M18",
         "resume ignores learning-rate flags (Adam keeps the saved rates)",
-        old="        learner.set_learning_rates(args, run.stage, from_scratch)",
-        new="        pass",
-        tests=(E2E + "test_resume_flags_win_and_a_refilled_buffer_waits", E2E + "test_stage2_resume_takes_a_new_actor_lr"),
+        old='                for group, lr in zip(getattr(part, "param_groups", []), rates):\n'
+        '                    group["lr"] = lr\n',
+        new="",
+        tests=(
+            RESUME + "test_resume_flags_win_and_a_refilled_buffer_waits",
+            RESUME + "test_stage2_resume_takes_a_new_actor_lr",
+        ),
     ),
     Mutation(
         "M19",
         "a refilled buffer does not wait (updates start at one batch)",
-        old="        min_fill=min_fill,",
-        new="        min_fill=batch_size,",
-        tests=(E2E + "test_resume_flags_win_and_a_refilled_buffer_waits",),
+        old="    rb.min_fill = min(rb.capacity, max(starts, 10 * batch_size))\n",
+        new="    rb.min_fill = batch_size\n",
+        tests=(RESUME + "test_resume_flags_win_and_a_refilled_buffer_waits",),
     ),
     Mutation(
         "M20",
         "plateau rule with < instead of <= (an equal eval counts as a gain)",
         old="if max(transformer_evals[-p:]) <= best_before + args.switch_min_delta:",
         new="if max(transformer_evals[-p:]) < best_before + args.switch_min_delta:",
-        tests=(MECH + "test_switch_rules",),
+        tests=(EVALUATION + "test_switch_rules",),
     ),
     Mutation(
         "M21",
         "final observation replaced by the reset observation at an episode end",
-        old='                final_obs[i] = info["final_obs"][i]',
-        new="                pass",
+        old='            final_obs[i] = info["final_obs"][i]\n',
+        new="            pass\n",
         tests=(
-            MECH + "test_episode_end_stores_true_final_obs_not_reset_obs",
-            E2E + "test_windows_and_episode_ends_in_a_real_run",
+            BUFFERS + "test_episode_end_stores_true_final_obs_not_reset_obs",
+            BUFFERS + "test_windows_and_episode_ends_in_a_real_run",
         ),
     ),
     Mutation(
         "M22",
         "BC labels carry the exploration noise (actions pushed, not clean_actions)",
-        old="s.trajectories.add(rollout.window.windows, clean_actions)",
-        new="s.trajectories.add(rollout.window.windows, actions)",
-        tests=(E2E + "test_acting_labels_modes_and_noise",),
+        old="trajectories.add(rollout.window.windows, clean_actions)",
+        new="trajectories.add(rollout.window.windows, actions)",
+        tests=(BUFFERS + "test_acting_labels_modes_and_noise",),
         scripts=TD3_ONLY,
     ),
     Mutation(
         "M23",
         "transformer acts in train mode (dropout on) in stage 2",
-        old="                        learner.transformer.eval()\n"
-        "                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)",
-        new="                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)",
-        tests=(E2E + "test_acting_labels_modes_and_noise",),
+        old="                        transformer.eval()\n"
+        "                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
+        new="                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
+        tests=(BUFFERS + "test_acting_labels_modes_and_noise",),
         scripts=TD3_ONLY,
     ),
     Mutation(
@@ -311,7 +323,7 @@ MUTATIONS = [
         "stage 2 acts without exploration noise",
         old="actions = (actions + torch.randn_like(actions) * args.exploration_noise).clamp(-1, 1)",
         new="actions = actions.clamp(-1, 1)",
-        tests=(E2E + "test_acting_labels_modes_and_noise",),
+        tests=(BUFFERS + "test_acting_labels_modes_and_noise",),
         scripts=TD3_ONLY,
     ),
     Mutation(
@@ -322,18 +334,18 @@ MUTATIONS = [
         '            self.transformer.parameters(), self.transformer_optimizer.param_groups[0]["lr"]\n'
         "        )",
         tests=(
-            MECH + "test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor",
-            E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",
+            HANDOVER + "test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor",
+            HANDOVER + "test_real_switch_keeps_critics_their_targets_and_adam_state",
         ),
     ),
     Mutation(
         "M26",
         "a signal is handled at once in the handler, not at the next safe point",
-        old="        self.signal_name = signal.Signals(signum).name",
-        new="        self.signal_name = signal.Signals(signum).name\n        raise Interrupted(self.signal_name)",
+        old="        SIGNALLED.append(signal.Signals(signum).name)\n",
+        new="        SIGNALLED.append(signal.Signals(signum).name)\n        raise Interrupted(SIGNALLED[0])\n",
         tests=(
-            E2E + "test_a_signal_during_a_bc_round_is_handled_after_it",
-            E2E + "test_a_signal_during_the_hand_over_saves_a_complete_stage2_start",
+            RESUME + "test_a_signal_during_a_bc_round_is_handled_after_it",
+            RESUME + "test_a_signal_during_the_hand_over_saves_a_complete_stage2_start",
         ),
     ),
     Mutation(
@@ -341,37 +353,38 @@ MUTATIONS = [
         "acting windows padded with zeros instead of the episode's first observation",
         old=(
             "self.windows = first_obs[:, None].repeat(1, context_len, 1)",
-            "restarted = next_obs[:, None].expand_as(self.windows)",
+            "next_obs[:, None].expand_as(self.windows), shifted)",
         ),
         new=(
             (
                 "self.windows = torch.cat([torch.zeros_like(first_obs[:, None]).repeat(1, context_len - 1, 1), "
                 "first_obs[:, None]], 1)"
             ),
-            "restarted = torch.cat([torch.zeros_like(self.windows[:, 1:]), next_obs[:, None]], 1)",
+            "torch.cat([torch.zeros_like(self.windows[:, 1:]), next_obs[:, None]], 1), shifted)",
         ),
-        tests=(MECH + "test_context_window_pads_with_first_obs_and_restarts_after_reset",),
+        tests=(BUFFERS + "test_context_window_pads_with_first_obs_and_restarts_after_reset",),
     ),
     Mutation(
         "M28",
         "env_step skips the non-finite loss check (training goes on on NaN)",
-        old="    s.monitor.check(host[n:])",
-        new="    pass",
-        tests=(E2E + "test_non_finite_loss_stops_the_run",),
+        old="    monitor.check(host[actions.numel() :])\n",
+        new="    pass\n",
+        tests=(UPDATES + "test_non_finite_loss_stops_the_run",),
     ),
     Mutation(
         "M29",
         "the critic target bootstraps through terminal states",
         old="target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q",
         new="target_q = batch.rewards + args.gamma * next_q",
-        tests=(MECH + "test_critic_target_stops_bootstrapping_only_at_terminal_states",),
+        tests=(UPDATES + "test_critic_target_stops_bootstrapping_only_at_terminal_states",),
     ),
     Mutation(
         "M30",
         "stage 2 keeps the stage-1 replay buffer instead of a new small one",
-        old="    s.rb = ReplayBuffer(args.stage2_buffer_size, s.envs.obs_dim, s.envs.act_dim, args.num_envs, s.device)",
-        new="    pass",
-        tests=(E2E + "test_windows_and_episode_ends_in_a_real_run",),
+        old="    rb = stage2_buffer()\n"
+        "    carried = rb.copy_newest(stage1_rb, args.stage2_carry_transitions) if stage1_rb is not None else 0\n",
+        new="    rb = stage1_rb if stage1_rb is not None else stage2_buffer()\n    carried = 0\n",
+        tests=(BUFFERS + "test_windows_and_episode_ends_in_a_real_run",),
     ),
     Mutation(
         "M31",
@@ -379,8 +392,8 @@ MUTATIONS = [
         old="valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (",
         new="valid = torch.ones_like(candidates, dtype=torch.bool) & (",
         tests=(
-            MECH + "test_replay_wraparound_never_joins_episodes_whose_steps_line_up",
-            MECH + "test_replay_wraparound_with_several_envs_keeps_episode_ids",
+            BUFFERS + "test_replay_wraparound_never_joins_episodes_whose_steps_line_up",
+            BUFFERS + "test_replay_wraparound_with_several_envs_keeps_episode_ids",
         ),
     ),
     # --- SAC's variants of the TD3_ONLY breaks (M7, M15, M22, M23, M24), then breaks of what only SAC has ---
@@ -389,42 +402,42 @@ MUTATIONS = [
         "SAC critic targets never soft-updated in either stage",
         old=(
             (
-                "                    s.latest.update(stats)\n"
-                "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)"
+                "batch, batch.obs))\n"
+                "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n"
             ),
             (
-                "                        learner.transformer.eval()\n"
-                "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)"
+                "                        transformer.eval()\n"
+                "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n"
             ),
         ),
-        new=("                    s.latest.update(stats)", "                        learner.transformer.eval()"),
-        tests=(E2E + "test_every_target_network_moves_by_tau_per_update",),
+        new=("batch, batch.obs))\n", "                        transformer.eval()\n"),
+        tests=(HANDOVER + "test_every_target_network_moves_by_tau_per_update",),
         scripts=SAC_ONLY,
     ),
     Mutation(
         "M33",
         "SAC stage 2 never steps the transformer (its loss is computed, a dummy optimizer steps)",
-        old="                                learner.transformer_optimizer,\n                                batch,\n",
-        new="                                torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0),\n"
-        "                                batch,\n",
+        old="latest.update(sac_actor_update(learner, transformer, optimizer, batch, batch.windows))",
+        new="latest.update(sac_actor_update(learner, transformer, "
+        "torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0), batch, batch.windows))",
         tests=(E2E + "test_mujoco_runs_both_stages_with_updates",),
         scripts=SAC_ONLY,
     ),
     Mutation(
         "M34",
         "SAC BC labels carry the sampling noise (pre-tanh sampled action, not the mean)",
-        old="s.trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1))",
-        new="s.trajectories.add(rollout.window.windows, torch.cat([torch.atanh(actions.clamp(-0.999999, 0.999999)), "
+        old="trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1))",
+        new="trajectories.add(rollout.window.windows, torch.cat([torch.atanh(actions.clamp(-0.999999, 0.999999)), "
         "log_std], 1))",
-        tests=(E2E + "test_acting_labels_modes_and_noise",),
+        tests=(BUFFERS + "test_acting_labels_modes_and_noise",),
         scripts=SAC_ONLY,
     ),
     Mutation(
         "M35",
         "SAC transformer acts in train mode (dropout on) in stage 2",
-        old="                        s.latest.update(stats)\n                        learner.transformer.eval()",
-        new="                        s.latest.update(stats)",
-        tests=(E2E + "test_acting_labels_modes_and_noise",),
+        old="batch, batch.windows))\n                        transformer.eval()\n",
+        new="batch, batch.windows))\n",
+        tests=(BUFFERS + "test_acting_labels_modes_and_noise",),
         scripts=SAC_ONLY,
     ),
     Mutation(
@@ -432,7 +445,7 @@ MUTATIONS = [
         "SAC stage 2 acts deterministically (tanh of the mean) instead of sampling",
         old="                actions, _ = sample_action(*learner.transformer(rollout.window.windows))",
         new="                actions = torch.tanh(learner.transformer(rollout.window.windows)[0])",
-        tests=(E2E + "test_acting_labels_modes_and_noise",),
+        tests=(BUFFERS + "test_acting_labels_modes_and_noise",),
         scripts=SAC_ONLY,
     ),
     Mutation(
@@ -442,7 +455,7 @@ MUTATIONS = [
         new="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)\n"
         '        self.alpha_optimizer = adam(self.temperature.parameters(), self.alpha_optimizer.param_groups[0]["lr"])',
         tests=(
-            E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",
+            HANDOVER + "test_real_switch_keeps_critics_their_targets_and_adam_state",
             SAC + "test_temperature_and_its_adam_state_carry_into_stage2_and_keep_learning",
         ),
         scripts=SAC_ONLY,
@@ -454,7 +467,7 @@ MUTATIONS = [
         new="        self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)\n"
         "        self.temperature.log_alpha.data.zero_()",
         tests=(
-            E2E + "test_real_switch_keeps_critics_their_targets_and_adam_state",
+            HANDOVER + "test_real_switch_keeps_critics_their_targets_and_adam_state",
             SAC + "test_temperature_and_its_adam_state_carry_into_stage2_and_keep_learning",
         ),
         scripts=SAC_ONLY,
@@ -462,8 +475,8 @@ MUTATIONS = [
     Mutation(
         "M39",
         "SAC BC loss trains the mean only (the log-std term dropped)",
-        old="    return F.mse_loss(mean, label_mean) + F.mse_loss(log_std, label_log_std)",
-        new="    return F.mse_loss(mean, label_mean)",
+        old="    return F.mse_loss(output[0], label_mean) + F.mse_loss(output[1], label_log_std)\n",
+        new="    return F.mse_loss(output[0], label_mean)\n",
         tests=(SAC + "test_bc_trains_mean_and_log_std",),
         scripts=SAC_ONLY,
     ),
@@ -471,12 +484,12 @@ MUTATIONS = [
         "M40",
         "SAC evaluation samples actions instead of tanh of the mean",
         old=(
-            'policies = {"transformer": lambda windows: torch.tanh(transformer(windows)[0])}',
-            'policies["accelerator"] = lambda windows: torch.tanh(actor(windows[:, -1])[0])',
+            '{"transformer": lambda w: torch.tanh(transformer(w)[0])}',
+            'policies["accelerator"] = lambda w: torch.tanh(actor(w[:, -1])[0])',
         ),
         new=(
-            'policies = {"transformer": lambda windows: sample_action(*transformer(windows))[0]}',
-            'policies["accelerator"] = lambda windows: sample_action(*actor(windows[:, -1]))[0]',
+            '{"transformer": lambda w: sample_action(*transformer(w))[0]}',
+            'policies["accelerator"] = lambda w: sample_action(*actor(w[:, -1]))[0]',
         ),
         tests=(SAC + "test_evaluation_is_deterministic_tanh_of_the_mean",),
         scripts=SAC_ONLY,
@@ -492,46 +505,10 @@ MUTATIONS = [
     Mutation(
         "M42",
         "the temperature's target entropy has the wrong sign (+|A|)",
-        old="self.target_entropy = -float(act_dim)",
-        new="self.target_entropy = float(act_dim)",
+        old="self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)\n",
+        new="self.temperature, self.target_entropy = Temperature().to(device), float(act_dim)\n",
         tests=(SAC + "test_temperature_moves_toward_the_target_entropy",),
         scripts=SAC_ONLY,
-    ),
-    Mutation(
-        "M43",
-        "stage 2's BC anchor never acts (its weight is always 0)",
-        old="    return max(0.0, 1.0 - stage2_step / args.stage2_anchor_steps)",
-        new="    return 0.0",
-        tests=(
-            ANCHOR + "test_anchor_weight_decays_linearly_to_zero_and_is_off_without_an_accelerator",
-            ANCHOR + "test_anchored_run_keeps_the_accelerator_bit_for_bit_and_logs_the_decay",
-        ),
-    ),
-    Mutation(
-        "M44",
-        "the accelerator kept for the anchor is not frozen",
-        old="            self.actor.requires_grad_(False)",
-        new="            self.actor.requires_grad_(True)",
-        tests=(ANCHOR + "test_hand_over_with_the_anchor_keeps_the_accelerator_frozen_and_saves_it_once",),
-    ),
-    Mutation(
-        "M45",
-        "the TD3 anchor pushes the transformer away from the accelerator",
-        old="        actor_loss = actor_loss + anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss",
-        new="        actor_loss = actor_loss - anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss",
-        tests=(ANCHOR + "test_the_anchor_pulls_only_the_transformer_toward_the_accelerator",),
-        scripts=TD3_ONLY,
-    ),
-    Mutation(
-        "M46",
-        "the SAC anchor pushes the transformer away from the accelerator's Gaussian",
-        old="    loss = loss + anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss",
-        new="    loss = loss - anchor * q.abs().mean().detach() / anchor_alpha * anchor_loss",
-        tests=(
-            ANCHOR + "test_the_anchor_pulls_only_the_transformer_toward_the_accelerator",
-            RGB + "test_anchor_pulls_the_transformer_toward_the_frozen_accelerator_and_moves_no_encoder",
-        ),
-        scripts=SAC_ONLY + RGB_ONLY,
     ),
     Mutation(
         "M47",
@@ -607,7 +584,7 @@ MUTATIONS = [
     Mutation(
         "M55",
         "the hand-over ignores --stage2-carry-transitions and starts an empty buffer",
-        old="    carried = s.rb.copy_newest(stage1_rb, args.stage2_carry_transitions) if stage1_rb is not None else 0\n",
+        old="    carried = rb.copy_newest(stage1_rb, args.stage2_carry_transitions) if stage1_rb is not None else 0\n",
         new="    carried = 0\n",
         tests=(CARRY + "test_a_real_hand_over_carries_the_newest_stage1_transitions",),
     ),
@@ -638,24 +615,24 @@ MUTATIONS = [
         "the actor's top layer attends with the first token's query, not the last's",
         old="    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, -1:], h, h, need_weights=False)[0])\n",
         new="    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, :1], h, h, need_weights=False)[0])\n",
-        tests=(MECH + "test_encode_last_token_equals_the_full_encoder_at_the_last_token",),
+        tests=(BUFFERS + "test_encode_last_token_equals_the_full_encoder_at_the_last_token",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
     ),
     Mutation(
         "M60",
         "the start line claims a carry for the transformer trained from scratch",
-        old="    if args.stage2_carry_transitions and args.stage1_steps > 0:\n",
-        new="    if args.stage2_carry_transitions:\n",
-        tests=(MECH + "test_the_start_line_names_a_baseline_instead_of_its_unused_settings",),
+        old='carry = f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if args.stage1_steps else ""\n',
+        new='carry = f", carries up to {args.stage2_carry_transitions} stage-1 transitions"\n',
+        tests=(CLI + "test_the_start_line_names_a_baseline_instead_of_its_unused_settings",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
     ),
     Mutation(
         "M61",
         "stage 1 evaluates the transformer before BC has trained it",
-        old='    if stage1 and bc_steps == 0:\n        del policies["transformer"]\n',
-        new="",
+        old=" if bc_steps > 0 or not stage1 else {}\n",
+        new="\n",
         tests=(
-            MECH + "test_stage1_evaluates_the_transformer_only_once_bc_has_trained_it",
+            EVALUATION + "test_stage1_evaluates_the_transformer_only_once_bc_has_trained_it",
             E2E + "test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer",
         ),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
@@ -664,8 +641,8 @@ MUTATIONS = [
     Mutation(
         "M62",
         "a --seed given at resume is ignored: the saved RNG stream always continues",
-        old="    if reseed:\n        torch.manual_seed(seed)",
-        new="    if False:\n        torch.manual_seed(seed)",
+        old="    if reseed:  # a --seed given at the resume",
+        new="    if False:  # a --seed given at the resume",
         tests=(RESUME + "test_a_seed_given_at_resume_starts_a_new_rng_stream_and_none_continues_the_saved_one",),
     ),
     Mutation(
@@ -681,8 +658,8 @@ MUTATIONS = [
     Mutation(
         "M64",
         "a stage 2 that carried stage-1 transitions saves no buffer (a resume restarts it empty)",
-        old="    keep_stage2 = s.run.stage == 2 and bool(s.run.switch_step) and s.args.stage2_carry_transitions > 0\n",
-        new="    keep_stage2 = False\n",
+        old='note, carried_stage2 = "", run.stage == 2 and bool(run.switch_step) and args.stage2_carry_transitions > 0\n',
+        new='note, carried_stage2 = "", False\n',
         tests=(RESUME + "test_a_stage2_resume_keeps_the_carried_transitions",),
     ),
     Mutation(
@@ -690,29 +667,29 @@ MUTATIONS = [
         "evaluation keeps the first episodes to end (each env's share not fixed in advance)",
         old="    quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)\n",
         new="    quotas = np.full(envs.num_envs, math.ceil(num_episodes / envs.num_envs))\n",
-        tests=(MECH + "test_evaluation_runs_each_envs_share_fixed_in_advance_not_the_first_episodes_to_end",),
+        tests=(EVALUATION + "test_evaluation_runs_each_envs_share_fixed_in_advance_not_the_first_episodes_to_end",),
     ),
     Mutation(
         "M66",
         "a ManiSkill task without a success signal raises a KeyError",
         old='for k in ("success_once", "success_at_end") if k in episode}',
         new='for k in ("success_once", "success_at_end")}',
-        tests=(MECH + "test_a_maniskill_task_without_a_success_signal_is_evaluated_by_return",),
+        tests=(EVALUATION + "test_a_maniskill_task_without_a_success_signal_is_evaluated_by_return",),
         scripts=("td3_accel_mlp", "sac_accel_state"),
     ),
     Mutation(
         "M67",
         "the start line gives the from-scratch baseline the pretrained transformer's actor lr",
-        old='f"actor lr {stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, "',
-        new='f"actor lr {args.stage2_actor_lr}, "',
-        tests=(MECH + "test_the_start_line_names_a_baseline_instead_of_its_unused_settings",),
+        old='f"{stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, learning starts',
+        new='f"{args.stage2_actor_lr}, learning starts',
+        tests=(CLI + "test_the_start_line_names_a_baseline_instead_of_its_unused_settings",),
         scripts=("td3_accel_mlp", "sac_accel_state", "td3_accel_lstm_pomdp", "sac_accel_rgb"),
     ),
     Mutation(
         "M68",
         "a resumed RGB buffer pairs the newest saved frame with the next episode's reset frame (no seal)",
-        old="            self.seal()\n",
-        new="            pass\n",
+        old="    seal(rb)\n",
+        new="",
         tests=(RGB + "test_a_resume_mid_episode_never_pairs_a_frame_with_the_next_episodes_first",),
         scripts=RGB_ONLY,
     ),
@@ -751,8 +728,8 @@ MUTATIONS = [
     Mutation(
         "M73",
         "a run whose stage 1 never runs still allocates the stage-1 buffer",
-        old="    if mid_stage or (checkpoint is None and not run.stage1_done):\n",
-        new="    if mid_stage or checkpoint is None:\n",
+        old="        rb = None if run.stage1_done else stage1_buffer()\n",
+        new="        rb = stage1_buffer()\n",
         tests=(CARRY + "test_a_run_allocates_only_the_buffers_of_the_stages_it_runs",),
     ),
     # Each TD3 update against a plain computation (tests/test_updates_td3.py).
@@ -899,64 +876,66 @@ MUTATIONS = [
     Mutation(
         "M87",
         "MLP stage 1: accelerator target actor reads o_t instead of o_{t+1}",
-        old="learner, batch, learner.actor_target, batch.next_obs, args, s.monitor",
-        new="learner, batch, learner.actor_target, batch.obs, args, s.monitor",
+        old="                    learner, batch, learner.actor_target, batch.next_obs, args\n",
+        new="                    learner, batch, learner.actor_target, batch.obs, args\n",
         tests=(TD3_UPDATES + "test_both_stages_call_the_updates_on_the_right_networks_and_inputs",),
         scripts=("td3_accel_mlp",),
     ),
     Mutation(
         "M88",
         "LSTM stage 1: accelerator target actor reads w_t instead of w_{t+1}",
-        old="learner, batch, learner.actor_target, batch.next_windows, args, s.monitor",
-        new="learner, batch, learner.actor_target, batch.windows, args, s.monitor",
+        old="                    learner, batch, learner.actor_target, batch.next_windows, args\n",
+        new="                    learner, batch, learner.actor_target, batch.windows, args\n",
         tests=(TD3_UPDATES + "test_both_stages_call_the_updates_on_the_right_networks_and_inputs",),
         scripts=("td3_accel_lstm_pomdp",),
     ),
     Mutation(
         "M89",
         "stage 2: target transformer reads w_t instead of w_{t+1}",
-        old="learner, batch, learner.transformer_target, batch.next_windows, args, s.monitor",
-        new="learner, batch, learner.transformer_target, batch.windows, args, s.monitor",
+        old="learner, batch, learner.transformer_target, batch.next_windows, args\n",
+        new="learner, batch, learner.transformer_target, batch.windows, args\n",
         tests=(TD3_UPDATES + "test_both_stages_call_the_updates_on_the_right_networks_and_inputs",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp"),
     ),
     Mutation(
         "M90",
         "stage 2: the online transformer computes the target action",
-        old="learner, batch, learner.transformer_target, batch.next_windows, args, s.monitor",
-        new="learner, batch, learner.transformer, batch.next_windows, args, s.monitor",
+        old="learner, batch, learner.transformer_target, batch.next_windows, args\n",
+        new="learner, batch, learner.transformer, batch.next_windows, args\n",
         tests=(TD3_UPDATES + "test_both_stages_call_the_updates_on_the_right_networks_and_inputs",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp"),
     ),
     Mutation(
         "M91",
         "actor loss descends Q1 (sign flipped)",
-        old="actor_loss = -q.mean()",
-        new="actor_loss = q.mean()",
+        old="    actor_loss = -learner.qf1",
+        new="    actor_loss = +learner.qf1",
         tests=(TD3_UPDATES + "test_actor_update_ascends_q1_and_changes_only_the_actor",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp"),
     ),
     Mutation(
         "M92",
         "MLP: actor loss through Q2",
-        old="q = learner.qf1(batch.obs, actions)",
-        new="q = learner.qf2(batch.obs, actions)",
+        old="actor_loss = -learner.qf1(batch.obs, actor(actor_input)).mean()",
+        new="actor_loss = -learner.qf2(batch.obs, actor(actor_input)).mean()",
         tests=(TD3_UPDATES + "test_actor_update_ascends_q1_and_changes_only_the_actor",),
         scripts=("td3_accel_mlp",),
     ),
     Mutation(
         "M93",
         "LSTM: actor loss through Q2",
-        old="critic_features = learner.qf1.features(batch.windows)\n    q = learner.qf1.value(critic_features, actions)",
-        new="critic_features = learner.qf2.features(batch.windows)\n    q = learner.qf2.value(critic_features, actions)",
+        old="critic_features = learner.qf1.features(batch.windows)\n"
+        "    actor_loss = -learner.qf1.value(critic_features, actions).mean()",
+        new="critic_features = learner.qf2.features(batch.windows)\n"
+        "    actor_loss = -learner.qf2.value(critic_features, actions).mean()",
         tests=(TD3_UPDATES + "test_actor_update_ascends_q1_and_changes_only_the_actor",),
         scripts=("td3_accel_lstm_pomdp",),
     ),
     Mutation(
         "M94",
         "MLP: actor loss on o_{t+1}",
-        old="q = learner.qf1(batch.obs, actions)",
-        new="q = learner.qf1(batch.next_obs, actions)",
+        old="actor_loss = -learner.qf1(batch.obs, actor(actor_input)).mean()",
+        new="actor_loss = -learner.qf1(batch.next_obs, actor(actor_input)).mean()",
         tests=(TD3_UPDATES + "test_actor_update_ascends_q1_and_changes_only_the_actor",),
         scripts=("td3_accel_mlp",),
     ),
@@ -971,16 +950,16 @@ MUTATIONS = [
     Mutation(
         "M96",
         "actor update also steps the critics",
-        old='    optimizer.step()\n    return {"actor_loss": actor_loss.detach(), **stats}',
-        new='    optimizer.step()\n    learner.q_optimizer.step()\n    return {"actor_loss": actor_loss.detach(), **stats}',
+        old='    optimizer.step()\n    return {"actor_loss": actor_loss.detach()}\n',
+        new='    optimizer.step()\n    learner.q_optimizer.step()\n    return {"actor_loss": actor_loss.detach()}\n',
         tests=(TD3_UPDATES + "test_actor_update_ascends_q1_and_changes_only_the_actor",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp"),
     ),
     Mutation(
         "M97",
         "MLP stage 1: accelerator actor update reads o_{t+1}",
-        old="td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs, s.monitor)",
-        new="td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.next_obs, s.monitor)",
+        old="td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs)",
+        new="td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.next_obs)",
         tests=(TD3_UPDATES + "test_both_stages_call_the_updates_on_the_right_networks_and_inputs",),
         scripts=("td3_accel_mlp",),
     ),
@@ -1003,8 +982,8 @@ MUTATIONS = [
     Mutation(
         "M100",
         "BC target transformer moved by 1 - tau",
-        old="soft_update(target_params, transformer_params, args.tau)  # Alg. 3, line 5: per step",
-        new="soft_update(target_params, transformer_params, 1 - args.tau)  # Alg. 3, line 5: per step",
+        old="soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
+        new="soft_update(learner.transformer_target_params, learner.transformer_params, 1 - args.tau)  # Alg. 3, line 5\n",
         tests=(
             TD3_UPDATES + "test_bc_step_moves_the_target_transformer_by_tau",
             TD3_UPDATES + "test_bc_round_matches_plain_bc_steps",
@@ -1014,8 +993,8 @@ MUTATIONS = [
     Mutation(
         "M101",
         "BC step does not update the target transformer",
-        old="soft_update(target_params, transformer_params, args.tau)  # Alg. 3, line 5: per step",
-        new="pass  # Alg. 3, line 5: per step",
+        old="soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
+        new="pass  # Alg. 3, line 5\n",
         tests=(
             TD3_UPDATES + "test_bc_step_moves_the_target_transformer_by_tau",
             TD3_UPDATES + "test_bc_round_matches_plain_bc_steps",
@@ -1055,7 +1034,8 @@ MUTATIONS = [
     Mutation(
         "M105",
         "no soft update of the target transformer after the ascent step",
-        old="                soft_update(target_params, transformer_params, args.tau)\n                ascent_losses.append",
+        old="                soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n"
+        "                ascent_losses.append",
         new="                ascent_losses.append",
         tests=(
             TD3_UPDATES + "test_bc_step_moves_the_target_transformer_by_tau",
@@ -1066,8 +1046,8 @@ MUTATIONS = [
     Mutation(
         "M106",
         "transformer ignores the newest slots (embeds the oldest observation only)",
-        old="x = self.embed(windows) + self.pos_embed",
-        new="x = self.embed(windows[:, :1]) + self.pos_embed",
+        old="self.embed(windows) + self.pos_embed",
+        new="self.embed(windows[:, :1]) + self.pos_embed",
         tests=(
             TD3_UPDATES + "test_sequence_networks_read_the_newest_and_the_oldest_slot",
             TD3_UPDATES + "test_critic_target_reads_the_next_window_built_by_hand",
@@ -1077,8 +1057,8 @@ MUTATIONS = [
     Mutation(
         "M107",
         "transformer ignores the oldest slots (embeds the newest observation only)",
-        old="x = self.embed(windows) + self.pos_embed",
-        new="x = self.embed(windows[:, -1:]) + self.pos_embed",
+        old="self.embed(windows) + self.pos_embed",
+        new="self.embed(windows[:, -1:]) + self.pos_embed",
         tests=(
             TD3_UPDATES + "test_sequence_networks_read_the_newest_and_the_oldest_slot",
             TD3_UPDATES + "test_critic_target_reads_the_next_window_built_by_hand",
@@ -1250,16 +1230,16 @@ MUTATIONS = [
     Mutation(
         "M127",
         "stage 1 loop samples a' at o_t",
-        old="                    learner, batch, learner.actor, batch.next_obs, args, s.monitor\n",
-        new="                    learner, batch, learner.actor, batch.obs, args, s.monitor\n",
+        old="                    learner, batch, learner.actor, batch.next_obs, args\n",
+        new="                    learner, batch, learner.actor, batch.obs, args\n",
         tests=(SAC_UPDATES + "test_state_script_stage_loops_give_the_updates_o_t1_and_w_t1",),
         scripts=("sac_accel_state",),
     ),
     Mutation(
         "M128",
         "stage 2 loop samples a' on w_t",
-        old="                    learner, batch, learner.transformer, batch.next_windows, args, s.monitor\n",
-        new="                    learner, batch, learner.transformer, batch.windows, args, s.monitor\n",
+        old="                    learner, batch, transformer, batch.next_windows, args\n",
+        new="                    learner, batch, transformer, batch.windows, args\n",
         tests=(SAC_UPDATES + "test_state_script_stage_loops_give_the_updates_o_t1_and_w_t1",),
         scripts=("sac_accel_state",),
     ),
@@ -1290,16 +1270,16 @@ MUTATIONS = [
     Mutation(
         "M132",
         "actor loss does not detach alpha",
-        old="    loss = (learner.temperature().detach() * log_pi - q).mean()\n",
-        new="    loss = (learner.temperature() * log_pi - q).mean()\n",
+        old="    return (learner.temperature().detach() * log_pi - q).mean(), log_pi\n",
+        new="    return (learner.temperature() * log_pi - q).mean(), log_pi\n",
         tests=(SAC_UPDATES + "test_actor_loss_holds_alpha_fixed_and_returns_log_pi_of_its_sample",),
         scripts=("sac_accel_state", "sac_accel_rgb"),
     ),
     Mutation(
         "M133",
         "actor loss with -alpha log pi",
-        old="    loss = (learner.temperature().detach() * log_pi - q).mean()\n",
-        new="    loss = (-learner.temperature().detach() * log_pi - q).mean()\n",
+        old="    return (learner.temperature().detach() * log_pi - q).mean(), log_pi\n",
+        new="    return (-learner.temperature().detach() * log_pi - q).mean(), log_pi\n",
         tests=(SAC_UPDATES + "test_actor_update_matches_the_plain_actor_and_temperature_losses",),
         scripts=("sac_accel_state", "sac_accel_rgb"),
     ),
@@ -1346,16 +1326,16 @@ MUTATIONS = [
     Mutation(
         "M139",
         "BC loss drops the log-std term",
-        old="    return F.mse_loss(mean, label_mean) + F.mse_loss(log_std, label_log_std)\n",
-        new="    return F.mse_loss(mean, label_mean)\n",
+        old="    return F.mse_loss(output[0], label_mean) + F.mse_loss(output[1], label_log_std)\n",
+        new="    return F.mse_loss(output[0], label_mean)\n",
         tests=(SAC_UPDATES + "test_bc_round_takes_the_plain_gaussian_bc_steps_in_randperm_order",),
         scripts=("sac_accel_state", "sac_accel_rgb"),
     ),
     Mutation(
         "M140",
         "BC loss on tanh of the mean",
-        old="    return F.mse_loss(mean, label_mean) + F.mse_loss(log_std, label_log_std)\n",
-        new="    return F.mse_loss(torch.tanh(mean), label_mean) + F.mse_loss(log_std, label_log_std)\n",
+        old="    return F.mse_loss(output[0], label_mean) + F.mse_loss(output[1], label_log_std)\n",
+        new="    return F.mse_loss(torch.tanh(output[0]), label_mean) + F.mse_loss(output[1], label_log_std)\n",
         tests=(SAC_UPDATES + "test_bc_round_takes_the_plain_gaussian_bc_steps_in_randperm_order",),
         scripts=("sac_accel_state", "sac_accel_rgb"),
     ),
@@ -1378,16 +1358,17 @@ MUTATIONS = [
     Mutation(
         "M143",
         "the transformer shares the accelerator's CNN encoder, so BC moves it",
-        old="        self.transformer = transformer()\n",
-        new="        self.transformer = transformer()\n        self.transformer.frame_encoder = self.encoder\n",
+        old="args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout).to(device)  # fmt: skip\n",
+        new="args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout).to(device)  # fmt: skip\n"
+        "        self.transformer.frame_encoder = self.encoder\n",
         tests=(SAC_UPDATES + "test_bc_round_takes_the_plain_gaussian_bc_steps_in_randperm_order",),
         scripts=("sac_accel_rgb",),
     ),
     Mutation(
         "M144",
         "ascent's critics read the window's oldest observation",
-        old="                ascent_loss, _, _ = sac_actor_loss(learner, transformer, w[:, -1], w)\n",
-        new="                ascent_loss, _, _ = sac_actor_loss(learner, transformer, w[:, 0], w)\n",
+        old="ascent_loss, _ = sac_actor_loss(learner, transformer, w[:, -1], w)",
+        new="ascent_loss, _ = sac_actor_loss(learner, transformer, w[:, 0], w)",
         tests=(SAC_UPDATES + "test_bc_round_ascent_step_is_the_plain_sac_actor_loss_on_the_windows_last_observation",),
         scripts=("sac_accel_state",),
     ),
@@ -1402,16 +1383,16 @@ MUTATIONS = [
     Mutation(
         "M146",
         "transformer reads only the newest observation",
-        old="        x = self.embed(windows) + self.pos_embed\n",
-        new="        x = self.embed(windows[:, -1:].expand_as(windows)) + self.pos_embed\n",
+        old="self.embed(windows) + self.pos_embed",
+        new="self.embed(windows[:, -1:].expand_as(windows)) + self.pos_embed",
         tests=(SAC_UPDATES + "test_transformer_output_depends_on_the_newest_and_the_oldest_slot",),
         scripts=("sac_accel_state",),
     ),
     Mutation(
         "M147",
         "transformer drops the newest observation (window shifted)",
-        old="        x = self.embed(windows) + self.pos_embed\n",
-        new="        x = self.embed(torch.cat([windows[:, :1], windows[:, :-1]], 1)) + self.pos_embed\n",
+        old="self.embed(windows) + self.pos_embed",
+        new="self.embed(torch.cat([windows[:, :1], windows[:, :-1]], 1)) + self.pos_embed",
         tests=(SAC_UPDATES + "test_transformer_output_depends_on_the_newest_and_the_oldest_slot",),
         scripts=("sac_accel_state",),
     ),
@@ -1442,16 +1423,16 @@ MUTATIONS = [
     Mutation(
         "M151",
         "stage 2 actor step on w_{t+1} instead of w_t",
-        old="                                batch,\n                                batch.windows,\n",
-        new="                                batch,\n                                batch.next_windows,\n",
+        old="sac_actor_update(learner, transformer, optimizer, batch, batch.windows)",
+        new="sac_actor_update(learner, transformer, optimizer, batch, batch.next_windows)",
         tests=(SAC_UPDATES + "test_state_script_stage_loops_give_the_updates_o_t1_and_w_t1",),
         scripts=("sac_accel_state",),
     ),
     Mutation(
         "M152",
         "target entropy +|A|",
-        old="        self.target_entropy = -float(act_dim)\n",
-        new="        self.target_entropy = float(act_dim)\n",
+        old="        self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)\n",
+        new="        self.temperature, self.target_entropy = Temperature().to(device), float(act_dim)\n",
         tests=(SAC_UPDATES + "test_actor_update_matches_the_plain_actor_and_temperature_losses",),
         scripts=("sac_accel_state", "sac_accel_rgb"),
     ),
@@ -1515,8 +1496,9 @@ MUTATIONS = [
     Mutation(
         "M160",
         "RGB stage 2 never soft-updates the critic targets",
-        old="                        learner.transformer.eval()\n                soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n",
-        new="                        learner.transformer.eval()\n",
+        old="                        transformer.eval()\n"
+        "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n",
+        new="                        transformer.eval()\n",
         tests=(RGB + "test_every_critic_target_moves_by_tau_per_update_in_the_rgb_run",),
         scripts=RGB_ONLY,
     ),
@@ -1531,48 +1513,48 @@ MUTATIONS = [
     Mutation(
         "M162",
         "an RGB resume ignores the saved replay buffer",
-        old='                rb.load_state_dict(saved["replay"])\n                loaded = True',
-        new="                loaded = False",
+        old='            return load_buffer(rb, saved["replay"])\n',
+        new="            pass\n",
         tests=(RGB + "test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
         scripts=RGB_ONLY,
     ),
     Mutation(
         "M163",
         "the RGB from-scratch baseline allocates a stage-1 buffer",
-        old="    if mid_stage or (checkpoint is None and not run.stage1_done):",
-        new="    if mid_stage or checkpoint is None:",
+        old="        rb = None if run.stage1_done else stage1_buffer()\n",
+        new="        rb = stage1_buffer()\n",
         tests=(RGB + "test_transformer_from_scratch_allocates_only_the_stage2_buffer",),
         scripts=RGB_ONLY,
     ),
     Mutation(
         "M164",
         "the RGB from-scratch transformer trains at stage2_actor_lr",
-        old="    from_scratch = run.global_step == 0",
-        new="    from_scratch = False",
+        old="    learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))\n",
+        new="    learner.hand_over(stage2_actor_lr(args, from_scratch=False))\n",
         tests=(RGB + "test_transformer_from_scratch_allocates_only_the_stage2_buffer",),
         scripts=RGB_ONLY,
     ),
     Mutation(
         "M165",
         "RGB stage 2 from a stage-1 checkpoint allocates an empty stage-1-size buffer instead of reading the carry",
-        old="    if mid_stage or (checkpoint is None and not run.stage1_done):",
-        new="    if mid_stage or checkpoint is not None or not run.stage1_done:",
+        old='        return load_buffer(stage1_buffer(len(source["actions"])), source) if args.stage2_carry_transitions else None\n',
+        new="        return stage1_buffer() if args.stage2_carry_transitions else None\n",
         tests=(RGB + "test_stage2_from_a_mid_episode_stage1_checkpoint_pairs_no_frame_with_another_episode",),
         scripts=RGB_ONLY,
     ),
     Mutation(
         "M166",
         "RGB --bc-state-noise labels the un-noised window",
-        old="s.trajectories.add(noised, torch.cat(learner.actor(learner.encode(noised[:, -1])), 1))",
-        new="s.trajectories.add(noised, torch.cat(learner.actor(learner.encode(windows[:, -1])), 1))",
+        old="trajectories.add(noised, torch.cat(learner.actor(learner.encode(noised[:, -1])), 1))",
+        new="trajectories.add(noised, torch.cat(learner.actor(learner.encode(windows[:, -1])), 1))",
         tests=(RGB + "test_bc_state_noise_noises_only_the_states_of_pushed_windows_and_ascent_steps",),
         scripts=RGB_ONLY,
     ),
     Mutation(
         "M167",
         "RGB write_checkpoint saves a poisoned state",
-        old="    s.monitor.check()  # never save a poisoned state",
-        new="    pass  # never save a poisoned state",
+        old="    learner.monitor.check()  # never save a poisoned state\n",
+        new="    pass  # never save a poisoned state\n",
         tests=(RGB + "test_non_finite_loss_stops_the_rgb_run_without_saving_the_poisoned_state",),
         scripts=RGB_ONLY,
     ),
@@ -1582,7 +1564,7 @@ MUTATIONS = [
         "a copy of a shared block neither marked shared nor marked as the script's own",
         old="# own version: ManiSkill with a camera, observations as Obs\n",
         new="",
-        tests=("tests/test_shared_blocks.py::test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own",),
+        tests=(SHARED + "test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own",),
         scripts=RGB_ONLY,
     ),
     Mutation(
@@ -1590,7 +1572,7 @@ MUTATIONS = [
         "a block marked shared in the two SAC scripts drifts in one of them",
         old="    return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)\n",
         new="    return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1.0)\n",
-        tests=("tests/test_shared_blocks.py::test_shared_blocks_are_identical_in_every_script",),
+        tests=(SHARED + "test_shared_blocks_are_identical_in_every_script",),
         scripts=("sac_accel_state",),
     ),
 ]
