@@ -923,9 +923,7 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
     if p is not None and len(transformer_evals) > p:  # Keras EarlyStopping's rule: equal to the best is no gain
         best_before = max(transformer_evals[:-p])
         if max(transformer_evals[-p:]) <= best_before + args.switch_min_delta:
-            return (
-                f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"
-            )
+            return f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"  # fmt: skip
     return None
 
 
@@ -1165,11 +1163,9 @@ def train(argv: list[str]) -> None:
                     save("stage1")
             else:
                 run.stage1_done = True
-                reason = (
-                    "stage 1 skipped (--stage1-steps 0)"
-                    if run.global_step == 0
-                    else "stage 2 started from a stage-1 checkpoint"
-                )
+                reason = "stage 1 skipped (--stage1-steps 0)"
+                if run.global_step > 0:
+                    reason = "stage 2 started from a stage-1 checkpoint"
             if args.stage2_steps > 0:
                 rb = hand_over(args, learner, rb, run, log, stage2_buffer, reason)
                 if at_switch and run.global_step > 0:

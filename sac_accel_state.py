@@ -305,10 +305,8 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(obs_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
-            nn.Linear(hidden_dim, 2 * act_dim),
-        )  # fmt: skip
+        self.net = nn.Sequential(nn.Linear(obs_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+                                 nn.Linear(hidden_dim, 2 * act_dim))  # fmt: skip
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return gaussian_head(self.net(obs))
@@ -401,9 +399,8 @@ class Learner:
         # actors, so no target transformer either.
         self.actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = critic(), critic(), critic(), critic()
-        self.transformer = TransformerActor(
-            obs_dim, 2 * act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout
-        ).to(device)
+        C, d, layers, heads, ff, dropout = args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout
+        self.transformer = TransformerActor(obs_dim, 2 * act_dim, C, d, layers, heads, ff, dropout).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:
             target.load_state_dict(online.state_dict())
@@ -525,10 +522,8 @@ class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, num_envs: int, device: torch.device):
         self.num_envs, self.device = num_envs, device
         self.capacity = math.ceil(capacity / num_envs) * num_envs
-        self.obs, self.next_obs = (
-            torch.zeros(self.capacity, obs_dim, device=device),
-            torch.zeros(self.capacity, obs_dim, device=device),
-        )
+        self.obs = torch.zeros(self.capacity, obs_dim, device=device)
+        self.next_obs = torch.zeros(self.capacity, obs_dim, device=device)
         self.actions = torch.zeros(self.capacity, act_dim, device=device)
         self.rewards, self.terminations = torch.zeros(self.capacity, device=device), torch.zeros(self.capacity, device=device)
         self.episode_ids = torch.full((self.capacity,), -1, dtype=torch.long, device=device)
@@ -548,9 +543,8 @@ class ReplayBuffer:
         """Slot indices [B, C] of the windows ending at slots idx (oldest first)."""
         back = torch.arange(context_len - 1, -1, -1, device=self.device)  # C-1, ..., 0
         candidates = (idx[:, None] - back * self.num_envs) % self.capacity
-        valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (
-            self.episode_steps[candidates] == self.episode_steps[idx, None] - back
-        )
+        same_episode = self.episode_ids[candidates] == self.episode_ids[idx, None]
+        valid = same_episode & (self.episode_steps[candidates] == self.episode_steps[idx, None] - back)
         reach = valid.flip(1).long().cumprod(1).sum(1) - 1  # steps back available contiguously from the newest
         return (idx[:, None] - torch.minimum(back[None], reach[:, None]) * self.num_envs) % self.capacity
 
@@ -709,9 +703,7 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
     if p is not None and len(transformer_evals) > p:  # Keras EarlyStopping's rule: equal to the best is no gain
         best_before = max(transformer_evals[:-p])
         if max(transformer_evals[-p:]) <= best_before + args.switch_min_delta:
-            return (
-                f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"
-            )
+            return f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"  # fmt: skip
     return None
 
 
@@ -947,11 +939,9 @@ def train(argv: list[str]) -> None:
                     save("stage1")
             else:
                 run.stage1_done = True
-                reason = (
-                    "stage 1 skipped (--stage1-steps 0)"
-                    if run.global_step == 0
-                    else "stage 2 started from a stage-1 checkpoint"
-                )
+                reason = "stage 1 skipped (--stage1-steps 0)"
+                if run.global_step > 0:
+                    reason = "stage 2 started from a stage-1 checkpoint"
             if args.stage2_steps > 0:
                 rb = hand_over(args, learner, rb, run, log, stage2_buffer, reason)
                 if at_switch and run.global_step > 0:

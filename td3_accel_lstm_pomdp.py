@@ -273,27 +273,6 @@ class PomdpObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
         return observation[self.indices]
 
 
-def pomdp_indices(env_id: str, keep: str, obs_indices: Optional[str], n: int) -> tuple[int, ...]:
-    """The entries of an n-entry observation the policies see: --obs-indices, else POMDP_LAYOUTS' velocities or
-    positions, else (--pomdp-keep all) every entry."""
-    layout = POMDP_LAYOUTS.get(env_id)
-    if obs_indices is not None:
-        kept = parse_obs_indices(obs_indices)
-    elif keep == "all":
-        kept = tuple(range(n))
-    elif layout is None:
-        raise UsageError(f"no POMDP index table entry for {env_id} (the table has {', '.join(POMDP_LAYOUTS)}): choose "
-                         "the kept entries with --obs-indices (such as 3,4,5) or pass --pomdp-keep all")  # fmt: skip
-    elif n != layout[0]:
-        raise UsageError(f"{env_id} has {n} observation entries, the POMDP table expects {layout[0]} (not gymnasium's "
-                         "default layout): choose the kept entries with --obs-indices")  # fmt: skip
-    else:
-        kept = tuple(layout[2] if keep == "velocities" else layout[1])
-    if outside := [i for i in kept if not 0 <= i < n]:
-        raise UsageError(f"--obs-indices {outside[0]} is out of range: {env_id} has {n} entries (0-{n - 1})")
-    return kept
-
-
 # ---- Networks --------------------------------------------------------------------------------------------------------
 def window_lstm(obs_dim: int, hidden_dim: int, num_layers: int, dropout: float) -> nn.LSTM:
     """nn.LSTM (cuDNN's fused kernel on a GPU) over a window [B, C, obs_dim], from zero state at every call (no hidden
@@ -322,10 +301,8 @@ class QNetwork(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int, dropout: float):
         super().__init__()
         self.lstm = window_lstm(obs_dim, hidden_dim, num_layers, dropout)
-        self.net = nn.Sequential(
-            nn.Linear(hidden_dim + act_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
-            nn.Linear(hidden_dim, 1),
-        )  # fmt: skip
+        self.net = nn.Sequential(nn.Linear(hidden_dim + act_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
+                                 nn.ReLU(), nn.Linear(hidden_dim, 1))  # fmt: skip
 
     def features(self, windows: torch.Tensor) -> torch.Tensor:
         if windows.dim() != 3:  # a batch of observations would pass as one window: a critic of o_t alone
@@ -401,19 +378,23 @@ class Learner:
             return Actor(obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout).to(device)
 
         def transformer():
-            return TransformerActor(
-                obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout
-            ).to(device)
+            C, d, layers, heads, ff, dropout = (
+                args.context_len,
+                args.d_model,
+                args.n_layers,
+                args.n_heads,
+                args.d_ff,
+                args.dropout,
+            )
+            return TransformerActor(obs_dim, act_dim, C, d, layers, heads, ff, dropout).to(device)
 
         # Alg. 1, lines 1-2: the LSTM accelerator's actor and twin critics, the transformer, all with targets.
         self.actor, self.actor_target = actor(), actor()
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = critic(), critic(), critic(), critic()
         self.transformer, self.transformer_target = transformer(), transformer()
-        for target, online in [(self.actor_target, self.actor), (self.qf1_target, self.qf1), (self.qf2_target, self.qf2),
-                               (self.transformer_target, self.transformer)]:  # fmt: skip
-            target.load_state_dict(online.state_dict())
-            target.requires_grad_(False)
-            target.eval()
+        for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
+            getattr(self, f"{name}_target").load_state_dict(getattr(self, name).state_dict())
+            getattr(self, f"{name}_target").requires_grad_(False).eval()
         # Dropout only inside updates: the actors act in eval mode, the targets always are. The critics are used only
         # inside updates and stay in train mode (cuDNN's LSTM backward needs it, also through Q1).
         self.actor.eval()
@@ -538,10 +519,8 @@ class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, num_envs: int, device: torch.device):
         self.num_envs, self.device = num_envs, device
         self.capacity = math.ceil(capacity / num_envs) * num_envs
-        self.obs, self.next_obs = (
-            torch.zeros(self.capacity, obs_dim, device=device),
-            torch.zeros(self.capacity, obs_dim, device=device),
-        )
+        self.obs = torch.zeros(self.capacity, obs_dim, device=device)
+        self.next_obs = torch.zeros(self.capacity, obs_dim, device=device)
         self.actions = torch.zeros(self.capacity, act_dim, device=device)
         self.rewards, self.terminations = torch.zeros(self.capacity, device=device), torch.zeros(self.capacity, device=device)
         self.episode_ids = torch.full((self.capacity,), -1, dtype=torch.long, device=device)
@@ -561,9 +540,8 @@ class ReplayBuffer:
         """Slot indices [B, C] of the windows ending at slots idx (oldest first)."""
         back = torch.arange(context_len - 1, -1, -1, device=self.device)  # C-1, ..., 0
         candidates = (idx[:, None] - back * self.num_envs) % self.capacity
-        valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (
-            self.episode_steps[candidates] == self.episode_steps[idx, None] - back
-        )
+        same_episode = self.episode_ids[candidates] == self.episode_ids[idx, None]
+        valid = same_episode & (self.episode_steps[candidates] == self.episode_steps[idx, None] - back)
         reach = valid.flip(1).long().cumprod(1).sum(1) - 1  # steps back available contiguously from the newest
         return (idx[:, None] - torch.minimum(back[None], reach[:, None]) * self.num_envs) % self.capacity
 
@@ -710,9 +688,7 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
     if p is not None and len(transformer_evals) > p:  # Keras EarlyStopping's rule: equal to the best is no gain
         best_before = max(transformer_evals[:-p])
         if max(transformer_evals[-p:]) <= best_before + args.switch_min_delta:
-            return (
-                f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"
-            )
+            return f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"  # fmt: skip
     return None
 
 
@@ -961,11 +937,9 @@ def train(argv: list[str]) -> None:
                     save("stage1")
             else:
                 run.stage1_done = True
-                reason = (
-                    "stage 1 skipped (--stage1-steps 0)"
-                    if run.global_step == 0
-                    else "stage 2 started from a stage-1 checkpoint"
-                )
+                reason = "stage 1 skipped (--stage1-steps 0)"
+                if run.global_step > 0:
+                    reason = "stage 2 started from a stage-1 checkpoint"
             if args.stage2_steps > 0:
                 rb = hand_over(args, learner, rb, run, log, stage2_buffer, reason)
                 if at_switch and run.global_step > 0:
@@ -1202,6 +1176,27 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
         ),
         (a.lstm_dropout < 1, f"--lstm-dropout must be in [0, 1) (got {a.lstm_dropout})"),
     ]
+
+
+def pomdp_indices(env_id: str, keep: str, obs_indices: Optional[str], n: int) -> tuple[int, ...]:
+    """The entries of an n-entry observation the policies see: --obs-indices, else POMDP_LAYOUTS' velocities or
+    positions, else (--pomdp-keep all) every entry."""
+    layout = POMDP_LAYOUTS.get(env_id)
+    if obs_indices is not None:
+        kept = parse_obs_indices(obs_indices)
+    elif keep == "all":
+        kept = tuple(range(n))
+    elif layout is None:
+        raise UsageError(f"no POMDP index table entry for {env_id} (the table has {', '.join(POMDP_LAYOUTS)}): choose "
+                         "the kept entries with --obs-indices (such as 3,4,5) or pass --pomdp-keep all")  # fmt: skip
+    elif n != layout[0]:
+        raise UsageError(f"{env_id} has {n} observation entries, the POMDP table expects {layout[0]} (not gymnasium's "
+                         "default layout): choose the kept entries with --obs-indices")  # fmt: skip
+    else:
+        kept = tuple(layout[2] if keep == "velocities" else layout[1])
+    if outside := [i for i in kept if not 0 <= i < n]:
+        raise UsageError(f"--obs-indices {outside[0]} is out of range: {env_id} has {n} entries (0-{n - 1})")
+    return kept
 
 
 def parse_obs_indices(text: str) -> tuple[int, ...]:

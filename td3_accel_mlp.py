@@ -508,10 +508,8 @@ class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, num_envs: int, device: torch.device):
         self.num_envs, self.device = num_envs, device
         self.capacity = math.ceil(capacity / num_envs) * num_envs
-        self.obs, self.next_obs = (
-            torch.zeros(self.capacity, obs_dim, device=device),
-            torch.zeros(self.capacity, obs_dim, device=device),
-        )
+        self.obs = torch.zeros(self.capacity, obs_dim, device=device)
+        self.next_obs = torch.zeros(self.capacity, obs_dim, device=device)
         self.actions = torch.zeros(self.capacity, act_dim, device=device)
         self.rewards, self.terminations = torch.zeros(self.capacity, device=device), torch.zeros(self.capacity, device=device)
         self.episode_ids = torch.full((self.capacity,), -1, dtype=torch.long, device=device)
@@ -531,9 +529,8 @@ class ReplayBuffer:
         """Slot indices [B, C] of the windows ending at slots idx (oldest first)."""
         back = torch.arange(context_len - 1, -1, -1, device=self.device)  # C-1, ..., 0
         candidates = (idx[:, None] - back * self.num_envs) % self.capacity
-        valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (
-            self.episode_steps[candidates] == self.episode_steps[idx, None] - back
-        )
+        same_episode = self.episode_ids[candidates] == self.episode_ids[idx, None]
+        valid = same_episode & (self.episode_steps[candidates] == self.episode_steps[idx, None] - back)
         reach = valid.flip(1).long().cumprod(1).sum(1) - 1  # steps back available contiguously from the newest
         return (idx[:, None] - torch.minimum(back[None], reach[:, None]) * self.num_envs) % self.capacity
 
@@ -669,9 +666,7 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
     if p is not None and len(transformer_evals) > p:  # Keras EarlyStopping's rule: equal to the best is no gain
         best_before = max(transformer_evals[:-p])
         if max(transformer_evals[-p:]) <= best_before + args.switch_min_delta:
-            return (
-                f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"
-            )
+            return f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"  # fmt: skip
     return None
 
 
@@ -906,11 +901,9 @@ def train(argv: list[str]) -> None:
                     save("stage1")
             else:
                 run.stage1_done = True
-                reason = (
-                    "stage 1 skipped (--stage1-steps 0)"
-                    if run.global_step == 0
-                    else "stage 2 started from a stage-1 checkpoint"
-                )
+                reason = "stage 1 skipped (--stage1-steps 0)"
+                if run.global_step > 0:
+                    reason = "stage 2 started from a stage-1 checkpoint"
             if args.stage2_steps > 0:
                 rb = hand_over(args, learner, rb, run, log, stage2_buffer, reason)
                 if at_switch and run.global_step > 0:

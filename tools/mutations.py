@@ -218,9 +218,7 @@ MUTATIONS = [
     Mutation(
         "M13",
         "windows cross episodes (window_slots drops its episode check)",
-        old="        valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (\n"
-        "            self.episode_steps[candidates] == self.episode_steps[idx, None] - back\n"
-        "        )",
+        old="        valid = same_episode & (self.episode_steps[candidates] == self.episode_steps[idx, None] - back)",
         new="        valid = torch.ones_like(candidates, dtype=torch.bool)",
         tests=(
             BUFFERS + "test_replay_windows_never_cross_episodes_and_pad_at_start",
@@ -389,8 +387,8 @@ MUTATIONS = [
     Mutation(
         "M31",
         "window_slots checks the step in the episode but not the episode id",
-        old="valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (",
-        new="valid = torch.ones_like(candidates, dtype=torch.bool) & (",
+        old="same_episode = self.episode_ids[candidates] == self.episode_ids[idx, None]",
+        new="same_episode = torch.ones_like(candidates, dtype=torch.bool)",
         tests=(
             BUFFERS + "test_replay_wraparound_never_joins_episodes_whose_steps_line_up",
             BUFFERS + "test_replay_wraparound_with_several_envs_keeps_episode_ids",
@@ -548,9 +546,7 @@ MUTATIONS = [
     Mutation(
         "M51",
         "frame windows cross episodes (window_slots drops its episode check)",
-        old="        valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (\n"
-        "            self.episode_steps[candidates] == self.episode_steps[idx, None] - back\n"
-        "        )",
+        old="        valid = same_episode & (self.episode_steps[candidates] == self.episode_steps[idx, None] - back)",
         new="        valid = torch.ones_like(candidates, dtype=torch.bool)",
         tests=(RGB + "test_frame_windows_never_cross_episodes_and_next_window_is_shifted",),
         scripts=RGB_ONLY,
