@@ -700,9 +700,8 @@ class ReplayBuffer:
         """Slot indices [B, C] of the windows ending at slots idx (oldest first)."""
         back = torch.arange(context_len - 1, -1, -1, device=self.storage)  # C-1, ..., 0
         candidates = (idx[:, None] - back * self.num_envs) % self.capacity
-        valid = (self.episode_ids[candidates] == self.episode_ids[idx, None]) & (
-            self.episode_steps[candidates] == self.episode_steps[idx, None] - back
-        )
+        same_episode = self.episode_ids[candidates] == self.episode_ids[idx, None]
+        valid = same_episode & (self.episode_steps[candidates] == self.episode_steps[idx, None] - back)
         # Steps back that are available contiguously: count valid slots from the newest one.
         reach = valid.flip(1).long().cumprod(1).sum(1) - 1
         offsets = torch.minimum(back[None], reach[:, None])
