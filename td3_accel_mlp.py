@@ -558,6 +558,7 @@ class ReplayBuffer:
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
 def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, next_actor_input: torch.Tensor, args: Args):
+    # Alg. 1 lines 10-13 / Alg. 2 lines 5-8: clipped double-Q target with policy smoothing.
     with torch.no_grad():
         noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
         next_actions = (target_actor(next_actor_input) + noise).clamp(-1, 1)
@@ -574,6 +575,7 @@ def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, n
 
 
 def td3_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch, actor_input: torch.Tensor) -> dict:
+    # Alg. 1 lines 17-18 / Alg. 2 lines 10-11: deterministic policy gradient through Q1.
     actor_loss = -learner.qf1(batch.obs, actor(actor_input)).mean()
     learner.monitor.watch("actor_loss", actor_loss)
     optimizer.zero_grad()
