@@ -11,7 +11,7 @@ each repetition, so that the noise of shared cores hits all of them alike.
                                   # td3_accel_lstm_pomdp.py against bare LSTM TD3 (LSTMs are slow on CPU)
     ACCEL_SCRIPT=/path/to/td3_accel_mlp.py python benchmarks/sps.py   # measure another copy
     python benchmarks/sps.py --stage2-from runs/RUN/checkpoints/final.pt  # stage 2 from a stage-1 checkpoint:
-                                  # plain, with the BC anchor, and (with --carry N) N carried stage-1 transitions
+                                  # plain, and (with --carry N) with N carried stage-1 transitions
 
 Measured (docs/speed.md) with OMP_NUM_THREADS=1 taskset -c 1 on the 2-core CI machine.
 """
@@ -390,8 +390,8 @@ def accel_cmd(steps: int, stage: int, bc_epochs: int, algo: str = "td3") -> list
 
 
 def resumed_stage2_cmd(steps: int, checkpoint: str, flags: list[str], algo: str = "td3") -> list[str]:
-    """Stage 2 after a real hand-over, from a stage-1 checkpoint (the BC anchor needs the accelerator, the carry
-    the checkpoint's buffer), with the variant's flags. No warm-up: the pretrained transformer updates from its
+    """Stage 2 after a real hand-over, from a stage-1 checkpoint (the carry needs the checkpoint's buffer), with the
+    variant's flags. No warm-up: the pretrained transformer updates from its
     first batch."""
     cmd = [sys.executable, script_of(algo), "--checkpoint", os.path.abspath(checkpoint), "--stage2-steps", str(steps),
            "--eval-frequency", "1000000000", "--dense-eval-steps", "0", "--checkpoint-frequency", "1000000000",
@@ -416,7 +416,7 @@ def main():
     p.add_argument("--no-default-bc", action="store_true", help="skip stage 1 with the default BC budget: its rounds "
                    "come every 1000 steps, so lengths less than 1000 apart cannot measure them (the LSTM's)")  # fmt: skip
     p.add_argument("--stage2-from", metavar="CHECKPOINT", help="only: stage 2 from this stage-1 checkpoint with an "
-                   "empty buffer, plain and with the BC anchor acting throughout (--stage2-anchor-steps)")  # fmt: skip
+                   "empty buffer")  # fmt: skip
     p.add_argument("--carry", type=int, default=0, metavar="N", help="with --stage2-from (a checkpoint written with "
                    "--save-buffers): also stage 2 with --stage2-carry-transitions N")  # fmt: skip
     a = p.parse_args()
@@ -439,10 +439,7 @@ def main():
         del configs["stage 1, default BC (20)"]
     if a.stage2_from:
         empty = ["--stage2-carry-transitions", "0"]
-        variants = {
-            "stage 2 after the switch": empty,
-            "stage 2 with the BC anchor": empty + ["--stage2-anchor-steps", "1000000000"],
-        }
+        variants = {"stage 2 after the switch": empty}
         if a.carry:
             variants[f"stage 2, {a.carry} carried"] = ["--stage2-carry-transitions", str(a.carry)]
         configs = {
