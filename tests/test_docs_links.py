@@ -16,7 +16,8 @@ LINK = re.compile(r"\]\(([^)\s]+)\)")
 
 
 def local_links(doc: str, root: str = REPO) -> list[str]:
-    text = open(os.path.join(root, doc), encoding="utf-8").read()
+    with open(os.path.join(root, doc), encoding="utf-8") as f:
+        text = f.read()
     targets = [m.group(1).split("#")[0] for m in LINK.finditer(text)]
     here = os.path.dirname(doc)
     return sorted(
