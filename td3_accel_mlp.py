@@ -907,7 +907,9 @@ def train(argv: list[str]) -> None:
                 if run.global_step > 0:
                     reason = "stage 2 started from a stage-1 checkpoint"
             if args.stage2_steps > 0:
-                rb = hand_over(args, learner, rb, run, log, stage2_buffer, reason)
+                stage1_rb, rb = (rb if args.stage2_carry_transitions else None), None  # no carry: freed before stage 2's
+                rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
+                del stage1_rb  # stage 2 holds one buffer
                 if at_switch and run.global_step > 0:
                     run_evaluation(args, learner, eval_envs, run, log, stage1=False)  # the transformer at the switch
         if run.stage == 2:

@@ -127,16 +127,18 @@ def test_carrying_more_than_the_stage2_buffer_holds_is_refused(script, spec, tmp
 def test_a_run_allocates_only_the_buffers_of_the_stages_it_runs(script, spec, tmp_path, monkeypatch):
     """From scratch: only the stage-2 buffer. Stage 2 from a stage-1 checkpoint: the carry's transitions as the
     checkpoint holds them, then the stage-2 buffer, never a stage-1-sized one. The hand-over frees the stage-1
-    buffer (nothing else holds it)."""
+    buffer (nothing else holds it), and with no carry before the stage-2 buffer exists."""
     if spec["gym_env"] is None:
         pytest.skip(f"{script.SCRIPT_NAME}: no gymnasium env (tests/test_rgb.py checks its buffers)")
     import gc
     import weakref
 
-    sizes, buffers = [], []
+    sizes, buffers, alive_before = [], [], []  # alive_before: did the first buffer live when the next one was made?
     original = script.ReplayBuffer.__init__
 
     def recording_init(self, capacity, *args, **kwargs):
+        gc.collect()
+        alive_before.append(bool(buffers) and buffers[0]() is not None)
         original(self, capacity, *args, **kwargs)
         sizes.append(capacity)
         buffers.append(weakref.ref(self))
@@ -146,7 +148,7 @@ def test_a_run_allocates_only_the_buffers_of_the_stages_it_runs(script, spec, tm
     (tmp_path / "scratch").mkdir()
     code, _ = run_script(script, [*base, "--stage1-steps", "0", "--stage2-steps", "100"], tmp_path / "scratch", monkeypatch)
     assert code == 0 and sizes == [500]
-    sizes.clear()
+    sizes.clear(), buffers.clear(), alive_before.clear()
     freed = Capture(monkeypatch, script, "run_stage2", lambda s: (gc.collect(), buffers[0]() is None)[1])
     (tmp_path / "two").mkdir()
     code, run_dir = run_script(
@@ -154,6 +156,13 @@ def test_a_run_allocates_only_the_buffers_of_the_stages_it_runs(script, spec, tm
     )
     assert code == 0 and sizes[0] == 3000 and sizes[-1] == 500
     assert freed.calls[-1], "the stage-1 buffer outlived the hand-over"
+    assert alive_before[-1], "the default carry copies from the stage-1 buffer into the stage-2 one"
+    sizes.clear(), buffers.clear(), alive_before.clear()
+    (tmp_path / "no_carry").mkdir()
+    code, _ = run_script(script, [*base, "--stage1-steps", "200", "--stage2-steps", "100", "--stage2-carry-transitions", "0"],
+                         tmp_path / "no_carry", monkeypatch)  # fmt: skip
+    assert code == 0 and sizes == [3000, 500]
+    assert not alive_before[-1], "with no carry the stage-1 buffer still lived when the stage-2 one was made"
     sizes.clear()
     (tmp_path / "from_stage1").mkdir()
     ck = os.path.join(run_dir, "checkpoints", "stage1.pt")
