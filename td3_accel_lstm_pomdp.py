@@ -145,8 +145,6 @@ class Args:
     were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2)"""
     stage2_learning_starts: int = 0
     """stage-2 env steps during which the pretrained transformer acts before any update"""
-    stage2_critic_warmup: int = 0
-    """stage-2 env steps after learning starts with critic updates only"""
 
     # evaluation and logging
     eval_frequency: int = 5_000
@@ -858,11 +856,10 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
                     learner, batch, learner.transformer_target, batch.next_windows, args
                 )
                 if run.update_count % args.policy_frequency == 0:
-                    if stage2_step >= args.stage2_learning_starts + args.stage2_critic_warmup:  # after the warm-up
-                        transformer.train()  # dropout in updates only
-                        latest.update(td3_actor_update(learner, transformer, optimizer, batch, batch.windows))
-                        transformer.eval()
-                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)
+                    transformer.train()  # dropout in updates only
+                    latest.update(td3_actor_update(learner, transformer, optimizer, batch, batch.windows))
+                    transformer.eval()
+                    soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)
                     soft_update(learner.critic_target_params, learner.critic_params, args.tau)
         log.losses(latest, step, run.stage)
 
@@ -988,12 +985,15 @@ def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):
 class Logger:
     """TensorBoard scalars and the progress lines. SPS counts training env steps per second, evaluations excluded."""
 
+    EVAL_TAGS = {"return": "_return", "success_once": "_success", "success_at_end": "_success_at_end"}  # eval/<policy><tag>
+
     def __init__(self, run_dir: str, args: Args, step: int):
         from torch.utils.tensorboard import SummaryWriter
 
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
-        table = "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        self.writer.add_text(
+            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+        )
         self.time, self.step, self.excluded, self.sps = time.time(), step, 0.0, float("nan")
 
     def scalars(self, values: dict, step: int, prefix: str = "") -> None:
@@ -1016,13 +1016,9 @@ class Logger:
 
     def evaluation(self, results: dict, run: RunState, seconds: float) -> None:
         parts = [f"step {run.global_step:>8}", f"stage {run.stage}", f"SPS {self.sps:6.1f}".replace("   nan", "     -")]
-        for name, stats in results.items():
-            self.scalars({f"{name}_return": stats["return"]}, run.global_step, "eval/")
-            parts.append(f"{name} {stats['return']:9.2f}")
-            if "success_once" in stats:
-                success = {f"{name}_success": stats["success_once"], f"{name}_success_at_end": stats["success_at_end"]}
-                self.scalars(success, run.global_step, "eval/")
-                parts[-1] += f" (success {stats['success_once']:.2f})"
+        for name, s in results.items():
+            self.scalars({f"{name}{tag}": s[k] for k, tag in self.EVAL_TAGS.items() if k in s}, run.global_step, "eval/")
+            parts.append(f"{name} {s['return']:9.2f}" + (f" (success {s['success_once']:.2f})" if "success_once" in s else ""))
         print(" | ".join(parts), flush=True)
         self.excluded += seconds
 
@@ -1255,17 +1251,15 @@ def start(argv: list[str]):
 def plan_line(args: Args) -> str:
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
-    stage1 = (
-        f"stage 1: {args.stage1_steps} steps, {bc}"
-        if args.stage1_steps
-        else "stage 1: none (the transformer learns from scratch)"
+    line = "stage 1: " + (
+        f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
     )
     if args.stage2_steps == 0:
-        return stage1 + "; stage 2: none (the accelerator alone)"
-    carry = f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if args.stage1_steps else ""
-    return (f"{stage1}; stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr "
-            f"{stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, learning starts {args.stage2_learning_starts}, "
-            f"critic warm-up {args.stage2_critic_warmup}" + (carry if args.stage2_carry_transitions else ""))  # fmt: skip
+        return line + "; stage 2: none (the accelerator alone)"
+    line += f"; stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr "
+    line += f"{stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, learning starts {args.stage2_learning_starts}"
+    carry = args.stage1_steps and args.stage2_carry_transitions
+    return line + (f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if carry else "")
 
 
 # shared: keep identical across scripts
@@ -1357,13 +1351,11 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     checkpoint without the buffer keeps the newest transitions the carry needs, so stage 2 can start from it."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
-    rng = {
-        "torch": torch.get_rng_state(),
-        **({"cuda": torch.cuda.get_rng_state()} if rollout.obs.device.type == "cuda" else {}),
-    }
-    learner_state = {
-        n: getattr(learner, n).state_dict() for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None
-    }
+    rng = {"torch": torch.get_rng_state()}
+    if rollout.obs.device.type == "cuda":
+        rng["cuda"] = torch.cuda.get_rng_state()
+    parts = [n for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None]
+    learner_state = {n: getattr(learner, n).state_dict() for n in parts}
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
                  rng=rng, derived=derived)  # fmt: skip
     note, carried_stage2 = "", run.stage == 2 and bool(run.switch_step) and args.stage2_carry_transitions > 0

@@ -148,9 +148,9 @@ MUTATIONS = [
     Mutation(
         "M5",
         "checkpoint omits the critic and actor optimizers",
-        old="for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None\n",
+        old="for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None]\n",
         new="for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None "
-        'and n not in ("q_optimizer", "actor_optimizer")\n',
+        'and n not in ("q_optimizer", "actor_optimizer")]\n',
         tests=(RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
     ),
     Mutation(
@@ -310,9 +310,9 @@ MUTATIONS = [
     Mutation(
         "M23",
         "transformer acts in train mode (dropout on) in stage 2",
-        old="                        transformer.eval()\n"
-        "                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
-        new="                        soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
+        old="                    transformer.eval()\n"
+        "                    soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
+        new="                    soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
         tests=(BUFFERS + "test_acting_labels_modes_and_noise",),
         scripts=TD3_ONLY,
     ),
@@ -404,11 +404,11 @@ MUTATIONS = [
                 "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n"
             ),
             (
-                "                        transformer.eval()\n"
+                "                    transformer.eval()\n"
                 "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n"
             ),
         ),
-        new=("batch, batch.obs))\n", "                        transformer.eval()\n"),
+        new=("batch, batch.obs))\n", "                    transformer.eval()\n"),
         tests=(HANDOVER + "test_every_target_network_moves_by_tau_per_update",),
         scripts=SAC_ONLY,
     ),
@@ -433,7 +433,7 @@ MUTATIONS = [
     Mutation(
         "M35",
         "SAC transformer acts in train mode (dropout on) in stage 2",
-        old="batch, batch.windows))\n                        transformer.eval()\n",
+        old="batch, batch.windows))\n                    transformer.eval()\n",
         new="batch, batch.windows))\n",
         tests=(BUFFERS + "test_acting_labels_modes_and_noise",),
         scripts=SAC_ONLY,
@@ -617,8 +617,8 @@ MUTATIONS = [
     Mutation(
         "M60",
         "the start line claims a carry for the transformer trained from scratch",
-        old='carry = f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if args.stage1_steps else ""\n',
-        new='carry = f", carries up to {args.stage2_carry_transitions} stage-1 transitions"\n',
+        old="carry = args.stage1_steps and args.stage2_carry_transitions\n",
+        new="carry = args.stage2_carry_transitions\n",
         tests=(CLI + "test_the_start_line_names_a_baseline_instead_of_its_unused_settings",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
     ),
@@ -1492,9 +1492,9 @@ MUTATIONS = [
     Mutation(
         "M160",
         "RGB stage 2 never soft-updates the critic targets",
-        old="                        transformer.eval()\n"
+        old="                    transformer.eval()\n"
         "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n",
-        new="                        transformer.eval()\n",
+        new="                    transformer.eval()\n",
         tests=(RGB + "test_every_critic_target_moves_by_tau_per_update_in_the_rgb_run",),
         scripts=RGB_ONLY,
     ),
