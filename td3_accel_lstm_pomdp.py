@@ -197,14 +197,12 @@ class VecEnv:
     """td3_accel_mlp.py's vector env for gymnasium envs, actions in [-1, 1], tensors on `device`, each env wrapped by
     `wrap` (the POMDP mask). step() returns (next_obs, final_obs, reward, terminated, done, finished)."""
 
-    note = ""  # a start line about these envs: what the mask keeps
-
     def __init__(self, env_id: str, num_envs: int, device: torch.device, render=False, wrap: Callable = lambda env: env):
         self.family, self.num_envs, self.device = "gymnasium", num_envs, device
         self.envs = make_gymnasium_env(env_id, num_envs, render, wrap)
         low, high = check_spaces(env_id, self.envs.single_observation_space, self.envs.single_action_space)
         self.obs_dim, self.act_dim = self.envs.single_observation_space.shape[0], len(low)
-        self.act_low, self.act_half_range = low, (high - low) / 2
+        self.act_low, self.act_scale = low, (high - low) / 2
         self.returns, self.lengths = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
 
     def tensor(self, x) -> torch.Tensor:
@@ -217,7 +215,7 @@ class VecEnv:
     def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
         """actions in [-1, 1]; host_actions: the same actions already on the host (saves a transfer)."""
         host_actions = actions.cpu().numpy() if host_actions is None else host_actions
-        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (host_actions + 1) * self.act_half_range)
+        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (host_actions + 1) * self.act_scale)
         done, final_obs = terminated | truncated, np.array(obs, dtype=np.float32)
         for i in np.flatnonzero(done):
             final_obs[i] = info["final_obs"][i]
@@ -242,31 +240,16 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: C
         raise UsageError(f"cannot make env '{env_id}': {e}")
 
 
-# ---- Partial observability: which entries of the observation the policies see ----------------------------------------
-# env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs with their default
-# arguments, read off their sources (tests/test_lstm.py checks each against qpos and qvel): qpos without the root's x
-# (Ant: x and y), then qvel. Ant-v5 appends 78 contact forces (27-104): neither, so both masks drop them.
-POMDP_LAYOUTS = {
-    "HalfCheetah-v4": (17, range(0, 8), range(8, 17)),
-    "HalfCheetah-v5": (17, range(0, 8), range(8, 17)),
-    "Hopper-v4": (11, range(0, 5), range(5, 11)),
-    "Hopper-v5": (11, range(0, 5), range(5, 11)),
-    "Walker2d-v4": (17, range(0, 8), range(8, 17)),
-    "Walker2d-v5": (17, range(0, 8), range(8, 17)),
-    "Ant-v4": (27, range(0, 13), range(13, 27)),
-    "Ant-v5": (105, range(0, 13), range(13, 27)),
-}
-
-
+# ---- Partial observability: the policies see only some entries of each observation ----------------------------------
 class PomdpObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
-    """Keeps the observation entries `indices`, in that order, with the reduced Box space. Records its arguments, as
-    gymnasium's own wrappers do, so env.spec rebuilds the masked env."""
+    """Keeps the observation entries `indices` (pomdp_indices: by default the velocities of POMDP_LAYOUTS), in that
+    order, with the reduced Box space. Records its arguments, as gymnasium's own wrappers do, so env.spec rebuilds the
+    masked env."""
 
     def __init__(self, env: gym.Env, indices: tuple[int, ...]):
         gym.utils.RecordConstructorArgs.__init__(self, indices=tuple(int(i) for i in indices))
         gym.ObservationWrapper.__init__(self, env)
-        self.indices = np.asarray(indices, dtype=np.int64)
-        space = env.observation_space
+        self.indices, space = np.asarray(indices, dtype=np.int64), env.observation_space
         self.observation_space = gym.spaces.Box(space.low[self.indices], space.high[self.indices], dtype=space.dtype)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
@@ -378,15 +361,8 @@ class Learner:
             return Actor(obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout).to(device)
 
         def transformer():
-            C, d, layers, heads, ff, dropout = (
-                args.context_len,
-                args.d_model,
-                args.n_layers,
-                args.n_heads,
-                args.d_ff,
-                args.dropout,
-            )
-            return TransformerActor(obs_dim, act_dim, C, d, layers, heads, ff, dropout).to(device)
+            config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
+            return TransformerActor(obs_dim, act_dim, *config).to(device)
 
         # Alg. 1, lines 1-2: the LSTM accelerator's actor and twin critics, the transformer, all with targets.
         self.actor, self.actor_target = actor(), actor()
@@ -876,18 +852,9 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
 # ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
-    """Each env masked as it is made; the envs' note is the start line that says what the mask keeps."""
-
-    def mask(env: gym.Env) -> gym.Env:
-        if not all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
-            return env  # VecEnv refuses it, with the message every script gives
-        n = env.observation_space.shape[0]
-        return PomdpObservation(env, pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, n))
-
-    envs = VecEnv(args.env_id, num_envs, device, render, mask)
-    kept, n = envs.envs.envs[0].indices, envs.envs.envs[0].env.observation_space.shape[0]
-    source = "--obs-indices" if args.obs_indices is not None else f"--pomdp-keep {args.pomdp_keep}"
-    envs.note = f"  observation ({source}): entries {index_ranges(kept)} of {n}, size {n} -> {len(kept)}"
+    """Each env masked as it is made (pomdp_mask); the note is the start line that says what the mask keeps."""
+    envs = VecEnv(args.env_id, num_envs, device, render, lambda env: pomdp_mask(args, env))
+    envs.note = pomdp_note(args, envs.envs.envs[0])
     return envs
 
 
@@ -1171,16 +1138,24 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
     """This script's checks beyond validate's: (condition that must hold, the line that says why not)."""
     if a.env_id in POMDP_LAYOUTS:  # raises its own UsageError
         pomdp_indices(a.env_id, a.pomdp_keep, a.obs_indices, POMDP_LAYOUTS[a.env_id][0])
-    return [
-        (
-            env_family(a.env_id) == "gymnasium",
-            f"{a.env_id} is a ManiSkill id: {SCRIPT_NAME}.py runs gymnasium (MuJoCo) envs only",
-        ),
-        (a.lstm_dropout < 1, f"--lstm-dropout must be in [0, 1) (got {a.lstm_dropout})"),
-    ]
+    maniskill = f"{a.env_id} is a ManiSkill id: {SCRIPT_NAME}.py runs gymnasium (MuJoCo) envs only"
+    return [(env_family(a.env_id) == "gymnasium", maniskill),
+            (a.lstm_dropout < 1, f"--lstm-dropout must be in [0, 1) (got {a.lstm_dropout})")]  # fmt: skip
 
 
-def pomdp_indices(env_id: str, keep: str, obs_indices: Optional[str], n: int) -> tuple[int, ...]:
+# ---- The POMDP mask: which entries of the observation the policies see ------------------------------------------------
+# env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs with their default
+# arguments, read off their sources (tests/test_lstm.py checks each against qpos and qvel): qpos without the root's x
+# (Ant: x and y), then qvel. Ant-v5 appends 78 contact forces (27-104): neither, so both masks drop them.
+POMDP_LAYOUTS = {
+    "HalfCheetah-v4": (17, range(8), range(8, 17)), "HalfCheetah-v5": (17, range(8), range(8, 17)),
+    "Hopper-v4": (11, range(5), range(5, 11)), "Hopper-v5": (11, range(5), range(5, 11)),
+    "Walker2d-v4": (17, range(8), range(8, 17)), "Walker2d-v5": (17, range(8), range(8, 17)),
+    "Ant-v4": (27, range(13), range(13, 27)), "Ant-v5": (105, range(13), range(13, 27)),
+}  # fmt: skip
+
+
+def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tuple[int, ...]:
     """The entries of an n-entry observation the policies see: --obs-indices, else POMDP_LAYOUTS' velocities or
     positions, else (--pomdp-keep all) every entry."""
     layout = POMDP_LAYOUTS.get(env_id)
@@ -1214,14 +1189,24 @@ def parse_obs_indices(text: str) -> tuple[int, ...]:
 
 
 def index_ranges(indices) -> str:
-    """(8, 9, 10, 12) -> '8-10,12'"""
-    runs = []
-    for i in map(int, indices):
-        if runs and i == runs[-1][1] + 1:
-            runs[-1][1] = i
-        else:
-            runs.append([i, i])
-    return ",".join(f"{a}-{b}" if b > a else f"{a}" for a, b in runs)
+    """(8, 9, 10, 12) -> '8-10,12': a run of consecutive entries keeps index minus position constant."""
+    runs = [[i for _, i in run] for _, run in itertools.groupby(enumerate(indices), lambda p: p[1] - p[0])]
+    return ",".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in runs)
+
+
+def pomdp_mask(args: Args, env: gym.Env) -> gym.Env:
+    """One env wrapped by PomdpObservation; an env without Box spaces stays as it is, for VecEnv to refuse with the
+    message every script gives."""
+    if not all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
+        return env
+    return PomdpObservation(env, pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0]))
+
+
+def pomdp_note(args: Args, env: PomdpObservation) -> str:
+    """The start line that says what the mask keeps."""
+    kept, n = env.indices, env.env.observation_space.shape[0]
+    source = "--obs-indices" if args.obs_indices is not None else f"--pomdp-keep {args.pomdp_keep}"
+    return f"  observation ({source}): entries {index_ranges(kept)} of {n}, size {n} -> {len(kept)}"
 
 
 # shared: keep identical across scripts
