@@ -23,7 +23,6 @@ import math
 import os
 import signal
 import sys
-import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -1261,31 +1260,6 @@ def show_mujoco_warnings_once() -> None:
         import mujoco
 
         mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
-
-
-# shared: keep identical across scripts
-@contextlib.contextmanager
-def maniskill_errors(env_id: str):
-    """ManiSkill's failures as one UsageError line. Without a Vulkan device SAPIEN's renderer logs three lines (from
-    C++, to file descriptor 2) before it fails: they are held back, and replayed if the env is made."""
-    held, saved_stderr = tempfile.TemporaryFile(), os.dup(2)
-    sys.stderr.flush()
-    os.dup2(held.fileno(), 2)
-    try:
-        yield
-    except UsageError:
-        raise
-    except Exception as e:  # ManiSkill raises assorted types for bad controller names, missing Vulkan, ...
-        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
-            raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
-                             ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
-        raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
-    finally:
-        sys.stderr.flush()
-        os.dup2(saved_stderr, 2)
-        os.close(saved_stderr)
-    held.seek(0)
-    sys.stderr.write(held.read().decode(errors="replace"))
 
 
 # shared: keep identical across scripts
