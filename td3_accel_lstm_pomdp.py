@@ -54,9 +54,8 @@ class Args:
     env_id: str = "HalfCheetah-v4"
     """gymnasium id (MuJoCo, 'module:Env-v0', ...); ManiSkill ids are refused (no POMDP mask for them)"""
     pomdp_keep: Literal["velocities", "positions", "all"] = "velocities"
-    """which part of the observation the policies see, from POMDP_LAYOUTS (HalfCheetah, Hopper, Walker2d, Ant; v4
-    and v5); all: no mask"""
-    obs_indices: Optional[str] = None
+    """which observation entries the policies see, from POMDP_LAYOUTS (HalfCheetah, Hopper, Walker2d, Ant); all: no mask"""
+    obs_indices: str | None = None
     """comma-separated observation indices to keep, e.g. 3,4,5 (any gymnasium env; wins over --pomdp-keep)"""
     stage1_steps: int = 300_000
     """stage-1 budget in env steps; 0: the transformer from scratch"""
