@@ -1157,11 +1157,11 @@ def train(argv: list[str]) -> None:
                 reason = run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save)
                 if args.stage2_steps > 0:
                     save("stage1")
-            else:
+            else:  # --stage1-steps 0, or stage 2 from a stage-1 checkpoint
                 run.stage1_done = True
-                reason = "stage 1 skipped (--stage1-steps 0)"
-                if run.global_step > 0:
-                    reason = "stage 2 started from a stage-1 checkpoint"
+                reason = (
+                    "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
+                )
             if args.stage2_steps > 0:
                 stage1_rb, rb = (rb if args.stage2_carry_transitions else None), None  # no carry: freed before stage 2's
                 rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
@@ -1565,13 +1565,10 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
     if saved is not None and saved["stage"] == run.stage:
         if (slots := len(saved["replay"]["actions"])) == rb.capacity:
             return load_buffer(rb, saved["replay"])
-        print(
-            f"  warning: saved buffer holds {slots} slots, this one {rb.capacity} (buffer size changed): starting a fresh buffer"
-        )
+        print(f"  warning: saved buffer holds {slots} slots, this one {rb.capacity}: starting a fresh buffer")
     # Without the saved buffer, updates wait for more than a few hundred fresh transitions: they would overfit them.
-    batch_size, starts = (
-        (args.batch_size, args.learning_starts) if run.stage == 1 else (args.stage2_batch_size, args.stage2_learning_starts)
-    )
+    starts = args.learning_starts if run.stage == 1 else args.stage2_learning_starts
+    batch_size = args.batch_size if run.stage == 1 else args.stage2_batch_size
     rb.min_fill = min(rb.capacity, max(starts, 10 * batch_size))
     print(f"  warning: no saved replay buffer; updates resume once it holds {rb.min_fill} fresh transitions")
     return rb

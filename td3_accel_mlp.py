@@ -359,8 +359,6 @@ class Learner:
     OPTIMIZERS = ("actor_optimizer", "q_optimizer", "transformer_optimizer", "ascent_optimizer")
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
-        C, d, layers, heads, ff, dropout = args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout
-
         def critic():
             return QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
 
@@ -368,7 +366,8 @@ class Learner:
             return Actor(obs_dim, act_dim, args.hidden_dim).to(device)
 
         def transformer():
-            return TransformerActor(obs_dim, act_dim, C, d, layers, heads, ff, dropout).to(device)
+            config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
+            return TransformerActor(obs_dim, act_dim, *config).to(device)
 
         # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets.
         self.actor, self.actor_target = actor(), actor()
@@ -892,11 +891,11 @@ def train(argv: list[str]) -> None:
                 reason = run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save)
                 if args.stage2_steps > 0:
                     save("stage1")
-            else:
+            else:  # --stage1-steps 0, or stage 2 from a stage-1 checkpoint
                 run.stage1_done = True
-                reason = "stage 1 skipped (--stage1-steps 0)"
-                if run.global_step > 0:
-                    reason = "stage 2 started from a stage-1 checkpoint"
+                reason = (
+                    "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
+                )
             if args.stage2_steps > 0:
                 stage1_rb, rb = (rb if args.stage2_carry_transitions else None), None  # no carry: freed before stage 2's
                 rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
@@ -1308,13 +1307,10 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
     if saved is not None and saved["stage"] == run.stage:
         if (slots := len(saved["replay"]["actions"])) == rb.capacity:
             return load_buffer(rb, saved["replay"])
-        print(
-            f"  warning: saved buffer holds {slots} slots, this one {rb.capacity} (buffer size changed): starting a fresh buffer"
-        )
+        print(f"  warning: saved buffer holds {slots} slots, this one {rb.capacity}: starting a fresh buffer")
     # Without the saved buffer, updates wait for more than a few hundred fresh transitions: they would overfit them.
-    batch_size, starts = (
-        (args.batch_size, args.learning_starts) if run.stage == 1 else (args.stage2_batch_size, args.stage2_learning_starts)
-    )
+    starts = args.learning_starts if run.stage == 1 else args.stage2_learning_starts
+    batch_size = args.batch_size if run.stage == 1 else args.stage2_batch_size
     rb.min_fill = min(rb.capacity, max(starts, 10 * batch_size))
     print(f"  warning: no saved replay buffer; updates resume once it holds {rb.min_fill} fresh transitions")
     return rb
