@@ -182,44 +182,46 @@ class Args:
     """with --checkpoint: evaluate its policies on eval_episodes deterministic episodes; trains nothing"""
 
 
-# What an env family changes in Args where no flag is given (the paper's ManiSkill tables); ManiSkill on a CPU
-# simulates one env per instance. Gymnasium also takes num_eval_envs = eval_episodes (one env per episode).
 # What the device changes in Args where no flag is given: the paper's 50 GPU envs, or the one env per process of
 # ManiSkill's CPU simulation. utd stays 0.25 on a CPU: the same gradient steps per transition.
 FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
                    "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
 LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
-MIN_CAMERA_SIZE = 32  # the CNN pools by 16 below 128 pixels: smaller frames would leave it a 1x1 map or none
 
 
 # ---- Environments: ManiSkill with a camera, observations as (frame, state) on the training device --------------------
 @dataclass
 class Obs:
-    """Observations of a batch (or windows of them): the camera frames and the proprioceptive states.
-
-    Indexing applies to both over the leading dimensions, so obs[idx], windows[:, -1] and windows[:n] read as
-    they do on the state scripts' tensors.
-    """
+    """Observations of a batch (or windows of them): camera frames and proprioceptive states, indexed together over
+    the leading dimensions, so obs[idx], windows[:, -1] and windows[:n] read as on the state scripts' tensors."""
 
     rgb: torch.Tensor  # uint8 [..., H, W, 3], as ManiSkill renders it
     state: torch.Tensor  # float32 [..., state_dim]
 
+    def map(self, fn: Callable, *others: Obs) -> Obs:
+        """fn on the frames, then on the states (of this and the other Obs)."""
+        return Obs(fn(self.rgb, *(o.rgb for o in others)), fn(self.state, *(o.state for o in others)))
+
     def __getitem__(self, index) -> Obs:
-        return Obs(self.rgb[index], self.state[index])
+        return self.map(lambda x: x[index])
+
+    def to(self, device: torch.device) -> Obs:
+        return self.map(lambda x: x.to(device))
 
     @property
     def device(self) -> torch.device:
         return self.state.device
 
-    def to(self, device: torch.device) -> Obs:
-        return Obs(self.rgb.to(device), self.state.to(device))
+
+def where(done: torch.Tensor, a: Obs, b: Obs) -> Obs:
+    """a where done [N], else b: torch.where over the leading dimension."""
+    return a.map(lambda x, y: torch.where(done.reshape(-1, *[1] * (x.dim() - 1)), x, y), b)
 
 
 # own version: ManiSkill with a camera, observations as Obs
 class VecEnv:
-    """ManiSkill vector env with a camera, actions in [-1, 1], returning Obs on `device`. step() returns (next_obs,
-    final_obs, reward, terminated, done, finished) as the state scripts' VecEnv does. The frames never leave the
-    device: on a GPU no step copies an image to the host."""
+    """ManiSkill vector env with a camera, actions in [-1, 1], returning Obs on `device`; step() returns what the state
+    scripts' VecEnv does. The frames never leave the device: on a GPU no step copies an image to the host."""
 
     note = ""  # a start line about these envs, if any
 
@@ -228,19 +230,14 @@ class VecEnv:
         self.envs = make_maniskill_env(env_id, num_envs, control_mode, camera_size, device, render)
         spaces, act_space = self.envs.single_observation_space, self.envs.single_action_space
         if not isinstance(act_space, gym.spaces.Box):
-            raise UsageError(
-                f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one"
-            )
+            raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")  # fmt: skip
         self.frame_shape = tuple(spaces["rgb"].shape)  # (H, W, 3)
         self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
         from mani_skill.utils import gym_utils  # ignore_terminations: every episode lasts this long (sizes the buffer)
 
         self.episode_len = int(gym_utils.find_max_episode_steps_value(self.envs) or 1)
         low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
-        self.act_low, self.act_half_range = (
-            torch.as_tensor(low, device=device),
-            torch.as_tensor((high - low) / 2, device=device),
-        )
+        self.act_low, self.act_half_range = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
 
     def observation(self, obs: dict) -> Obs:
         return Obs(obs["rgb"].to(self.device), obs["state"].to(self.device, torch.float32))
@@ -254,9 +251,7 @@ class VecEnv:
         done, obs, finished = (terminated | truncated).to(self.device), self.observation(obs), []
         final_obs = obs
         if "final_info" in info:
-            final = self.observation(info["final_observation"])
-            rgb = torch.where(done[:, None, None, None], final.rgb, obs.rgb)
-            final_obs = Obs(rgb, torch.where(done[:, None], final.state, obs.state))
+            final_obs = where(done, self.observation(info["final_observation"]), obs)
             episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
             # Tasks without a success signal have no success_* entries: they are evaluated by return.
             stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
@@ -276,12 +271,10 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, camera_siz
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
     with maniskill_errors(env_id):
-        env = gym.make(
-            env_id, num_envs=num_envs, obs_mode="rgb", control_mode=control_mode,
-            sim_backend="physx_cuda" if device.type == "cuda" else "physx_cpu",
-            render_backend="gpu" if device.type == "cuda" else "cpu",  # the default asks for a CUDA renderer
-            render_mode="rgb_array" if render else None, sensor_configs=dict(width=camera_size, height=camera_size),
-        )  # fmt: skip
+        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
+        env = gym.make(env_id, num_envs=num_envs, obs_mode="rgb", control_mode=control_mode,
+                       sensor_configs=dict(width=camera_size, height=camera_size), render_backend="gpu" if cuda else "cpu",
+                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
         if len(env.unwrapped._sensors) != 1:
             env.close()
             raise UsageError(f"{env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
@@ -313,29 +306,19 @@ def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tens
 
 class Encoder(nn.Module):
     """CNN: frames uint8 [B, H, W, 3] -> features [B, features]. ManiSkill's SAC-RGBD baseline encoder: 3x3
-    convolutions of 16, 32, 64, 64 channels, each followed by max-pooling (by 2, 2, 2, 2; the first by 4 from 128
-    pixels, as the baseline does, so 64x64 and 128x128 frames both end on a 4x4x64 map), a 1x1 convolution, then
-    a linear layer with ReLU on the flattened map (its size computed for the camera size)."""
+    convolutions of 16, 32, 64, 64 channels, each followed by max-pooling (the first by 4 from 128 pixels, as the
+    baseline does, so 64x64 and 128x128 frames both end on a 4x4x64 map), a 1x1 convolution, then a linear layer with
+    ReLU on the flattened map (its size computed for the camera size)."""
 
     def __init__(self, camera_size: int, features: int):
         super().__init__()
         self.cnn = nn.Sequential(
-            nn.Conv2d(3, 16, 3, padding=1),
-            nn.ReLU(),
-            nn.MaxPool2d(4, 4) if camera_size >= 128 else nn.MaxPool2d(2, 2),
-            nn.Conv2d(16, 32, 3, padding=1),
-            nn.ReLU(),
-            nn.MaxPool2d(2, 2),
-            nn.Conv2d(32, 64, 3, padding=1),
-            nn.ReLU(),
-            nn.MaxPool2d(2, 2),
-            nn.Conv2d(64, 64, 3, padding=1),
-            nn.ReLU(),
-            nn.MaxPool2d(2, 2),
-            nn.Conv2d(64, 64, 1),
-            nn.ReLU(),
-            nn.Flatten(),
-        )
+            nn.Conv2d(3, 16, 3, padding=1), nn.ReLU(), nn.MaxPool2d(4, 4) if camera_size >= 128 else nn.MaxPool2d(2, 2),
+            nn.Conv2d(16, 32, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2, 2),
+            nn.Conv2d(32, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2, 2),
+            nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2, 2),
+            nn.Conv2d(64, 64, 1), nn.ReLU(), nn.Flatten(),
+        )  # fmt: skip
         with torch.no_grad():
             flat = self.cnn(torch.zeros(1, 3, camera_size, camera_size)).shape[1]
         self.fc = nn.Sequential(nn.Linear(flat, features), nn.ReLU())
@@ -345,36 +328,26 @@ class Encoder(nn.Module):
 
 
 class Actor(nn.Module):
-    """Accelerator actor pi_phi: encoded o_t (CNN features, state) -> (pre-tanh mean, log-std) of a tanh-squashed
-    Gaussian over [-1, 1]."""
+    """The accelerator's actor pi_phi: encoded o_t (CNN features, state) -> (pre-tanh mean, log-std) of a
+    tanh-squashed Gaussian over [-1, 1]."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(obs_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, 2 * act_dim),
-        )
+        self.net = nn.Sequential(nn.Linear(obs_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
+                                 nn.Linear(hidden_dim, 2 * act_dim))  # fmt: skip
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return gaussian_head(self.net(obs))
 
 
-# own version: reads the shared CNN encoder's features and the state
+# shared: keep identical across scripts
 class QNetwork(nn.Module):
-    """Critic head Q_phi(o_t, a) on the encoded last observation of a window (CNN features, state)."""
+    """Critic Q_phi(o_t, a) on the last observation of a window."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(obs_dim + act_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim),
-            nn.ReLU(),
-            nn.Linear(hidden_dim, 1),
-        )
+        self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
+                                 nn.ReLU(), nn.Linear(hidden_dim, 1))  # fmt: skip
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([obs, actions], 1)).squeeze(1)
@@ -397,22 +370,10 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
 # own version: each frame embedded by its own CNN, joined with its state
 class TransformerActor(nn.Module):
     """Transformer actor pi_theta: window (frames [B, C, H, W, 3], states [B, C, state_dim]) -> (pre-tanh mean,
-    log-std) from the last token. Each frame is embedded by the transformer's own CNN, one for all C slots,
-    and joined with its step's state before the projection to d_model."""
+    log-std) from the last token. The transformer's own CNN embeds each frame (one for all C slots), joined with its
+    step's state before the projection to d_model."""
 
-    def __init__(
-        self,
-        camera_size: int,
-        cnn_features: int,
-        state_dim: int,
-        out_dim: int,
-        context_len: int,
-        d_model: int,
-        n_layers: int,
-        n_heads: int,
-        d_ff: int,
-        dropout: float,
-    ):
+    def __init__(self, camera_size, cnn_features, state_dim, out_dim, context_len, d_model, n_layers, n_heads, d_ff, dropout):
         super().__init__()
         self.frame_encoder = Encoder(camera_size, cnn_features)
         self.embed = nn.Linear(cnn_features + state_dim, d_model)
@@ -484,8 +445,9 @@ class Learner:
         self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
         # The encoder is trained by the critic loss only: it sits here, once, and nowhere else.
-        q_params = [*self.encoder.parameters(), *self.qf1.parameters(), *self.qf2.parameters()]
-        self.q_optimizer = adam(q_params, args.q_learning_rate)
+        self.q_optimizer = adam(
+            [*self.encoder.parameters(), *self.qf1.parameters(), *self.qf2.parameters()], args.q_learning_rate
+        )
         self.alpha_optimizer = adam(self.temperature.parameters(), args.alpha_learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
@@ -525,37 +487,29 @@ def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
 
 
 # ---- Windows and buffers ---------------------------------------------------------------------------------------------
-def repeat_step(obs: torch.Tensor, context_len: int) -> torch.Tensor:
+def repeat_step(obs: Obs, context_len: int) -> Obs:
     """[N, ...] -> [N, C, ...]: C copies of each entry (a window padded with its first observation)."""
-    return obs[:, None].expand(-1, context_len, *obs.shape[1:]).clone()
+    return obs.map(lambda x: x[:, None].expand(-1, context_len, *x.shape[1:]).clone())
 
 
-def append_step(window: torch.Tensor, newest: torch.Tensor) -> torch.Tensor:
+def append_step(window: Obs, newest: Obs) -> Obs:
     """[N, C, ...], [N, ...] -> the window one step on: oldest dropped, newest last."""
-    return torch.cat([window[:, 1:], newest[:, None]], 1)
+    return window.map(lambda w, x: torch.cat([w[:, 1:], x[:, None]], 1), newest)
 
 
 # own version: windows of Obs (frames and states)
 class ContextWindow:
-    """Rolling windows of the last C observations (frames and states) of each env's current episode.
-
-    On reset (and after each episode end) all C slots hold the episode's first observation: left padding with
-    o_0, never a window across episodes, and never C copies of the current frame later in the episode.
-    """
+    """Rolling windows of the last C observations (frames and states) of each env's current episode: after a reset
+    all C slots hold the episode's first observation (left padding with o_0, never a window across episodes, and
+    never C copies of the current frame later in the episode)."""
 
     def __init__(self, first_obs: Obs, context_len: int):
-        self.windows = Obs(repeat_step(first_obs.rgb, context_len), repeat_step(first_obs.state, context_len))
+        self.windows = repeat_step(first_obs, context_len)
 
     def advance(self, next_obs: Obs, done: torch.Tensor) -> None:
         """next_obs: the observation the env returned (the reset observation where done)."""
         C = self.windows.state.shape[1]
-        rgb = torch.where(
-            done[:, None, None, None, None], repeat_step(next_obs.rgb, C), append_step(self.windows.rgb, next_obs.rgb)
-        )
-        state = torch.where(
-            done[:, None, None], repeat_step(next_obs.state, C), append_step(self.windows.state, next_obs.state)
-        )
-        self.windows = Obs(rgb, state)
+        self.windows = where(done, repeat_step(next_obs, C), append_step(self.windows, next_obs))
 
 
 # shared: keep identical across scripts
@@ -584,10 +538,8 @@ class TrajectoryBuffer:
     def __init__(
         self, capacity: int, context_len: int, frame_shape: tuple, state_dim: int, label_dim: int, device: torch.device
     ):
-        self.windows = Obs(
-            torch.zeros(capacity, context_len, *frame_shape, dtype=torch.uint8, device=device),
-            torch.zeros(capacity, context_len, state_dim, device=device),
-        )
+        self.windows = Obs(torch.zeros(capacity, context_len, *frame_shape, dtype=torch.uint8, device=device),
+                           torch.zeros(capacity, context_len, state_dim, device=device))  # fmt: skip
         self.labels = torch.zeros(capacity, label_dim, device=device)
         self.size = 0
 
@@ -595,9 +547,8 @@ class TrajectoryBuffer:
         n = windows.state.shape[0]
         if self.size + n > self.labels.shape[0]:
             raise RuntimeError("trajectory buffer overflow: BC rounds must clear T every bc_frequency steps")
-        self.windows.rgb[self.size : self.size + n] = windows.rgb
-        self.windows.state[self.size : self.size + n] = windows.state
-        self.labels[self.size : self.size + n] = labels
+        s = slice(self.size, self.size + n)
+        self.windows.rgb[s], self.windows.state[s], self.labels[s] = windows.rgb, windows.state, labels
         self.size += n
 
     def clear(self) -> None:
@@ -621,35 +572,21 @@ class ReplayBuffer:
     """Ring buffer of transitions with each frame stored once, as uint8; windows gathered by index.
 
     Slot k holds o_t (frame and state), a_t, r_t, terminated, whether the episode ended there, its episode id and
-    step in episode; not o_{t+1}. That is the same env's next slot (the N envs write N consecutive slots per
-    step), unless the episode ended at t: then the next slot holds the next episode's reset observation, and the
-    true final observation goes to a side store, one entry per episode end, which slot k points to. Every
-    ManiSkill episode lasts episode_len steps (ignore_terminations), so the side store needs capacity /
-    episode_len + 2N entries: it is written in order of episode ends and overwrites an entry only after the
-    slot pointing to it is gone. A step's slots are sampled from the next step on, once their o_{t+1} is stored.
-
-    A resume resets the envs, so the next slot of the newest saved step would hold another episode's first frame:
-    the buffer keeps that step's o_{t+1} (`pending_*`), and `load_buffer` ends its episodes there, the true
-    o_{t+1} in N side-store entries made for them (`seal`), so no transition ever pairs frames of two episodes.
-
-    Windows as in the state scripts' buffer: a slot k steps back belongs to the window only if it holds the same
-    episode id and step s-k; otherwise the window is padded with the earliest slot that does.
-
-    The buffer lives on `storage` (the training device when it has room, see buffer_storage) and samples
-    batches onto `device`.
+    step in episode; not o_{t+1}. That is the same env's next slot (the N envs write N consecutive slots per step),
+    unless the episode ended at t: then the true final observation is in a side store, one entry per episode end,
+    which slot k points to. Every ManiSkill episode lasts episode_len steps (ignore_terminations), so the side store
+    needs capacity / episode_len + 2N entries: written in order of episode ends, it overwrites an entry only after
+    the slot pointing to it is gone. A step's slots are sampled from the next step on, once their o_{t+1} is stored.
+    A resume resets the envs: the buffer keeps the newest step's o_{t+1} (`pending_*`), and `load_buffer` ends its
+    episodes there (`seal`), so no transition pairs frames of two episodes. Windows follow the state scripts' rule:
+    a slot k steps back belongs to the window only if it holds the same episode id and step s-k, else the window is
+    padded with the earliest slot that does. It lives on `storage` (see make_replay_buffer), samples onto `device`.
     """
 
-    def __init__(
-        self,
-        capacity: int,
-        frame_shape: tuple,
-        state_dim: int,
-        act_dim: int,
-        num_envs: int,
-        episode_len: int,
-        device: torch.device,
-        storage: Optional[torch.device] = None,
-    ):
+    KEYS = ("rgb", "state", "actions", "rewards", "terminations", "dones", "episode_ids", "episode_steps")
+    FINAL_KEYS = ("final_rgb", "final_state", "final_entry", "final_pos", "pending_rgb", "pending_state")
+
+    def __init__(self, capacity, frame_shape, state_dim, act_dim, num_envs, episode_len, device, storage=None):
         self.num_envs, self.episode_len = num_envs, episode_len
         self.capacity = math.ceil(capacity / num_envs) * num_envs
         self.device, self.storage = device, storage or device
@@ -657,13 +594,11 @@ class ReplayBuffer:
         self.rgb = torch.zeros(self.capacity, *frame_shape, dtype=torch.uint8, device=on)
         self.state = torch.zeros(self.capacity, state_dim, device=on)
         self.actions = torch.zeros(self.capacity, act_dim, device=on)
-        self.rewards = torch.zeros(self.capacity, device=on)
-        self.terminations = torch.zeros(self.capacity, device=on)
+        self.rewards, self.terminations = torch.zeros(self.capacity, device=on), torch.zeros(self.capacity, device=on)
         self.dones = torch.zeros(self.capacity, dtype=torch.bool, device=on)
         self.episode_ids = torch.full((self.capacity,), -1, dtype=torch.long, device=on)
         self.episode_steps = torch.zeros(self.capacity, dtype=torch.long, device=on)
-        # Side store of final observations; its extra last row takes the writes of envs whose episode goes on,
-        # so that an add needs no host sync to find the envs that finished.
+        # The side store's extra last row takes the writes of envs whose episode goes on: an add needs no host sync.
         self.final_capacity = math.ceil(self.capacity / episode_len) + 2 * num_envs
         self.final_rgb = torch.zeros(self.final_capacity + 1, *frame_shape, dtype=torch.uint8, device=on)
         self.final_state = torch.zeros(self.final_capacity + 1, state_dim, device=on)
@@ -681,8 +616,7 @@ class ReplayBuffer:
 
     def add(self, obs: Obs, final_obs: Obs, actions, rewards, terminations, done, episode_ids, episode_steps) -> None:
         """obs: o_t; final_obs: o_{t+1} where the episode ended (read only there); done: it ended."""
-        on = self.storage
-        s = slice(self.pos, self.pos + self.num_envs)
+        on, s = self.storage, slice(self.pos, self.pos + self.num_envs)
         done = done.to(on)
         self.rgb[s], self.state[s] = obs.rgb.to(on), obs.state.to(on)
         self.actions[s], self.rewards[s], self.terminations[s] = actions.to(on), rewards.to(on), terminations.to(on)
@@ -702,18 +636,14 @@ class ReplayBuffer:
         candidates = (idx[:, None] - back * self.num_envs) % self.capacity
         same_episode = self.episode_ids[candidates] == self.episode_ids[idx, None]
         valid = same_episode & (self.episode_steps[candidates] == self.episode_steps[idx, None] - back)
-        # Steps back that are available contiguously: count valid slots from the newest one.
-        reach = valid.flip(1).long().cumprod(1).sum(1) - 1
-        offsets = torch.minimum(back[None], reach[:, None])
-        return (idx[:, None] - offsets * self.num_envs) % self.capacity
+        reach = valid.flip(1).long().cumprod(1).sum(1) - 1  # steps back available contiguously from the newest
+        return (idx[:, None] - torch.minimum(back[None], reach[:, None]) * self.num_envs) % self.capacity
 
     def next_obs_of(self, idx: torch.Tensor) -> Obs:
         """o_{t+1} of the transitions at slots idx: the same env's next slot, or the side store at an episode end."""
-        following = (idx + self.num_envs) % self.capacity
-        done, entry = self.dones[idx], self.final_entry[idx]
-        rgb = torch.where(done[:, None, None, None], self.final_rgb[entry], self.rgb[following])
-        state = torch.where(done[:, None], self.final_state[entry], self.state[following])
-        return Obs(rgb, state)
+        following, entry = (idx + self.num_envs) % self.capacity, self.final_entry[idx]
+        final = Obs(self.final_rgb[entry], self.final_state[entry])
+        return where(self.dones[idx], final, Obs(self.rgb[following], self.state[following]))
 
     def sample(self, batch_size: int, context_len: int) -> Batch:
         newest = self.pos - self.num_envs - 1  # the newest slot whose o_{t+1} is stored
@@ -724,27 +654,15 @@ class ReplayBuffer:
         else:
             slots = self.window_slots(idx, context_len)
             windows = Obs(self.rgb[slots], self.state[slots])
-            next_windows = Obs(append_step(windows.rgb, next_obs.rgb), append_step(windows.state, next_obs.state))
-        d = self.device
-        return Batch(
-            obs.to(d),
-            next_obs.to(d),
-            self.actions[idx].to(d),
-            self.rewards[idx].to(d),
-            self.terminations[idx].to(d),
-            windows.to(d),
-            next_windows.to(d),
-        )
-
-    KEYS = ("rgb", "state", "actions", "rewards", "terminations", "dones", "episode_ids", "episode_steps")
-    FINAL_KEYS = ("final_rgb", "final_state", "final_entry", "final_pos", "pending_rgb", "pending_state")
+            next_windows = append_step(windows, next_obs)
+        batch = (obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
+        return Batch(*(x.to(self.device) for x in batch))
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how
-        many were copied (whole env steps). Episode ids and steps come along, and the copy keeps each env's
-        slots N apart, so windows are gathered as in `source`: within one episode, and continuing into the
-        transitions the same episodes add next. The newest step's slots come too: their o_{t+1} is the first
-        observation this buffer is given. Their final observations get entries of this side store."""
+        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how many
+        (whole env steps). Episode ids and steps come along and each env's slots stay N apart, so windows are gathered
+        as in `source` and continue into the transitions the same episodes add next. The newest step's slots come
+        too (their o_{t+1} is the first observation this buffer is given); their final frames get entries here."""
         count = min(count, source.stored, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=source.storage)) % source.capacity
         for k in self.KEYS:
@@ -759,18 +677,6 @@ class ReplayBuffer:
         self.pending_rgb.copy_(source.pending_rgb), self.pending_state.copy_(source.pending_state)
         self.pos, self.stored = count % self.capacity, count
         return count
-
-
-def make_replay_buffer(capacity: int, envs: VecEnv, device: torch.device) -> ReplayBuffer:
-    """On the training device if the buffer takes at most half of its free memory, else on the host (sized on
-    the meta device first, which allocates nothing)."""
-    shape = (envs.frame_shape, envs.obs_dim, envs.act_dim, envs.num_envs, envs.episode_len)
-    storage = device
-    if device.type == "cuda":
-        nbytes = buffer_bytes(ReplayBuffer(capacity, *shape, device, storage=torch.device("meta")))
-        if nbytes > torch.cuda.mem_get_info(device)[0] // 2:
-            storage = torch.device("cpu")
-    return ReplayBuffer(capacity, *shape, device, storage=storage)
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
@@ -829,21 +735,16 @@ def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) 
 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
-    """Alg. 3 (and optionally Alg. 4): bc_epochs shuffled passes over T, then clear T. No target transformer:
-    SAC has no target actor, so Alg. 3, line 5 has nothing to update."""
+    """Alg. 3 (and with --ascent Alg. 4): bc_epochs shuffled passes over T, then clear T. SAC has no target actor, so
+    Alg. 3, line 5 has no target transformer to update."""
     transformer = learner.transformer
     windows, labels = trajectories.windows[: trajectories.size], trajectories.labels[: trajectories.size]
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
         transformer.eval()
         # In minibatches: C frames per window through the CNN at once would take gigabytes for a full T.
-        fresh_loss = (
-            sum(
-                bc_loss_of(transformer(windows[i : i + args.bc_batch_size]), labels[i : i + args.bc_batch_size])
-                * labels[i : i + args.bc_batch_size].shape[0]
-                for i in range(0, trajectories.size, args.bc_batch_size)
-            )
-            / trajectories.size
-        )
+        B = args.bc_batch_size
+        chunks = [(windows[i : i + B], labels[i : i + B]) for i in range(0, trajectories.size, B)]
+        fresh_loss = sum(bc_loss_of(transformer(w), y) * y.shape[0] for w, y in chunks) / trajectories.size
     transformer.train()
     losses, ascent_losses = [], []
     for _ in range(args.bc_epochs):
@@ -858,8 +759,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             bc_loss.backward()
             learner.transformer_optimizer.step()
             losses.append(bc_loss.detach())
-            if args.ascent:
-                # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w) on the same minibatch.
+            if args.ascent:  # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w), same minibatch
                 with torch.no_grad():
                     encoded = learner.encode(w[:, -1])
                 ascent_loss, _ = sac_actor_loss(learner, transformer, encoded, w)
@@ -1125,8 +1025,9 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
     def stage2_buffer(size: Optional[int] = None) -> ReplayBuffer:
         return replay_buffer(size or args.stage2_buffer_size, "stage-2 replay buffer", size is None)
 
-    labels = 2 * envs.act_dim
-    T = TrajectoryBuffer(args.bc_frequency + args.num_envs, args.context_len, envs.frame_shape, envs.obs_dim, labels, device)
+    T = TrajectoryBuffer(
+        args.bc_frequency + args.num_envs, args.context_len, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device
+    )
     return T, stage1_buffer, stage2_buffer
 
 
@@ -1391,6 +1292,9 @@ def validate(a: Args) -> None:
             raise UsageError(message)
 
 
+MIN_CAMERA_SIZE = 32  # the CNN pools by 16 below 128 pixels: smaller frames would leave it a 1x1 map or none
+
+
 # own version: camera tasks of ManiSkill only, frames the CNN can take
 def own_checks(a: Args) -> list[tuple[bool, str]]:
     """This script's checks beyond validate's: (condition that must hold, the line that says why not)."""
@@ -1640,6 +1544,18 @@ def newest_transitions(rb: ReplayBuffer, count: int) -> dict:
     newest = ReplayBuffer(size, *shape, rb.device, storage=rb.storage)
     newest.copy_newest(rb, count)
     return buffer_state(newest)
+
+
+def make_replay_buffer(capacity: int, envs: VecEnv, device: torch.device) -> ReplayBuffer:
+    """On the training device if the buffer takes at most half of its free memory, else on the host (sized on the
+    meta device first, which allocates nothing)."""
+    shape = (envs.frame_shape, envs.obs_dim, envs.act_dim, envs.num_envs, envs.episode_len)
+    storage = device
+    if device.type == "cuda":
+        nbytes = buffer_bytes(ReplayBuffer(capacity, *shape, device, storage=torch.device("meta")))
+        if nbytes > torch.cuda.mem_get_info(device)[0] // 2:
+            storage = torch.device("cpu")
+    return ReplayBuffer(capacity, *shape, device, storage=storage)
 
 
 def buffer_bytes(rb: ReplayBuffer) -> int:
