@@ -248,8 +248,8 @@ class VecEnv:
     def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
         """actions in [-1, 1]; host_actions: unused (ManiSkill takes the device tensor), kept for env_step."""
         obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (actions + 1) * self.act_half_range)
-        done, obs, finished = (terminated | truncated).to(self.device), self.observation(obs), []
-        final_obs = obs
+        done, finished = (terminated | truncated).to(self.device), []
+        final_obs = obs = self.observation(obs)
         if "final_info" in info:
             final_obs = where(done, self.observation(info["final_observation"]), obs)
             episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
@@ -258,8 +258,7 @@ class VecEnv:
             stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
             finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
         # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
-        reward, terminated = reward.to(self.device, torch.float32), terminated.to(self.device, torch.float32)
-        return obs, final_obs, reward, terminated, done, finished
+        return obs, final_obs, reward.to(self.device, torch.float32), terminated.to(self.device, torch.float32), done, finished
 
     def close(self):
         self.envs.close()
@@ -385,8 +384,7 @@ class TransformerActor(nn.Module):
         self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(context_len), persistent=False)
 
     def features(self, windows: Obs) -> torch.Tensor:
-        batch, context_len = windows.state.shape[:2]
-        frames = self.frame_encoder(windows.rgb.flatten(0, 1)).view(batch, context_len, -1)
+        frames = self.frame_encoder(windows.rgb.flatten(0, 1)).view(*windows.state.shape[:2], -1)  # [B, C, cnn_features]
         x = self.embed(torch.cat([frames, windows.state], 2)) + self.pos_embed
         return self.norm(encode_last_token(self.encoder, x, self.causal_mask))
 
@@ -445,9 +443,8 @@ class Learner:
         self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
         # The encoder is trained by the critic loss only: it sits here, once, and nowhere else.
-        self.q_optimizer = adam(
-            [*self.encoder.parameters(), *self.qf1.parameters(), *self.qf2.parameters()], args.q_learning_rate
-        )
+        q_params = [*self.encoder.parameters(), *self.qf1.parameters(), *self.qf2.parameters()]
+        self.q_optimizer = adam(q_params, args.q_learning_rate)
         self.alpha_optimizer = adam(self.temperature.parameters(), args.alpha_learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
@@ -535,9 +532,7 @@ class Rollout:
 class TrajectoryBuffer:
     """T: (window, label) pairs for behaviour cloning, cleared after each BC round; frames as uint8."""
 
-    def __init__(
-        self, capacity: int, context_len: int, frame_shape: tuple, state_dim: int, label_dim: int, device: torch.device
-    ):
+    def __init__(self, capacity, context_len, frame_shape, state_dim, label_dim, device):
         self.windows = Obs(torch.zeros(capacity, context_len, *frame_shape, dtype=torch.uint8, device=device),
                            torch.zeros(capacity, context_len, state_dim, device=device))  # fmt: skip
         self.labels = torch.zeros(capacity, label_dim, device=device)
@@ -1025,8 +1020,9 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
     def stage2_buffer(size: Optional[int] = None) -> ReplayBuffer:
         return replay_buffer(size or args.stage2_buffer_size, "stage-2 replay buffer", size is None)
 
+    label_dim = 2 * envs.act_dim
     T = TrajectoryBuffer(
-        args.bc_frequency + args.num_envs, args.context_len, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device
+        args.bc_frequency + args.num_envs, args.context_len, envs.frame_shape, envs.obs_dim, label_dim, device
     )
     return T, stage1_buffer, stage2_buffer
 
@@ -1388,15 +1384,15 @@ def maniskill_errors(env_id: str):
     sys.stderr.write(held.read().decode(errors="replace"))
 
 
-# own version: the render camera of a ManiSkill env
+# shared: keep identical across scripts
 def render_first(envs: VecEnv) -> np.ndarray:
-    """The first env's current frame of the render camera, uint8 [H, W, 3] (the envs were made with render=True)."""
-    return envs.envs.render()[0].cpu().numpy()
+    """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
+    return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
 
 
-# own version: a ManiSkill env
+# shared: keep identical across scripts
 def render_fps(envs: VecEnv) -> float:
-    return float(envs.envs.metadata.get("render_fps") or 30)
+    return float((envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30)
 
 
 # shared: keep identical across scripts
