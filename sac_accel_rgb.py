@@ -582,10 +582,9 @@ class ReplayBuffer:
     FINAL_KEYS = ("final_rgb", "final_state", "final_entry", "final_pos", "pending_rgb", "pending_state")
 
     def __init__(self, capacity, frame_shape, state_dim, act_dim, num_envs, episode_len, device, storage=None):
-        self.num_envs, self.episode_len = num_envs, episode_len
+        self.num_envs, self.episode_len, self.device = num_envs, episode_len, device
         self.capacity = math.ceil(capacity / num_envs) * num_envs
-        self.device, self.storage = device, storage or device
-        on = self.storage
+        on = self.storage = storage or device
         self.rgb = torch.zeros(self.capacity, *frame_shape, dtype=torch.uint8, device=on)
         self.state = torch.zeros(self.capacity, state_dim, device=on)
         self.actions = torch.zeros(self.capacity, act_dim, device=on)
@@ -611,8 +610,7 @@ class ReplayBuffer:
 
     def add(self, obs: Obs, final_obs: Obs, actions, rewards, terminations, done, episode_ids, episode_steps) -> None:
         """obs: o_t; final_obs: o_{t+1} where the episode ended (read only there); done: it ended."""
-        on, s = self.storage, slice(self.pos, self.pos + self.num_envs)
-        done = done.to(on)
+        on, s, done = self.storage, slice(self.pos, self.pos + self.num_envs), done.to(self.storage)
         self.rgb[s], self.state[s] = obs.rgb.to(on), obs.state.to(on)
         self.actions[s], self.rewards[s], self.terminations[s] = actions.to(on), rewards.to(on), terminations.to(on)
         self.dones[s], self.episode_ids[s], self.episode_steps[s] = done, episode_ids.to(on), episode_steps.to(on)
@@ -622,8 +620,7 @@ class ReplayBuffer:
         self.final_entry[s] = entry
         self.final_pos += ends.sum()
         self.pending_rgb.copy_(final_obs.rgb), self.pending_state.copy_(final_obs.state)  # o_{t+1} for every env
-        self.pos = (self.pos + self.num_envs) % self.capacity
-        self.stored = min(self.stored + self.num_envs, self.capacity)
+        self.pos, self.stored = (self.pos + self.num_envs) % self.capacity, min(self.stored + self.num_envs, self.capacity)
 
     def window_slots(self, idx: torch.Tensor, context_len: int) -> torch.Tensor:
         """Slot indices [B, C] of the windows ending at slots idx (oldest first)."""
@@ -1020,10 +1017,8 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
     def stage2_buffer(size: Optional[int] = None) -> ReplayBuffer:
         return replay_buffer(size or args.stage2_buffer_size, "stage-2 replay buffer", size is None)
 
-    label_dim = 2 * envs.act_dim
-    T = TrajectoryBuffer(
-        args.bc_frequency + args.num_envs, args.context_len, envs.frame_shape, envs.obs_dim, label_dim, device
-    )
+    capacity = args.bc_frequency + args.num_envs  # the windows of one BC round
+    T = TrajectoryBuffer(capacity, args.context_len, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device)
     return T, stage1_buffer, stage2_buffer
 
 
@@ -1546,12 +1541,9 @@ def make_replay_buffer(capacity: int, envs: VecEnv, device: torch.device) -> Rep
     """On the training device if the buffer takes at most half of its free memory, else on the host (sized on the
     meta device first, which allocates nothing)."""
     shape = (envs.frame_shape, envs.obs_dim, envs.act_dim, envs.num_envs, envs.episode_len)
-    storage = device
-    if device.type == "cuda":
-        nbytes = buffer_bytes(ReplayBuffer(capacity, *shape, device, storage=torch.device("meta")))
-        if nbytes > torch.cuda.mem_get_info(device)[0] // 2:
-            storage = torch.device("cpu")
-    return ReplayBuffer(capacity, *shape, device, storage=storage)
+    nbytes = buffer_bytes(ReplayBuffer(capacity, *shape, device, storage=torch.device("meta")))
+    on_host = device.type == "cuda" and nbytes > torch.cuda.mem_get_info(device)[0] // 2
+    return ReplayBuffer(capacity, *shape, device, storage=torch.device("cpu") if on_host else device)
 
 
 def buffer_bytes(rb: ReplayBuffer) -> int:

@@ -527,16 +527,16 @@ MUTATIONS = [
     Mutation(
         "M49",
         "o_{t+1} of an episode's last step is read from the next slot (the reset frame), not the final-frame store",
-        old="        rgb = torch.where(done[:, None, None, None], self.final_rgb[entry], self.rgb[following])",
-        new="        rgb = self.rgb[following]",
+        old="        final = Obs(self.final_rgb[entry], self.final_state[entry])",
+        new="        final = Obs(self.rgb[following], self.final_state[entry])",
         tests=(RGB + "test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot",),
         scripts=RGB_ONLY,
     ),
     Mutation(
         "M50",
         "acting windows hold C copies of the current frame (the authors' act-time defect)",
-        old="done[:, None, None, None, None], repeat_step(next_obs.rgb, C), append_step(self.windows.rgb, next_obs.rgb)",
-        new="done[:, None, None, None, None], repeat_step(next_obs.rgb, C), repeat_step(next_obs.rgb, C)",
+        old="        self.windows = where(done, repeat_step(next_obs, C), append_step(self.windows, next_obs))",
+        new="        self.windows = where(done, repeat_step(next_obs, C), Obs(repeat_step(next_obs, C).rgb, append_step(self.windows, next_obs).state))",
         tests=(
             RGB + "test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after_reset",
             RGB + "test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start",
@@ -692,8 +692,8 @@ MUTATIONS = [
     Mutation(
         "M69",
         "the RGB CNN pools by 4 first at every camera size (a 2x2 map at 64x64)",
-        old="            nn.MaxPool2d(4, 4) if camera_size >= 128 else nn.MaxPool2d(2, 2),\n",
-        new="            nn.MaxPool2d(4, 4),\n",
+        old="nn.ReLU(), nn.MaxPool2d(4, 4) if camera_size >= 128 else nn.MaxPool2d(2, 2),\n",
+        new="nn.ReLU(), nn.MaxPool2d(4, 4),\n",
         tests=(RGB + "test_the_cnn_is_maniskills_baseline_at_every_camera_size",),
         scripts=RGB_ONLY,
     ),
@@ -1395,8 +1395,8 @@ MUTATIONS = [
     Mutation(
         "M148",
         "transformer embeds only the newest frame",
-        old="        frames = self.frame_encoder(windows.rgb.flatten(0, 1)).view(batch, context_len, -1)\n",
-        new="        frames = self.frame_encoder(windows.rgb[:, -1:].expand_as(windows.rgb).flatten(0, 1)).view(batch, context_len, -1)\n",
+        old="        frames = self.frame_encoder(windows.rgb.flatten(0, 1)).view(*windows.state.shape[:2], -1)",
+        new="        frames = self.frame_encoder(windows.rgb[:, -1:].expand_as(windows.rgb).flatten(0, 1)).view(*windows.state.shape[:2], -1)",
         tests=(SAC_UPDATES + "test_transformer_output_depends_on_the_newest_and_the_oldest_slot",),
         scripts=("sac_accel_rgb",),
     ),
@@ -1411,8 +1411,8 @@ MUTATIONS = [
     Mutation(
         "M150",
         "transformer drops the newest frame (frames shifted)",
-        old="        frames = self.frame_encoder(windows.rgb.flatten(0, 1)).view(batch, context_len, -1)\n",
-        new="        frames = self.frame_encoder(windows.rgb.flatten(0, 1)).view(batch, context_len, -1)\n        frames = torch.cat([frames[:, :1], frames[:, :-1]], 1)\n",
+        old="        x = self.embed(torch.cat([frames, windows.state], 2)) + self.pos_embed\n",
+        new="        frames = torch.cat([frames[:, :1], frames[:, :-1]], 1)\n        x = self.embed(torch.cat([frames, windows.state], 2)) + self.pos_embed\n",
         tests=(SAC_UPDATES + "test_transformer_output_depends_on_the_newest_and_the_oldest_slot",),
         scripts=("sac_accel_rgb",),
     ),
