@@ -272,7 +272,7 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, camera_siz
     with maniskill_errors(env_id):
         cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
         env = gym.make(env_id, num_envs=num_envs, obs_mode="rgb", control_mode=control_mode,
-                       sensor_configs=dict(width=camera_size, height=camera_size), render_backend="gpu" if cuda else "cpu",
+                       sensor_configs={"width": camera_size, "height": camera_size}, render_backend="gpu" if cuda else "cpu",
                        sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
         if len(env.unwrapped._sensors) != 1:
             env.close()
@@ -1291,10 +1291,10 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
     """This script's checks beyond validate's: (condition that must hold, the line that says why not)."""
     maniskill, on_cpu = env_family(a.env_id) == "maniskill", a.device == "cpu" or not torch.cuda.is_available()
     return [
-        (maniskill, f"{a.env_id} is not a ManiSkill id: sac_accel_rgb.py learns from ManiSkill's cameras (for state "
-                    "observations use sac_accel_state.py)"),
-        (a.camera_size >= MIN_CAMERA_SIZE, f"--camera-size {a.camera_size} is too small: the CNN's four poolings need "
-                                          f"frames of at least {MIN_CAMERA_SIZE} pixels"),
+        (maniskill, (f"{a.env_id} is not a ManiSkill id: sac_accel_rgb.py learns from ManiSkill's cameras (for state "
+                     "observations use sac_accel_state.py)")),
+        (a.camera_size >= MIN_CAMERA_SIZE, (f"--camera-size {a.camera_size} is too small: the CNN's four poolings need "
+                                            f"frames of at least {MIN_CAMERA_SIZE} pixels")),
         (not on_cpu or a.num_envs == a.num_eval_envs == 1,
          "ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 and --num-eval-envs 1"),
     ]  # fmt: skip
