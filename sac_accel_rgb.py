@@ -568,14 +568,17 @@ class ReplayBuffer:
 
     Slot k holds o_t (frame and state), a_t, r_t, terminated, whether the episode ended there, its episode id and
     step in episode; not o_{t+1}. That is the same env's next slot (the N envs write N consecutive slots per step),
-    unless the episode ended at t: then the true final observation is in a side store, one entry per episode end,
-    which slot k points to. Every ManiSkill episode lasts episode_len steps (ignore_terminations), so the side store
-    needs capacity / episode_len + 2N entries: written in order of episode ends, it overwrites an entry only after
-    the slot pointing to it is gone. A step's slots are sampled from the next step on, once their o_{t+1} is stored.
-    A resume resets the envs: the buffer keeps the newest step's o_{t+1} (`pending_*`), and `load_buffer` ends its
-    episodes there (`seal`), so no transition pairs frames of two episodes. Windows follow the state scripts' rule:
-    a slot k steps back belongs to the window only if it holds the same episode id and step s-k, else the window is
-    padded with the earliest slot that does. It lives on `storage` (see make_replay_buffer), samples onto `device`.
+    unless the episode ended at t: then the next slot holds the next episode's reset observation, and the true final
+    observation is in a side store, one entry per episode end, which slot k points to. Every ManiSkill episode lasts
+    episode_len steps (ignore_terminations), so the side store needs capacity / episode_len + 2N entries: written in
+    order of episode ends, it overwrites an entry only after the slot pointing to it is gone. A step's slots are
+    sampled from the next step on, once their o_{t+1} is stored. A resume resets the envs, so the next slot of the
+    newest saved step would hold another episode's first frame: the buffer keeps that step's o_{t+1} (`pending_*`),
+    and `load_buffer` ends its episodes there (`seal`), so no transition pairs frames of two episodes.
+
+    Windows follow the state scripts' rule: a slot k steps back belongs to the window only if it holds the same
+    episode id and step s-k, else the window is padded with the earliest slot that does. The buffer lives on
+    `storage` (see make_replay_buffer) and samples batches onto `device`.
     """
 
     KEYS = ("rgb", "state", "actions", "rewards", "terminations", "dones", "episode_ids", "episode_steps")
