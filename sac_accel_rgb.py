@@ -283,16 +283,14 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, camera_siz
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
 
-# shared: keep identical across scripts
-def gaussian_head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def gaussian_head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
     """A head's output [..., 2 * act_dim] -> (pre-tanh mean, log-std), the log-std soft-clamped into
     [LOG_STD_MIN, LOG_STD_MAX] by tanh rescaling (CleanRL's, from SpinUp / Denis Yarats)."""
     mean, log_std = out.chunk(2, -1)
     return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
 
 
-# shared: keep identical across scripts
-def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
     """a = tanh(u), u = mean + std * eps (reparameterised), and log pi(a) [B] with the tanh correction (CleanRL's
     formula, its 1e-6 included). Written out: torch.distributions.Normal checks its arguments, a host sync per call."""
     eps = torch.randn_like(mean)
@@ -337,8 +335,7 @@ class Actor(nn.Module):
         return gaussian_head(self.net(obs))
 
 
-# shared: keep identical across scripts
-class QNetwork(nn.Module):
+class QNetwork(nn.Module):  # shared
     """Critic Q_phi(o_t, a) on the last observation of a window."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
@@ -350,8 +347,7 @@ class QNetwork(nn.Module):
         return self.net(torch.cat([obs, actions], 1)).squeeze(1)
 
 
-# shared: keep identical across scripts
-def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:
+def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
     """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d], for less: the actor reads only the
     last token, which under the causal mask sees every key, so the top layer computes attention and feed-forward for
     that one query (0.55-0.66 of the time, benchmarks/last_token_cost.py)."""
@@ -390,8 +386,7 @@ class TransformerActor(nn.Module):
         return gaussian_head(self.head(self.features(windows)))
 
 
-# shared: keep identical across scripts
-class Temperature(nn.Module):
+class Temperature(nn.Module):  # shared
     """SAC's learned temperature alpha = exp(log_alpha), from log_alpha 0 (alpha 1, as CleanRL and ManiSkill)."""
 
     def __init__(self):
@@ -402,15 +397,13 @@ class Temperature(nn.Module):
         return self.log_alpha.exp()
 
 
-# shared: keep identical across scripts
 @torch.no_grad()
-def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
+def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:  # shared
     """theta' <- tau * theta + (1 - tau) * theta' for all tensors in one fused foreach kernel."""
     torch._foreach_lerp_(target, online, tau)
 
 
-# shared: keep identical across scripts
-def adam(params, lr: float) -> torch.optim.Adam:
+def adam(params, lr: float) -> torch.optim.Adam:  # shared
     """The fused kernel: about 10% faster than the default per-parameter loop for these nets on CPU."""
     return torch.optim.Adam(params, lr=lr, fused=True)
 
@@ -475,8 +468,7 @@ class Learner:
         return policies
 
 
-# shared: keep identical across scripts
-def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
+def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
     """stage2_actor_lr is tuned for a pretrained transformer; the from-scratch baseline uses learning_rate."""
     return args.learning_rate if from_scratch else args.stage2_actor_lr
 
@@ -507,8 +499,7 @@ class ContextWindow:
         self.windows = where(done, repeat_step(next_obs, C), append_step(self.windows, next_obs))
 
 
-# shared: keep identical across scripts
-class Rollout:
+class Rollout:  # shared
     """The training envs at step t: o_t, the windows w_t, and each env's episode id and step in episode. Env j's k-th
     episode after a start at id b has id b + j + kN: unique over the run, resumes included, so a replay buffer never
     joins an old and a new episode into one window."""
@@ -719,8 +710,7 @@ def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, encoded: tor
     return {"actor_loss": actor_loss.detach(), "alpha_loss": alpha_loss.detach(), "alpha": learner.temperature().detach()}
 
 
-# shared: keep identical across scripts
-def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:
+def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:  # shared
     """Alg. 3's MSE for a Gaussian policy: the pre-tanh mean and the log-std to the accelerator's (labels
     [B, 2 * act_dim]: mean, then log-std)."""
     label_mean, label_log_std = labels.chunk(2, 1)
@@ -770,9 +760,8 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
-# shared: keep identical across scripts
 @torch.no_grad()
-def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None) -> list[dict]:
+def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
     """Deterministic actions on windows padded and reset as in training; each eval env runs a share of the episodes
     fixed in advance (the first num_episodes % N one more), so short episodes are not favoured. Returns each episode's
     stats. With `video`, the first env's first episode is recorded there (rendering never changes the simulation)."""
@@ -796,14 +785,12 @@ def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int
     return episodes
 
 
-# shared: keep identical across scripts
-def eval_metric(stats: dict) -> float:
+def eval_metric(stats: dict) -> float:  # shared
     """What the switch rules compare: the success rate where the task has one (ManiSkill), else the return."""
     return stats["success_once"] if "success_once" in stats else stats["return"]
 
 
-# shared: keep identical across scripts
-def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:
+def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:  # shared
     """Why stage 1 ends at this evaluation, or None. transformer_evals: the evals since BC began."""
     if global_step >= args.stage1_steps:
         return f"stage1_steps budget of {args.stage1_steps} spent"
@@ -819,8 +806,7 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
     return None
 
 
-# shared: keep identical across scripts
-def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunState, log: Logger, stage1: bool) -> dict:
+def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunState, log: Logger, stage1: bool):  # shared
     """Evaluate the learner's policies on the same seeded episodes (new ones at each evaluation); log them."""
     start, results = time.time(), {}
     seed = args.seed + 1_000_000 + run.eval_count * args.num_eval_envs
@@ -834,9 +820,8 @@ def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunStat
     return results
 
 
-# shared: keep identical across scripts
 @dataclass
-class RunState:
+class RunState:  # shared
     """The run's counters: with the networks, optimizers, RNG and (optionally) buffers, all a checkpoint holds."""
 
     global_step: int = 0
@@ -852,8 +837,7 @@ class RunState:
     next_episode_id: int = 0  # episode ids stay unique across a resume
 
 
-# shared: keep identical across scripts
-def updates_due(run: RunState, updates_per_env_step: float):
+def updates_due(run: RunState, updates_per_env_step: float):  # shared
     """Yield once per gradient step owed after an env step (utd * num_envs, fractions carried over)."""
     run.updates_owed += updates_per_env_step
     while run.updates_owed >= 1:
@@ -862,8 +846,7 @@ def updates_due(run: RunState, updates_per_env_step: float):
         yield
 
 
-# shared: keep identical across scripts
-def crossed(previous: int, now: int, every: int) -> bool:
+def crossed(previous: int, now: int, every: int) -> bool:  # shared
     """True if a multiple of `every` lies in (previous, now]."""
     return now // every > previous // every
 
@@ -932,8 +915,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
 
 
 # ---- The hand-over (Alg. 2, line 1) ----------------------------------------------------------------------------------
-# shared: keep identical across scripts
-def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):
+def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared
     """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new replay buffer
     that starts with the newest stage-1 transitions; the accelerator's actor is dropped. Returns the new buffer."""
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
@@ -1022,8 +1004,7 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
     return T, stage1_buffer, stage2_buffer
 
 
-# shared: keep identical across scripts
-def train(argv: list[str]) -> None:
+def train(argv: list[str]) -> None:  # shared
     args, family, device, checkpoint, run, run_dir, derived, reseed = start(argv)  # flags, checkpoint (after the divider)
     if args.evaluate:
         return evaluate_checkpoint(args, family, device, checkpoint, run_dir)
@@ -1074,8 +1055,7 @@ def train(argv: list[str]) -> None:
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
 # ======================================================================================================================
-# shared: keep identical across scripts
-class LossMonitor:
+class LossMonitor:  # shared
     """Running sum of each loss on the device: one NaN or inf makes its sum non-finite for good. One in-place add per
     loss and no host sync; the sums travel to the host with the actions, once per env step (env_step)."""
 
@@ -1092,8 +1072,7 @@ class LossMonitor:
             raise NonFiniteLoss(", ".join(n for n, v in zip(self.names, sums) if not np.isfinite(v)))
 
 
-# shared: keep identical across scripts
-def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):
+def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
     """Step the training envs. The step's one device-to-host transfer carries the actions and the loss sums together,
     so the non-finite check costs no extra sync and no update ever runs on a NaN."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
@@ -1101,8 +1080,7 @@ def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
 
 
-# shared: keep identical across scripts
-class Logger:
+class Logger:  # shared
     """TensorBoard scalars and the progress lines. SPS counts training env steps per second, evaluations excluded."""
 
     EVAL_TAGS = {"return": "_return", "success_once": "_success", "success_at_end": "_success_at_end"}  # eval/<policy><tag>
@@ -1143,23 +1121,19 @@ class Logger:
         self.excluded += seconds
 
 
-# shared: keep identical across scripts
-class UsageError(Exception):
+class UsageError(Exception):  # shared
     """Bad input: reported as one line on stderr with exit code 2."""
 
 
-# shared: keep identical across scripts
-class NonFiniteLoss(Exception):
+class NonFiniteLoss(Exception):  # shared
     """A loss became NaN or inf: the run stops without saving."""
 
 
-# shared: keep identical across scripts
-class Interrupted(Exception):
+class Interrupted(Exception):  # shared
     """SIGINT or SIGTERM arrived: at the next safe point the run saves a checkpoint and says how to resume."""
 
 
-# shared: keep identical across scripts
-def main(argv: Optional[list[str]] = None) -> None:
+def main(argv: Optional[list[str]] = None) -> None:  # shared
     try:
         train(sys.argv[1:] if argv is None else argv)
     except UsageError as e:
@@ -1180,8 +1154,7 @@ POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_e
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v1"
 
 
-# shared: keep identical across scripts
-def parse_args(argv: list[str]) -> Args:
+def parse_args(argv: list[str]) -> Args:  # shared
     """tyro's parser, its boxed error message folded into one UsageError line."""
     captured = io.StringIO()
     try:
@@ -1194,16 +1167,14 @@ def parse_args(argv: list[str]) -> Args:
         raise UsageError(" ".join(itertools.takewhile(bool, box)) or "invalid command line (see --help)")
 
 
-# shared: keep identical across scripts
-def explicit_flags(argv: list[str]) -> set[str]:
+def explicit_flags(argv: list[str]) -> set[str]:  # shared
     """Names of the Args fields the user typed (so defaults never override a checkpoint)."""
     names = {f.name for f in fields(Args)}
     typed = {t[2:].split("=", 1)[0].replace("-", "_") for t in argv if t.startswith("--")}
     return {n for n in typed if n in names} | {n[3:] for n in typed if n.startswith("no_") and n[3:] in names}
 
 
-# shared: keep identical across scripts
-def env_family(env_id: str) -> str:
+def env_family(env_id: str) -> str:  # shared
     """'maniskill' for ManiSkill ids, 'gymnasium' for everything gymnasium can make."""
     if ":" in env_id or (env_id in gym.registry and "mani_skill" not in sys.modules):
         return "gymnasium"
@@ -1221,13 +1192,11 @@ def env_family(env_id: str) -> str:
     raise UsageError(f"unknown env id '{env_id}'" + ("" if REGISTERED_ENVS else " (ManiSkill is not installed)"))
 
 
-# shared: keep identical across scripts
-def family_defaults(family: str, cuda: bool) -> dict:
+def family_defaults(family: str, cuda: bool) -> dict:  # shared
     return {**FAMILY_DEFAULTS.get(family, {}), **({} if cuda else FAMILY_DEFAULTS.get(f"{family} on a CPU", {}))}
 
 
-# shared: keep identical across scripts
-def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before: tuple = ()):
+def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before=()):  # shared
     """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. A default computed
     from another field (the carry from the stage-2 buffer, gymnasium's eval envs from the episodes) is computed again
     at a resume unless it was given, now or when the run began (derived_before), so `--stage2-buffer-size` at a resume
@@ -1251,8 +1220,7 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
     return args, family, derived
 
 
-# shared: keep identical across scripts
-def validate(a: Args) -> None:
+def validate(a: Args) -> None:  # shared
     """Nonsense values get one clear line (a UsageError) instead of a failure deep inside the run."""
     for f in fields(a):
         value, flag = getattr(a, f.name), "--" + f.name.replace("_", "-")
@@ -1299,8 +1267,7 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
     ]  # fmt: skip
 
 
-# shared: keep identical across scripts
-def start(argv: list[str]):
+def start(argv: list[str]):  # shared
     """Parse and resolve the flags, read a checkpoint, print the start lines; returns what train needs."""
     cli_args, given = parse_args(argv), explicit_flags(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
@@ -1326,8 +1293,7 @@ def start(argv: list[str]):
     return args, family, device, checkpoint, run, run_dir, derived, "seed" in given
 
 
-# shared: keep identical across scripts
-def plan_line(args: Args) -> str:
+def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
     line = "stage 1: " + (
@@ -1341,8 +1307,7 @@ def plan_line(args: Args) -> str:
     return line + (f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if carry else "")
 
 
-# shared: keep identical across scripts
-def show_mujoco_warnings_once() -> None:
+def show_mujoco_warnings_once() -> None:  # shared
     """MuJoCo prints each model warning for every env it builds, to stdout and MUJOCO_LOG.TXT: once, to stderr."""
     seen = set()
     with contextlib.suppress(ImportError):
@@ -1351,9 +1316,8 @@ def show_mujoco_warnings_once() -> None:
         mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
 
 
-# shared: keep identical across scripts
 @contextlib.contextmanager
-def maniskill_errors(env_id: str):
+def maniskill_errors(env_id: str):  # shared
     """ManiSkill's failures as one UsageError line. Without a Vulkan device SAPIEN's renderer logs three lines (from
     C++, to file descriptor 2) before it fails: they are held back, and replayed if the env is made."""
     held, saved_stderr = tempfile.TemporaryFile(), os.dup(2)
@@ -1376,27 +1340,23 @@ def maniskill_errors(env_id: str):
     sys.stderr.write(held.read().decode(errors="replace"))
 
 
-# shared: keep identical across scripts
-def render_first(envs: VecEnv) -> np.ndarray:
+def render_first(envs: VecEnv) -> np.ndarray:  # shared
     """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
     return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
 
 
-# shared: keep identical across scripts
-def render_fps(envs: VecEnv) -> float:
+def render_fps(envs: VecEnv) -> float:  # shared
     return float((envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30)
 
 
-# shared: keep identical across scripts
-def write_video(path: str, frames: list[np.ndarray], fps: float) -> None:
+def write_video(path: str, frames: list[np.ndarray], fps: float) -> None:  # shared
     import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
     os.makedirs(os.path.dirname(path), exist_ok=True)
     imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 
 
-# shared: keep identical across scripts
-def load_checkpoint(path: str) -> dict:
+def load_checkpoint(path: str) -> dict:  # shared
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint not found: {path}")
     try:
@@ -1410,8 +1370,7 @@ def load_checkpoint(path: str) -> dict:
     return state
 
 
-# shared: keep identical across scripts
-def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout, derived: list) -> str:
+def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout, derived: list):  # shared
     """Networks, optimizers, counters and RNG, written atomically; the replay buffer with --save-buffers, and always
     where stage 2 carried stage-1 transitions (refilling it empty would bring back the hand-over dip). A stage-1
     checkpoint without the buffer keeps the newest transitions the carry needs, so stage 2 can start from it."""
@@ -1438,8 +1397,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     return path
 
 
-# shared: keep identical across scripts
-def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed: bool):
+def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed):  # shared
     """Restore the learner as the stage it was in, the RNG stream and the replay buffer of the stage that continues;
     returns that buffer (None where none is needed yet)."""
     if run.stage == 2:
@@ -1472,8 +1430,7 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
     return rb
 
 
-# shared: keep identical across scripts
-def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:
+def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared
     """Load the saved networks and optimizers, keeping each optimizer's learning rate as the learner was built: the
     resolved args win over the rates Adam saved (they equal them unless a flag was given)."""
     try:
@@ -1559,17 +1516,15 @@ def describe_buffer(rb: ReplayBuffer, name: str, context_len: int) -> str:
 SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arrived
 
 
-# shared: keep identical across scripts
-def safe_point() -> None:
+def safe_point() -> None:  # shared
     """Where the loops may stop (between env steps, after a BC round), so a checkpoint never holds a half-done hand-over
     or an uncounted transition."""
     if SIGNALLED:
         raise Interrupted(SIGNALLED[0])
 
 
-# shared: keep identical across scripts
 @contextlib.contextmanager
-def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, closing: list):
+def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, closing: list):  # shared
     """SIGINT and SIGTERM only note the signal; at the next safe point the run saves latest.pt and prints the resume
     command. A second signal stops at once without saving; so does a non-finite loss (earlier checkpoints stay)."""
 
@@ -1606,8 +1561,7 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
             thing.close()
 
 
-# shared: keep identical across scripts
-def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:
+def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:  # shared
     """--evaluate: the checkpoint's policies on eval_episodes deterministic episodes, one line each; trains nothing and
     writes nothing but the videos asked for."""
     run = RunState(**checkpoint["run"])

@@ -225,8 +225,7 @@ class VecEnv:
         self.envs.close()
 
 
-# shared: keep identical across scripts
-def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: Callable = lambda env: env):
+def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: Callable = lambda env: env):  # shared
     def thunk():  # render_mode only when recording: many custom envs do not take the keyword at all
         return wrap(gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id))
 
@@ -295,8 +294,7 @@ class QNetwork(nn.Module):
         return self.value(self.features(windows), actions)
 
 
-# shared: keep identical across scripts
-def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:
+def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
     """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d], for less: the actor reads only the
     last token, which under the causal mask sees every key, so the top layer computes attention and feed-forward for
     that one query (0.55-0.66 of the time, benchmarks/last_token_cost.py)."""
@@ -309,8 +307,7 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
     return y[:, 0]
 
 
-# shared: keep identical across scripts
-class TransformerActor(nn.Module):
+class TransformerActor(nn.Module):  # shared
     """Transformer actor pi_theta: window [B, C, obs_dim] -> a in [-1, 1] from the last token."""
 
     def __init__(self, obs_dim, out_dim, context_len, d_model, n_layers, n_heads, d_ff, dropout):
@@ -330,15 +327,13 @@ class TransformerActor(nn.Module):
         return torch.tanh(self.head(self.features(windows)))
 
 
-# shared: keep identical across scripts
 @torch.no_grad()
-def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
+def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:  # shared
     """theta' <- tau * theta + (1 - tau) * theta' for all tensors in one fused foreach kernel."""
     torch._foreach_lerp_(target, online, tau)
 
 
-# shared: keep identical across scripts
-def adam(params, lr: float) -> torch.optim.Adam:
+def adam(params, lr: float) -> torch.optim.Adam:  # shared
     """The fused kernel: about 10% faster than the default per-parameter loop for these nets on CPU."""
     return torch.optim.Adam(params, lr=lr, fused=True)
 
@@ -404,15 +399,13 @@ class Learner:
         return policies
 
 
-# shared: keep identical across scripts
-def stage2_actor_lr(args: Args, from_scratch: bool) -> float:
+def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
     """stage2_actor_lr is tuned for a pretrained transformer; the from-scratch baseline uses learning_rate."""
     return args.learning_rate if from_scratch else args.stage2_actor_lr
 
 
 # ---- Windows and buffers ---------------------------------------------------------------------------------------------
-# shared: keep identical across scripts
-class ContextWindow:
+class ContextWindow:  # shared
     """Rolling windows of the last C observations of each env's current episode: after a reset all C slots hold the
     episode's first observation (left padding with o_0, never a window across episodes)."""
 
@@ -425,8 +418,7 @@ class ContextWindow:
         self.windows = torch.where(done[:, None, None], next_obs[:, None].expand_as(self.windows), shifted)
 
 
-# shared: keep identical across scripts
-class Rollout:
+class Rollout:  # shared
     """The training envs at step t: o_t, the windows w_t, and each env's episode id and step in episode. Env j's k-th
     episode after a start at id b has id b + j + kN: unique over the run, resumes included, so a replay buffer never
     joins an old and a new episode into one window."""
@@ -444,8 +436,7 @@ class Rollout:
         self.obs = next_obs
 
 
-# shared: keep identical across scripts
-class TrajectoryBuffer:
+class TrajectoryBuffer:  # shared
     """T: (window, label) pairs for behaviour cloning, cleared after each BC round."""
 
     def __init__(self, capacity: int, context_len: int, obs_dim: int, label_dim: int, device: torch.device):
@@ -464,9 +455,8 @@ class TrajectoryBuffer:
         self.size = 0
 
 
-# shared: keep identical across scripts
 @dataclass
-class Batch:
+class Batch:  # shared
     obs: torch.Tensor  # o_t                       [B, obs_dim]
     next_obs: torch.Tensor  # o_{t+1}              [B, obs_dim]
     actions: torch.Tensor  # a_t in [-1, 1]        [B, act_dim]
@@ -476,8 +466,7 @@ class Batch:
     next_windows: torch.Tensor  # w_{t+1}          [B, C, obs_dim]
 
 
-# shared: keep identical across scripts
-class ReplayBuffer:
+class ReplayBuffer:  # shared
     """Ring buffer of transitions, preallocated on the device; windows gathered by index.
 
     Each slot holds one transition (o_t, a_t, r_t, o_{t+1}, terminated, episode id, step in episode), never a C-fold
@@ -615,9 +604,8 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
-# shared: keep identical across scripts
 @torch.no_grad()
-def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None) -> list[dict]:
+def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
     """Deterministic actions on windows padded and reset as in training; each eval env runs a share of the episodes
     fixed in advance (the first num_episodes % N one more), so short episodes are not favoured. Returns each episode's
     stats. With `video`, the first env's first episode is recorded there (rendering never changes the simulation)."""
@@ -641,14 +629,12 @@ def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int
     return episodes
 
 
-# shared: keep identical across scripts
-def eval_metric(stats: dict) -> float:
+def eval_metric(stats: dict) -> float:  # shared
     """What the switch rules compare: the success rate where the task has one (ManiSkill), else the return."""
     return stats["success_once"] if "success_once" in stats else stats["return"]
 
 
-# shared: keep identical across scripts
-def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:
+def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:  # shared
     """Why stage 1 ends at this evaluation, or None. transformer_evals: the evals since BC began."""
     if global_step >= args.stage1_steps:
         return f"stage1_steps budget of {args.stage1_steps} spent"
@@ -664,8 +650,7 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
     return None
 
 
-# shared: keep identical across scripts
-def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunState, log: Logger, stage1: bool) -> dict:
+def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunState, log: Logger, stage1: bool):  # shared
     """Evaluate the learner's policies on the same seeded episodes (new ones at each evaluation); log them."""
     start, results = time.time(), {}
     seed = args.seed + 1_000_000 + run.eval_count * args.num_eval_envs
@@ -679,9 +664,8 @@ def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunStat
     return results
 
 
-# shared: keep identical across scripts
 @dataclass
-class RunState:
+class RunState:  # shared
     """The run's counters: with the networks, optimizers, RNG and (optionally) buffers, all a checkpoint holds."""
 
     global_step: int = 0
@@ -697,8 +681,7 @@ class RunState:
     next_episode_id: int = 0  # episode ids stay unique across a resume
 
 
-# shared: keep identical across scripts
-def updates_due(run: RunState, updates_per_env_step: float):
+def updates_due(run: RunState, updates_per_env_step: float):  # shared
     """Yield once per gradient step owed after an env step (utd * num_envs, fractions carried over)."""
     run.updates_owed += updates_per_env_step
     while run.updates_owed >= 1:
@@ -707,8 +690,7 @@ def updates_due(run: RunState, updates_per_env_step: float):
         yield
 
 
-# shared: keep identical across scripts
-def crossed(previous: int, now: int, every: int) -> bool:
+def crossed(previous: int, now: int, every: int) -> bool:  # shared
     """True if a multiple of `every` lies in (previous, now]."""
     return now // every > previous // every
 
@@ -779,8 +761,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
 
 
 # ---- The hand-over (Alg. 2, line 1) ----------------------------------------------------------------------------------
-# shared: keep identical across scripts
-def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):
+def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared
     """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new replay buffer
     that starts with the newest stage-1 transitions; the accelerator's actor is dropped. Returns the new buffer."""
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
@@ -796,8 +777,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):
 
 
 # ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
-# shared: keep identical across scripts
-def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
+def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:  # shared
     """The transformer acts and is fine-tuned by TD3 with the accelerator's critics, for stage2_steps. The
     from-scratch baseline (switch at step 0) is this loop alone: fresh critics, random actions for learning_starts."""
     N, C, latest = args.num_envs, args.context_len, {}
@@ -867,8 +847,7 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
     return T, stage1_buffer, stage2_buffer
 
 
-# shared: keep identical across scripts
-def train(argv: list[str]) -> None:
+def train(argv: list[str]) -> None:  # shared
     args, family, device, checkpoint, run, run_dir, derived, reseed = start(argv)  # flags, checkpoint (after the divider)
     if args.evaluate:
         return evaluate_checkpoint(args, family, device, checkpoint, run_dir)
@@ -919,8 +898,7 @@ def train(argv: list[str]) -> None:
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
 # ======================================================================================================================
-# shared: keep identical across scripts
-class LossMonitor:
+class LossMonitor:  # shared
     """Running sum of each loss on the device: one NaN or inf makes its sum non-finite for good. One in-place add per
     loss and no host sync; the sums travel to the host with the actions, once per env step (env_step)."""
 
@@ -937,8 +915,7 @@ class LossMonitor:
             raise NonFiniteLoss(", ".join(n for n, v in zip(self.names, sums) if not np.isfinite(v)))
 
 
-# shared: keep identical across scripts
-def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):
+def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
     """Step the training envs. The step's one device-to-host transfer carries the actions and the loss sums together,
     so the non-finite check costs no extra sync and no update ever runs on a NaN."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
@@ -946,8 +923,7 @@ def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
 
 
-# shared: keep identical across scripts
-class Logger:
+class Logger:  # shared
     """TensorBoard scalars and the progress lines. SPS counts training env steps per second, evaluations excluded."""
 
     EVAL_TAGS = {"return": "_return", "success_once": "_success", "success_at_end": "_success_at_end"}  # eval/<policy><tag>
@@ -988,23 +964,19 @@ class Logger:
         self.excluded += seconds
 
 
-# shared: keep identical across scripts
-class UsageError(Exception):
+class UsageError(Exception):  # shared
     """Bad input: reported as one line on stderr with exit code 2."""
 
 
-# shared: keep identical across scripts
-class NonFiniteLoss(Exception):
+class NonFiniteLoss(Exception):  # shared
     """A loss became NaN or inf: the run stops without saving."""
 
 
-# shared: keep identical across scripts
-class Interrupted(Exception):
+class Interrupted(Exception):  # shared
     """SIGINT or SIGTERM arrived: at the next safe point the run saves a checkpoint and says how to resume."""
 
 
-# shared: keep identical across scripts
-def main(argv: Optional[list[str]] = None) -> None:
+def main(argv: Optional[list[str]] = None) -> None:  # shared
     try:
         train(sys.argv[1:] if argv is None else argv)
     except UsageError as e:
@@ -1025,8 +997,7 @@ POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_e
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v1"
 
 
-# shared: keep identical across scripts
-def parse_args(argv: list[str]) -> Args:
+def parse_args(argv: list[str]) -> Args:  # shared
     """tyro's parser, its boxed error message folded into one UsageError line."""
     captured = io.StringIO()
     try:
@@ -1039,16 +1010,14 @@ def parse_args(argv: list[str]) -> Args:
         raise UsageError(" ".join(itertools.takewhile(bool, box)) or "invalid command line (see --help)")
 
 
-# shared: keep identical across scripts
-def explicit_flags(argv: list[str]) -> set[str]:
+def explicit_flags(argv: list[str]) -> set[str]:  # shared
     """Names of the Args fields the user typed (so defaults never override a checkpoint)."""
     names = {f.name for f in fields(Args)}
     typed = {t[2:].split("=", 1)[0].replace("-", "_") for t in argv if t.startswith("--")}
     return {n for n in typed if n in names} | {n[3:] for n in typed if n.startswith("no_") and n[3:] in names}
 
 
-# shared: keep identical across scripts
-def env_family(env_id: str) -> str:
+def env_family(env_id: str) -> str:  # shared
     """'maniskill' for ManiSkill ids, 'gymnasium' for everything gymnasium can make."""
     if ":" in env_id or (env_id in gym.registry and "mani_skill" not in sys.modules):
         return "gymnasium"
@@ -1066,13 +1035,11 @@ def env_family(env_id: str) -> str:
     raise UsageError(f"unknown env id '{env_id}'" + ("" if REGISTERED_ENVS else " (ManiSkill is not installed)"))
 
 
-# shared: keep identical across scripts
-def family_defaults(family: str, cuda: bool) -> dict:
+def family_defaults(family: str, cuda: bool) -> dict:  # shared
     return {**FAMILY_DEFAULTS.get(family, {}), **({} if cuda else FAMILY_DEFAULTS.get(f"{family} on a CPU", {}))}
 
 
-# shared: keep identical across scripts
-def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before: tuple = ()):
+def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before=()):  # shared
     """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. A default computed
     from another field (the carry from the stage-2 buffer, gymnasium's eval envs from the episodes) is computed again
     at a resume unless it was given, now or when the run began (derived_before), so `--stage2-buffer-size` at a resume
@@ -1096,8 +1063,7 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
     return args, family, derived
 
 
-# shared: keep identical across scripts
-def validate(a: Args) -> None:
+def validate(a: Args) -> None:  # shared
     """Nonsense values get one clear line (a UsageError) instead of a failure deep inside the run."""
     for f in fields(a):
         value, flag = getattr(a, f.name), "--" + f.name.replace("_", "-")
@@ -1203,8 +1169,7 @@ def pomdp_note(args: Args, env: PomdpObservation) -> str:
     return f"  observation ({source}): entries {index_ranges(kept)} of {n}, size {n} -> {len(kept)}"
 
 
-# shared: keep identical across scripts
-def start(argv: list[str]):
+def start(argv: list[str]):  # shared
     """Parse and resolve the flags, read a checkpoint, print the start lines; returns what train needs."""
     cli_args, given = parse_args(argv), explicit_flags(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
@@ -1230,8 +1195,7 @@ def start(argv: list[str]):
     return args, family, device, checkpoint, run, run_dir, derived, "seed" in given
 
 
-# shared: keep identical across scripts
-def plan_line(args: Args) -> str:
+def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
     line = "stage 1: " + (
@@ -1245,8 +1209,7 @@ def plan_line(args: Args) -> str:
     return line + (f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if carry else "")
 
 
-# shared: keep identical across scripts
-def show_mujoco_warnings_once() -> None:
+def show_mujoco_warnings_once() -> None:  # shared
     """MuJoCo prints each model warning for every env it builds, to stdout and MUJOCO_LOG.TXT: once, to stderr."""
     seen = set()
     with contextlib.suppress(ImportError):
@@ -1255,8 +1218,7 @@ def show_mujoco_warnings_once() -> None:
         mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
 
 
-# shared: keep identical across scripts
-def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:
+def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:  # shared
     """The spaces these scripts handle, else one UsageError line; returns the action bounds."""
     if not isinstance(act_space, gym.spaces.Box):
         raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")
@@ -1268,27 +1230,23 @@ def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tup
     return low, high
 
 
-# shared: keep identical across scripts
-def render_first(envs: VecEnv) -> np.ndarray:
+def render_first(envs: VecEnv) -> np.ndarray:  # shared
     """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
     return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
 
 
-# shared: keep identical across scripts
-def render_fps(envs: VecEnv) -> float:
+def render_fps(envs: VecEnv) -> float:  # shared
     return float((envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30)
 
 
-# shared: keep identical across scripts
-def write_video(path: str, frames: list[np.ndarray], fps: float) -> None:
+def write_video(path: str, frames: list[np.ndarray], fps: float) -> None:  # shared
     import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
     os.makedirs(os.path.dirname(path), exist_ok=True)
     imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 
 
-# shared: keep identical across scripts
-def load_checkpoint(path: str) -> dict:
+def load_checkpoint(path: str) -> dict:  # shared
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint not found: {path}")
     try:
@@ -1302,8 +1260,7 @@ def load_checkpoint(path: str) -> dict:
     return state
 
 
-# shared: keep identical across scripts
-def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout, derived: list) -> str:
+def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout, derived: list):  # shared
     """Networks, optimizers, counters and RNG, written atomically; the replay buffer with --save-buffers, and always
     where stage 2 carried stage-1 transitions (refilling it empty would bring back the hand-over dip). A stage-1
     checkpoint without the buffer keeps the newest transitions the carry needs, so stage 2 can start from it."""
@@ -1330,8 +1287,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     return path
 
 
-# shared: keep identical across scripts
-def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed: bool):
+def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed):  # shared
     """Restore the learner as the stage it was in, the RNG stream and the replay buffer of the stage that continues;
     returns that buffer (None where none is needed yet)."""
     if run.stage == 2:
@@ -1364,8 +1320,7 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
     return rb
 
 
-# shared: keep identical across scripts
-def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:
+def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared
     """Load the saved networks and optimizers, keeping each optimizer's learning rate as the learner was built: the
     resolved args win over the rates Adam saved (they equal them unless a flag was given)."""
     try:
@@ -1379,21 +1334,18 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:
         raise UsageError(f"{path} does not match this script's networks ({str(e).splitlines()[0]})")
 
 
-# shared: keep identical across scripts
-def buffer_state(rb: ReplayBuffer) -> dict:
+def buffer_state(rb: ReplayBuffer) -> dict:  # shared
     return {**{k: getattr(rb, k) for k in rb.KEYS}, "pos": rb.pos, "size": rb.size}
 
 
-# shared: keep identical across scripts
-def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:
+def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
     for k in rb.KEYS:
         getattr(rb, k).copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
 
 
-# shared: keep identical across scripts
-def newest_transitions(rb: ReplayBuffer, count: int) -> dict:
+def newest_transitions(rb: ReplayBuffer, count: int) -> dict:  # shared
     """The newest `count` transitions as a buffer's state: what a stage-1 checkpoint keeps for the carry."""
     size = max(min(count, rb.size) // rb.num_envs * rb.num_envs, rb.num_envs)
     newest = ReplayBuffer(size, rb.obs.shape[1], rb.actions.shape[1], rb.num_envs, rb.device)
@@ -1404,17 +1356,15 @@ def newest_transitions(rb: ReplayBuffer, count: int) -> dict:
 SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arrived
 
 
-# shared: keep identical across scripts
-def safe_point() -> None:
+def safe_point() -> None:  # shared
     """Where the loops may stop (between env steps, after a BC round), so a checkpoint never holds a half-done hand-over
     or an uncounted transition."""
     if SIGNALLED:
         raise Interrupted(SIGNALLED[0])
 
 
-# shared: keep identical across scripts
 @contextlib.contextmanager
-def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, closing: list):
+def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, closing: list):  # shared
     """SIGINT and SIGTERM only note the signal; at the next safe point the run saves latest.pt and prints the resume
     command. A second signal stops at once without saving; so does a non-finite loss (earlier checkpoints stay)."""
 
@@ -1451,8 +1401,7 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
             thing.close()
 
 
-# shared: keep identical across scripts
-def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:
+def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:  # shared
     """--evaluate: the checkpoint's policies on eval_episodes deterministic episodes, one line each; trains nothing and
     writes nothing but the videos asked for."""
     run = RunState(**checkpoint["run"])

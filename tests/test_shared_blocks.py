@@ -1,4 +1,4 @@
-"""Blocks marked `# shared: keep identical across scripts` are the same code in every script that has them.
+"""Definitions marked `# shared` (at the end of their def or class line) are the same code in every script that has them.
 
 Like transformers' `# Copied from` check: a fix to a shared mechanism (windows, buffers, checkpoints, the
 switch rules, ...) in one script must reach all of them, and a diff of two scripts shows only what differs
@@ -11,12 +11,12 @@ import os
 
 from tests.conftest import REPO, SCRIPTS
 
-MARKER = "# shared: keep identical across scripts"
-OWN = "# own version: "
+MARKER = "  # shared"  # ends the def or class line of a shared definition
+OWN = "# own version: "  # the line above a definition that differs on purpose, with the reason
 
 
 def definitions(name):
-    """{top-level name: (marker line above it, source)} of one script."""
+    """{top-level name: (marked shared, the line above it, source)} of one script."""
     source = open(os.path.join(REPO, f"{name}.py")).read()
     lines = source.splitlines()
     found = {}
@@ -24,23 +24,24 @@ def definitions(name):
         if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
             first = min([node.lineno] + [d.lineno for d in node.decorator_list])
             above = lines[first - 2].strip() if first >= 2 else ""
-            found[node.name] = (above, "\n".join(lines[first - 1 : node.end_lineno]))
+            shared = lines[node.lineno - 1].endswith(MARKER)
+            found[node.name] = (shared, above, "\n".join(lines[first - 1 : node.end_lineno]))
     return found
 
 
 def shared_blocks(name):
     """{top-level name: source} of the marked definitions of one script."""
-    return {n: source for n, (above, source) in definitions(name).items() if above == MARKER}
+    return {n: source for n, (shared, _, source) in definitions(name).items() if shared}
 
 
-def test_every_marker_stands_before_a_definition():
+def test_every_marker_ends_the_line_of_a_top_level_definition():
     for name in SCRIPTS:
         lines = open(os.path.join(REPO, f"{name}.py")).read().splitlines()
         defs = definitions(name).values()
-        markers = sum(line.strip() == MARKER for line in lines)
+        markers = sum(line.endswith(MARKER) for line in lines)
         own = sum(line.strip().startswith(OWN) for line in lines)
-        assert markers == sum(above == MARKER for above, _ in defs), f"{name}: a shared marker is not above a def or class"
-        assert own == sum(above.startswith(OWN) for above, _ in defs), f"{name}: an own-version marker is not above a def"
+        assert markers == sum(shared for shared, _, _ in defs), f"{name}: a shared marker ends a line that is no top-level def"
+        assert own == sum(above.startswith(OWN) for _, above, _ in defs), f"{name}: an own-version marker is not above a def"
 
 
 def test_the_template_shares_the_mechanisms_every_script_needs():
@@ -62,10 +63,10 @@ def test_shared_blocks_are_identical_in_every_script():
 def test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own():
     shared_names = {block for name in SCRIPTS for block in shared_blocks(name)}
     for name in SCRIPTS:
-        for block, (above, _) in definitions(name).items():
+        for block, (shared, above, _) in definitions(name).items():
             if block in shared_names:
                 own = above.startswith(OWN) and len(above) > len(OWN) + 3
-                assert above == MARKER or own, (
+                assert shared or own, (
                     f"{name}.{block}: another script marks {block} as shared; mark it shared (identical) "
                     f"or '{OWN}<why it differs>'"
                 )

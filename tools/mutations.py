@@ -1571,6 +1571,22 @@ MUTATIONS = [
         tests=(SHARED + "test_shared_blocks_are_identical_in_every_script",),
         scripts=("sac_accel_state",),
     ),
+    Mutation(
+        "M170",
+        "a shared definition loses its marker in one script (an unmarked copy that could drift unseen)",
+        old="def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared\n",
+        new="def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):\n",
+        tests=(SHARED + "test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own",),
+        scripts=("td3_accel_lstm_pomdp",),
+    ),
+    Mutation(
+        "M171",
+        "a shared marker on a method, where the shared-blocks check never looks",
+        old="    def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:\n        self.window.advance",
+        new="    def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:  # shared\n        self.window.advance",
+        tests=(SHARED + "test_every_marker_ends_the_line_of_a_top_level_definition",),
+        scripts=("td3_accel_mlp",),
+    ),
 ]
 
 

@@ -1,4 +1,4 @@
-"""Copy each `# shared` block of td3_accel_mlp.py (or of --source) over the same-named marked block of the others.
+"""Copy each `# shared` definition of td3_accel_mlp.py (or of --source) over the same-named marked one of the others.
 
 The shared blocks are the same code in every script (tests/test_shared_blocks.py checks it): edit one copy, then
 
@@ -10,19 +10,18 @@ import argparse
 import ast
 import os
 
-MARKER = "# shared: keep identical across scripts"
+MARKER = "  # shared"  # ends the def or class line
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = ("td3_accel_mlp.py", "td3_accel_lstm_pomdp.py", "sac_accel_state.py", "sac_accel_rgb.py")
 
 
 def blocks(source: str) -> dict[str, tuple[int, int]]:
-    """{name: (first line index, end line index)} of the top-level definitions under the marker."""
+    """{name: (first line index, end line index)} of the top-level definitions marked shared."""
     lines, found = source.splitlines(), {}
     for node in ast.parse(source).body:
-        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)) and lines[node.lineno - 1].endswith(MARKER):
             first = min([node.lineno] + [d.lineno for d in node.decorator_list])
-            if first >= 2 and lines[first - 2].strip() == MARKER:
-                found[node.name] = (first - 1, node.end_lineno)
+            found[node.name] = (first - 1, node.end_lineno)
     return found
 
 
