@@ -27,6 +27,7 @@ import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
+from functools import partial
 from typing import Callable, Literal, Optional
 
 import gymnasium as gym
@@ -164,6 +165,8 @@ class Args:
     """cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way"""
     compile: bool = False
     """torch.compile the networks (for GPUs; it made CPU updates slower)"""
+    bf16: bool = False
+    """bf16 autocast in the gradient steps' forward passes (for GPUs; losses, optimizers and acting stay fp32)"""
 
     # checkpoints and watching (after the divider)
     checkpoint: Optional[str] = None
@@ -377,13 +380,25 @@ class TransformerActor(nn.Module):
         self.head = nn.Linear(d_model, out_dim)
         self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(context_len), persistent=False)
 
-    def features(self, windows: Obs) -> torch.Tensor:
-        frames = self.frame_encoder(windows.rgb.flatten(0, 1)).view(*windows.state.shape[:2], -1)  # [B, C, cnn_features]
-        x = self.embed(torch.cat([frames, windows.state], 2)) + self.pos_embed
-        return self.norm(encode_last_token(self.encoder, x, self.causal_mask))
+    def embed_frames(self, rgb: torch.Tensor) -> torch.Tensor:
+        """The transformer's CNN on frames [..., H, W, 3] -> [..., cnn_features]."""
+        return self.frame_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1)
 
-    def forward(self, windows: Obs) -> tuple[torch.Tensor, torch.Tensor]:
-        return gaussian_head(self.head(self.features(windows)))
+    def forward(self, windows: Obs, frames: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """frames: the windows' frames already embedded [B, C, cnn_features], so that a frame several windows share
+        runs the CNN once (the updates); else each slot's frame is embedded here (acting)."""
+        frames = self.embed_frames(windows.rgb) if frames is None else frames
+        x = self.embed(torch.cat([frames, windows.state], 2)) + self.pos_embed
+        return gaussian_head(self.head(self.norm(encode_last_token(self.encoder, x, self.causal_mask))))
+
+
+def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
+    """The frames [B, C, H, W, 3] of a minibatch of windows through the transformer's CNN once per distinct frame
+    (keys [B, C]: equal keys, equal frames), gathered back to [B, C, cnn_features]. T's windows come from consecutive
+    steps, so a minibatch holds most frames in several windows; the gradient of a shared frame is the sum, as before."""
+    unique, inverse = torch.unique(keys, return_inverse=True)
+    first = torch.empty_like(unique).scatter_(0, inverse.flatten(), torch.arange(keys.numel(), device=keys.device))
+    return transformer.embed_frames(rgb.flatten(0, 1)[first])[inverse]
 
 
 class Temperature(nn.Module):  # shared
@@ -443,6 +458,7 @@ class Learner:
         self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]
         self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
         self.monitor = LossMonitor(LOSS_NAMES, device)
+        self.autocast = partial(torch.autocast, device.type, torch.bfloat16, enabled=args.bf16)  # forward passes only
         for name in self.MODULES if args.compile else ():
             getattr(self, name).compile()
 
@@ -525,18 +541,27 @@ class TrajectoryBuffer:
         self.windows = Obs(torch.zeros(capacity, context_len, *frame_shape, dtype=torch.uint8, device=device),
                            torch.zeros(capacity, context_len, state_dim, device=device))  # fmt: skip
         self.labels = torch.zeros(capacity, label_dim, device=device)
+        self.frame_keys = torch.zeros(capacity, context_len, dtype=torch.long, device=device)  # see frame_keys
         self.size = 0
 
-    def add(self, windows: Obs, labels: torch.Tensor) -> None:
+    def add(self, windows: Obs, labels: torch.Tensor, frame_keys: torch.Tensor) -> None:
         n = windows.state.shape[0]
         if self.size + n > self.labels.shape[0]:
             raise RuntimeError("trajectory buffer overflow: BC rounds must clear T every bc_frequency steps")
         s = slice(self.size, self.size + n)
         self.windows.rgb[s], self.windows.state[s], self.labels[s] = windows.rgb, windows.state, labels
+        self.frame_keys[s] = frame_keys
         self.size += n
 
     def clear(self) -> None:
         self.size = 0
+
+
+def frame_keys(rollout: Rollout, context_len: int) -> torch.Tensor:
+    """Keys [N, C] of the frames of the windows w_t: episode id and step in episode of each slot (a padded slot holds
+    o_0): equal keys, equal frames, unique over the run."""
+    back = torch.arange(context_len - 1, -1, -1, device=rollout.episode_ids.device)
+    return rollout.episode_ids[:, None] * 2**32 + (rollout.episode_steps[:, None] - back).clamp(min=0)
 
 
 # own version: observations are Obs (frame and state)
@@ -664,21 +689,23 @@ class ReplayBuffer:
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
-def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: Args):
-    """Returns the loss, Q1's values and the encoded o_t, detached, for the actor step to reuse."""
+def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: Args, next_frames=None):
+    """Returns the loss, Q1's values and the encoded o_t, detached, for the actor step to reuse. next_frames: the
+    frames of w_{t+1} already through the transformer's CNN (stage 2)."""
     # Alg. 1 lines 10-13 / Alg. 2 lines 5-8, for SAC: clipped double-Q soft target, a' sampled from the policy: the
     # accelerator on the encoded o_{t+1}, or the transformer on w_{t+1}.
-    with torch.no_grad():
+    with torch.no_grad(), learner.autocast():
         next_encoded = learner.encode(batch.next_obs)
-        next_input = batch.next_windows if policy is learner.transformer else next_encoded
-        next_actions, next_log_pi = sample_action(*policy(next_input))
+        next_out = policy(batch.next_windows, next_frames) if policy is learner.transformer else policy(next_encoded)
+        next_actions, next_log_pi = sample_action(*next_out)
         next_q = torch.min(learner.qf1_target(next_encoded, next_actions), learner.qf2_target(next_encoded, next_actions))
         next_q = next_q - learner.temperature() * next_log_pi
         # Truncation is not termination: only true terminal states stop the bootstrap.
         target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
-    encoded = learner.encode(batch.obs)  # with gradients: the critic loss trains the encoder
-    qf1_values = learner.qf1(encoded, batch.actions)
-    qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(encoded, batch.actions), target_q)
+    with learner.autocast():
+        encoded = learner.encode(batch.obs)  # with gradients: the critic loss trains the encoder
+        qf1_values = learner.qf1(encoded, batch.actions)
+        qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(encoded, batch.actions), target_q)
     learner.monitor.watch("qf_loss", qf_loss)
     learner.q_optimizer.zero_grad()
     qf_loss.backward()
@@ -697,7 +724,8 @@ def sac_actor_loss(learner: Learner, actor: nn.Module, encoded: torch.Tensor, ac
 def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, encoded: torch.Tensor, actor_input) -> dict:
     # Alg. 1 lines 17-18 / Alg. 2 lines 10-11, for SAC: the policy step, then the temperature step toward the target
     # entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one).
-    actor_loss, log_pi = sac_actor_loss(learner, actor, encoded, actor_input)
+    with learner.autocast():
+        actor_loss, log_pi = sac_actor_loss(learner, actor, encoded, actor_input)
     learner.monitor.watch("actor_loss", actor_loss)
     optimizer.zero_grad()
     actor_loss.backward()
@@ -721,22 +749,27 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     """Alg. 3 (and with --ascent Alg. 4): bc_epochs shuffled passes over T, then clear T. SAC has no target actor, so
     Alg. 3, line 5 has no target transformer to update."""
     transformer = learner.transformer
-    windows, labels = trajectories.windows[: trajectories.size], trajectories.labels[: trajectories.size]
+    n, B = trajectories.size, args.bc_batch_size
+    windows, labels, keys = trajectories.windows[:n], trajectories.labels[:n], trajectories.frame_keys[:n]
+
+    def output(w: Obs, k: torch.Tensor):  # pi_theta(w), each distinct frame of the minibatch through the CNN once
+        with learner.autocast():
+            return transformer(w, embed_distinct_frames(transformer, w.rgb, k))
+
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
         transformer.eval()
         # In minibatches: C frames per window through the CNN at once would take gigabytes for a full T.
-        B = args.bc_batch_size
-        chunks = [(windows[i : i + B], labels[i : i + B]) for i in range(0, trajectories.size, B)]
-        fresh_loss = sum(bc_loss_of(transformer(w), y) * y.shape[0] for w, y in chunks) / trajectories.size
+        fresh_loss = sum(bc_loss_of(output(windows[i : i + B], keys[i : i + B]), labels[i : i + B]) * len(labels[i : i + B])
+                         for i in range(0, n, B)) / n  # fmt: skip
     transformer.train()
     losses, ascent_losses = [], []
     for _ in range(args.bc_epochs):
         order = torch.randperm(trajectories.size, device=labels.device)
         for start in range(0, trajectories.size, args.bc_batch_size):
             idx = order[start : start + args.bc_batch_size]
-            w, y = windows[idx], labels[idx]
+            w, y, k = windows[idx], labels[idx], keys[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free mean and log-std.
-            bc_loss = bc_loss_of(transformer(w), y)
+            bc_loss = bc_loss_of(output(w, k), y)
             learner.monitor.watch("bc_loss", bc_loss)
             learner.transformer_optimizer.zero_grad()
             bc_loss.backward()
@@ -745,7 +778,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             if args.ascent:  # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w), same minibatch
                 with torch.no_grad():
                     encoded = learner.encode(w[:, -1])
-                ascent_loss, _ = sac_actor_loss(learner, transformer, encoded, w)
+                ascent_loss, _ = sac_actor_loss(learner, lambda w: output(w, k), encoded, w)  # the CNN has moved
                 learner.monitor.watch("ascent_loss", ascent_loss)
                 learner.ascent_optimizer.zero_grad()
                 ascent_loss.backward()
@@ -872,13 +905,14 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         rb.add(rollout.obs, final_obs, actions, rewards, terminations, done, rollout.episode_ids, rollout.episode_steps)
         # Alg. 1, lines 8-9: push (w_t, noise-free label: pi_phi's pre-tanh mean and log-std) into T.
         if not random_phase and args.bc_epochs > 0:
+            keys = frame_keys(rollout, args.context_len)
             if args.bc_state_noise > 0:
                 windows = rollout.window.windows  # the states are noised, the frames cloned as seen
                 noised = Obs(windows.rgb, windows.state + torch.randn_like(windows.state) * args.bc_state_noise)
                 with torch.no_grad():
-                    trajectories.add(noised, torch.cat(learner.actor(learner.encode(noised[:, -1])), 1))
+                    trajectories.add(noised, torch.cat(learner.actor(learner.encode(noised[:, -1])), 1), keys)
             else:
-                trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1))
+                trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1), keys)
         rollout.advance(next_obs, done)
         run.global_step = step = step + N
         log.episodes(finished, step)
@@ -961,11 +995,21 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
                 transformer, optimizer = learner.transformer, learner.transformer_optimizer
-                latest["qf_loss"], latest["qf1_values"], encoded = sac_critic_update(learner, batch, transformer, args)
-                if run.update_count % args.policy_frequency == 0:
+                # w_t and w_{t+1} share C-1 frames: each frame through the transformer's CNN once, with gradients for
+                # the actor step, and o_{t+1} without (the target's only). The CNN has no dropout: the target
+                # (eval mode) and the actor step (train mode) read the same embeddings.
+                actor_step = run.update_count % args.policy_frequency == 0
+                with torch.set_grad_enabled(actor_step), learner.autocast():
+                    frames = transformer.embed_frames(batch.windows.rgb)
+                with torch.no_grad(), learner.autocast():
+                    next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
+                latest["qf_loss"], latest["qf1_values"], encoded = sac_critic_update(learner, batch, transformer, args,
+                                                                                     next_frames)  # fmt: skip
+                if actor_step:
                     transformer.train()  # dropout in updates only
-                    for _ in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
-                        latest.update(sac_actor_update(learner, transformer, optimizer, encoded, batch.windows))
+                    for i in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
+                        actor = partial(transformer, frames=frames) if i == 0 else transformer  # later: the CNN moved
+                        latest.update(sac_actor_update(learner, actor, optimizer, encoded, batch.windows))
                     transformer.eval()
                 soft_update(learner.critic_target_params, learner.critic_params, args.tau)
         log.losses(latest, step, run.stage)

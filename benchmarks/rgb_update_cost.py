@@ -1,13 +1,17 @@
 """Seconds per gradient step of sac_accel_rgb.py at its default sizes (64x64 frames, C 5, batch 256), on random
-frames: a stage-1 SAC step (critic with the CNN encoder, then actor and temperature), a stage-2 SAC step (the
-transformer actor reading C frames per sample) and a BC step (stage 1, Alg. 3). With the env's own step rate,
-SPS = 1 / (1 / env_sps + utd * seconds per step), plus a BC round (bc_epochs * 1000 / 256 BC steps) every 1000
-steps in stage 1.
+frames, for the path the script runs and the path it ran before (each window slot through the transformer's CNN
+on its own; kept here only), timed in the same process: a stage-1 SAC step (critic with the CNN encoder, then actor
+and temperature; the same in both), a stage-2 SAC step (the transformer actor on w_t, the critic target on w_{t+1})
+and a BC step (Alg. 3, on a minibatch of T's overlapping windows). Then what the costs mean for the stage-1 loop
+against the same loop without BC (a bare CNN SAC loop of ManiSkill's sac_rgbd.py shape), with the env's step rate
+measured here: seconds per env step = 1 / env_sps + utd * SAC step + bc_epochs * ceil(T / 256) BC steps / T.
 
     OMP_NUM_THREADS=1 python benchmarks/rgb_update_cost.py --repeats 5
+    OMP_NUM_THREADS=1 python benchmarks/rgb_update_cost.py --repeats 5 --env-steps 100   # with PullCube-v1's step rate
 """
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -18,54 +22,124 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sac_accel_rgb as rgb  # noqa: E402
 
 
+def timed(step, repeats: int, device: torch.device) -> float:
+    """Median seconds of `step` over `repeats` calls, after one warm-up call."""
+    step()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        step()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - start)
+    return sorted(times)[len(times) // 2]
+
+
+def t_keys(num_envs: int, windows: int, context_len: int, episode_len: int) -> torch.Tensor:
+    """Frame keys of T's windows as stage 1 pushes them: step-major, num_envs streams of episode_len-step episodes."""
+    step = torch.arange(windows) // num_envs
+    env = torch.arange(windows) % num_envs
+    episode, in_episode = env * 10_000 + step // episode_len, step % episode_len
+    back = torch.arange(context_len - 1, -1, -1)
+    return episode[:, None] * 2**32 + (in_episode[:, None] - back).clamp(min=0)
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--camera-size", type=int, default=64)
+    p.add_argument("--num-envs", type=int, default=1, help="envs that fill T (1: ManiSkill on a CPU; 50 on a GPU)")
+    p.add_argument("--env-steps", type=int, default=0, help="also time this many PullCube-v1 steps (0: skip)")
     a = p.parse_args()
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     args = rgb.Args(camera_size=a.camera_size)
     state_dim, act_dim, B, C, H = 28, 4, args.batch_size, args.context_len, a.camera_size  # PullCube-v1
+    torch.manual_seed(0)
     learner = rgb.Learner(args, state_dim, act_dim, device)
-
-    def obs(*lead):
-        return rgb.Obs(torch.randint(0, 256, (*lead, H, H, 3), dtype=torch.uint8, device=device),
-                       torch.randn(*lead, state_dim, device=device))  # fmt: skip
-
-    batch = rgb.Batch(obs(B), obs(B), torch.rand(B, act_dim, device=device) * 2 - 1, torch.randn(B, device=device),
-                      torch.zeros(B, device=device), obs(B, C), obs(B, C))  # fmt: skip
-    labels = torch.randn(B, 2 * act_dim, device=device)
+    transformer = learner.transformer
+    seq = rgb.Obs(torch.randint(0, 256, (B, C + 1, H, H, 3), dtype=torch.uint8, device=device),
+                  torch.randn(B, C + 1, state_dim, device=device))  # fmt: skip
+    batch = rgb.Batch(seq[:, C - 1], seq[:, C], torch.rand(B, act_dim, device=device) * 2 - 1,
+                      torch.randn(B, device=device), torch.zeros(B, device=device), seq[:, :C], seq[:, 1:])  # fmt: skip
+    # A BC minibatch: bc_batch_size of T's windows, drawn as bc_round draws them, frames shared as the keys say.
+    T = args.bc_frequency + a.num_envs
+    keys = t_keys(a.num_envs, T, C, 50)[torch.randperm(T)[: args.bc_batch_size]].to(device)
+    _, inverse = torch.unique(keys, return_inverse=True)
+    frame_pool = torch.randint(0, 256, (int(inverse.max()) + 1, H, H, 3), dtype=torch.uint8, device=device)
+    bc_windows = rgb.Obs(frame_pool[inverse], torch.randn(args.bc_batch_size, C, state_dim, device=device))
+    labels = torch.randn(args.bc_batch_size, 2 * act_dim, device=device)
 
     def stage1_step():
         _, _, encoded = rgb.sac_critic_update(learner, batch, learner.actor, args)
         rgb.sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded)
 
-    def stage2_step():
-        _, _, encoded = rgb.sac_critic_update(learner, batch, learner.transformer, args)
-        learner.transformer.train()
-        rgb.sac_actor_update(learner, learner.transformer, learner.transformer_optimizer, encoded, batch.windows)
-        learner.transformer.eval()
+    def stage2_before():  # every slot of w_{t+1} and of w_t through the CNN
+        _, _, encoded = rgb.sac_critic_update(learner, batch, transformer, args)
+        transformer.train()
+        rgb.sac_actor_update(learner, transformer, learner.transformer_optimizer, encoded, batch.windows)
+        transformer.eval()
 
-    def bc_step():
-        learner.transformer.train()
-        loss = rgb.bc_loss_of(learner.transformer(batch.windows), labels)
-        learner.transformer_optimizer.zero_grad()
-        loss.backward()
-        learner.transformer_optimizer.step()
-        learner.transformer.eval()
+    def stage2_now():  # run_stage2's update with policy_frequency 1
+        frames = transformer.embed_frames(batch.windows.rgb)
+        with torch.no_grad():
+            next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
+        _, _, encoded = rgb.sac_critic_update(learner, batch, transformer, args, next_frames)
+        transformer.train()
+        actor = rgb.partial(transformer, frames=frames)
+        rgb.sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows)
+        transformer.eval()
 
-    for name, step in (("stage-1 SAC step", stage1_step), ("stage-2 SAC step", stage2_step), ("BC step", bc_step)):
-        step()  # warm-up
-        times = []
-        for _ in range(a.repeats):
-            start = time.perf_counter()
-            step()
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-            times.append(time.perf_counter() - start)
-        times.sort()
-        print(f"{name:18s} median {times[len(times) // 2]:.3f} s (min {times[0]:.3f}, max {times[-1]:.3f}) on {device}")
+    def bc_step(frames_of):
+        def step():
+            transformer.train()
+            loss = rgb.bc_loss_of(transformer(bc_windows, frames_of()), labels)
+            learner.transformer_optimizer.zero_grad()
+            loss.backward()
+            learner.transformer_optimizer.step()
+            transformer.eval()
+
+        return step
+
+    def bc_now():
+        return rgb.embed_distinct_frames(transformer, bc_windows.rgb, keys)
+
+    print(f"{device}, {torch.get_num_threads()} thread(s); {a.camera_size}x{a.camera_size} frames, C {C}, batch {B}; "
+          f"a BC minibatch of {args.bc_batch_size} windows holds {len(keys.unique())} distinct frames in "
+          f"{keys.numel()} slots (T of {T} windows from {a.num_envs} env(s))")  # fmt: skip
+    results = {}
+    for name, before, now in (
+        ("stage-1 SAC step", stage1_step, stage1_step),
+        ("stage-2 SAC step", stage2_before, stage2_now),
+        ("BC step", bc_step(lambda: None), bc_step(bc_now)),
+    ):
+        results[name] = (timed(before, a.repeats, device), timed(now, a.repeats, device))
+        old, new = results[name]
+        print(f"{name:18s} before {old:7.3f} s  now {new:7.3f} s  ratio {old / new:5.2f}x  (medians of {a.repeats})")
     learner.monitor.check()
+    if a.env_steps:
+        env_step = env_seconds(args, device, a.env_steps)
+        bc_per_env_step = args.bc_epochs * math.ceil(T / args.bc_batch_size) / args.bc_frequency
+        for label, k in (("before", 0), ("now", 1)):
+            sac = args.utd * results["stage-1 SAC step"][k]
+            accel = env_step + sac + bc_per_env_step * results["BC step"][k]
+            bare = env_step + sac
+            print(f"stage-1 loop ({label}): {1 / accel:.3f} SPS against {1 / bare:.3f} for the bare CNN SAC loop: "
+                  f"ratio {bare / accel:.2f}")  # fmt: skip
+        stage2 = env_step + args.utd * results["stage-2 SAC step"][1]
+        print(f"env step {env_step:.3f} s; stage-2 loop now {1 / stage2:.3f} SPS")
+
+
+def env_seconds(args: rgb.Args, device: torch.device, steps: int) -> float:
+    """Seconds per step of PullCube-v1 with the script's camera set-up and one env, random actions."""
+    envs = rgb.VecEnv(args.env_id, 1, args.control_mode, args.camera_size, device)
+    envs.reset(seed=0)
+    envs.step(torch.rand(1, envs.act_dim, device=device) * 2 - 1)
+    start = time.perf_counter()
+    for _ in range(steps):
+        envs.step(torch.rand(1, envs.act_dim, device=device) * 2 - 1)
+    seconds = (time.perf_counter() - start) / steps
+    envs.close()
+    return seconds
 
 
 if __name__ == "__main__":

@@ -103,10 +103,13 @@ def test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after
 def test_trajectory_buffer_keeps_uint8_windows_and_refuses_overflow():
     T = rgb.TrajectoryBuffer(4, 3, (H, H, 3), STATE_DIM, 2 * ACT_DIM, torch.device("cpu"))
     window = rgb.ContextWindow(frames_of([7, 8]), 3)
-    T.add(window.windows, torch.ones(2, 2 * ACT_DIM))
+    T.add(window.windows, torch.ones(2, 2 * ACT_DIM), torch.tensor([[7, 7, 7], [8, 8, 8]]))
+    assert T.size == 2 and T.frame_keys[:2].tolist() == [[7, 7, 7], [8, 8, 8]]
     assert T.size == 2 and names(T.windows[:2]) == [[7, 7, 7], [8, 8, 8]] and T.windows.rgb.dtype == torch.uint8
     with pytest.raises(RuntimeError, match="overflow"):
-        T.add(rgb.ContextWindow(frames_of([1, 2, 3]), 3).windows, torch.ones(3, 2 * ACT_DIM))
+        T.add(
+            rgb.ContextWindow(frames_of([1, 2, 3]), 3).windows, torch.ones(3, 2 * ACT_DIM), torch.zeros(3, 3, dtype=torch.long)
+        )
 
 
 # ---------------------------------------------------------------------------------------
@@ -334,6 +337,79 @@ def test_transformer_embeds_each_frame_with_one_cnn_and_reads_the_whole_window()
     assert len(convs) == 5  # one CNN for all C slots
 
 
+def transformer_grads(learner, loss):
+    learner.transformer.zero_grad()
+    loss.backward()
+    return [p.grad.clone() for p in learner.transformer.parameters()]
+
+
+def test_frames_embedded_once_give_the_losses_and_gradients_of_embedding_every_slot():
+    """The update paths embed each distinct frame once and assemble windows from the embeddings; on a fixed batch
+    they compute what embedding every slot of every window computes (float tolerance: reductions may reorder)."""
+    args, learner = small_learner()
+    transformer, close = learner.transformer, dict(rtol=1e-4, atol=1e-6)
+    # BC on consecutive windows of one stream (T's case): slot j of window i holds frame i + j, padded at 0.
+    values = (torch.arange(12)[:, None] + torch.arange(3)[None] - 2).clamp(min=0)
+    windows, labels = windows_of(values), torch.randn(12, 2 * ACT_DIM)
+    transformer.train()
+    torch.manual_seed(3)
+    old = rgb.bc_loss_of(transformer(windows), labels)
+    old_grads = transformer_grads(learner, old)
+    torch.manual_seed(3)  # the same dropout draws
+    new = rgb.bc_loss_of(transformer(windows, rgb.embed_distinct_frames(transformer, windows.rgb, values)), labels)
+    assert torch.allclose(old, new, **close)
+    assert all(torch.allclose(a, b, **close) for a, b in zip(old_grads, transformer_grads(learner, new)))
+    # Stage 2: w_t's frames (with gradients) serve the actor step, and with o_{t+1}'s the critic target's w_{t+1}.
+    seq = Obs(torch.randint(0, 256, (6, 4, H, H, 3), dtype=torch.uint8), torch.randn(6, 4, STATE_DIM))
+    w, next_w, next_obs = seq[:, :3], seq[:, 1:], seq[:, 3]
+    frames = transformer.embed_frames(w.rgb)
+    with torch.no_grad():
+        next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(next_obs.rgb)[:, None]], 1)
+        transformer.eval()
+        for a, b in zip(transformer(next_w), transformer(next_w, next_frames)):
+            assert torch.allclose(a, b, **close)
+    transformer.train()
+    torch.manual_seed(4)
+    old = transformer(w)[0].square().mean()
+    old_grads = transformer_grads(learner, old)
+    torch.manual_seed(4)
+    new = transformer(w, frames)[0].square().mean()
+    assert torch.allclose(old, new, **close)
+    assert all(torch.allclose(a, b, **close) for a, b in zip(old_grads, transformer_grads(learner, new)))
+
+
+def test_distinct_frames_go_through_the_cnn_once_however_often_the_windows_hold_them():
+    _, learner = small_learner()
+    seen = []
+    learner.transformer.frame_encoder.register_forward_hook(lambda module, inputs, output: seen.append(len(inputs[0])))
+    values = (torch.arange(8)[:, None] + torch.arange(3)[None] - 2).clamp(min=0)  # frames 0-7, each in up to 3 windows
+    out = rgb.embed_distinct_frames(learner.transformer, windows_of(values).rgb, values)
+    assert seen == [8] and out.shape == (8, 3, 8)
+    assert torch.equal(out[1, 1], out[2, 0]) and torch.equal(out[0, 0], out[0, 2])  # frame 0 pads window 0
+
+
+def test_bf16_autocast_runs_every_update_on_cpu_and_stays_close_to_fp32():
+    """--bf16 (meant for GPUs) on the CPU: a stage-1 step, a BC round and a stage-2 step from the same state give
+    losses within a few percent of fp32, and the parameters stay fp32."""
+    losses = {}
+    for bf16 in (False, True):
+        torch.manual_seed(0)
+        args, learner = small_learner(bf16=bf16, bc_epochs=1, bc_batch_size=4, bc_frequency=8)
+        batch = random_batch(n=8)
+        torch.manual_seed(1)
+        qf_loss, _, encoded = rgb.sac_critic_update(learner, batch, learner.actor, args)
+        actor = rgb.sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded)["actor_loss"]
+        T = rgb.TrajectoryBuffer(8, 3, (H, H, 3), STATE_DIM, 2 * ACT_DIM, torch.device("cpu"))
+        T.add(batch.windows, torch.randn(8, 2 * ACT_DIM), torch.arange(24).view(8, 3))
+        bc = rgb.bc_round(learner, T, args)["bc_loss"]
+        learner.hand_over(args.stage2_actor_lr)
+        stage2, _, _ = rgb.sac_critic_update(learner, batch, learner.transformer, args)
+        losses[bf16] = torch.stack([qf_loss, actor, bc, stage2]).float()
+        assert all(p.dtype == torch.float32 for p in learner.transformer.parameters())
+    assert torch.allclose(losses[True], losses[False], rtol=0.05, atol=1e-3), losses
+    assert (losses[True] != losses[False]).all(), "a loss is bit-identical: bf16 autocast did not reach it"
+
+
 def windows_of(values):
     """Obs windows [n, C, H, W, 3]: slot j of window i holds the frame values[i][j] (see frames_of)."""
     slots = [frames_of(column) for column in torch.as_tensor(values).T]
@@ -411,7 +487,7 @@ def test_bc_rounds_reduce_the_loss_on_fixed_frame_windows():
     losses = []
     for _ in range(3):
         T = rgb.TrajectoryBuffer(65, 3, (H, H, 3), STATE_DIM, 2 * ACT_DIM, torch.device("cpu"))
-        T.add(windows, labels)
+        T.add(windows, labels, frame_values)  # a frame's value is its key: equal values, equal frames
         stats = rgb.bc_round(learner, T, args)
         assert T.size == 0 and stats["bc_steps"] == 3 * 4
         losses.append(stats["bc_loss_fresh"].item())
@@ -458,7 +534,7 @@ def rgb_run(tmp_path_factory):
     require_vulkan()
     tmp = tmp_path_factory.mktemp("rgb")
     mp = pytest.MonkeyPatch()
-    sessions, pushed, soft_updates = [], [], []
+    sessions, pushed, soft_updates, embedded, distinct, in_bc, bc_frames, next_frames_match = [], [], [], [], [], [], [], []
     try:
         Capture(mp, rgb, "run_stage1", sessions.append)
         stage2_entry = Capture(mp, rgb, "run_stage2", learner_snapshot)
@@ -474,27 +550,55 @@ def rgb_run(tmp_path_factory):
         mp.setattr(rgb, "soft_update", checked_soft_update)
         original_add = rgb.TrajectoryBuffer.add
 
-        def recording_add(self, windows, labels):
+        def recording_add(self, windows, labels, keys):
             rollout = sessions[0].rollout
             pushed.append((windows.rgb.clone(), rollout.obs.rgb.clone(), int(rollout.episode_steps[0]),
-                           int(rollout.episode_ids[0])))  # fmt: skip
-            original_add(self, windows, labels)
+                           int(rollout.episode_ids[0]), keys.clone()))  # fmt: skip
+            original_add(self, windows, labels, keys)
 
         mp.setattr(rgb.TrajectoryBuffer, "add", recording_add)
+        original_embed, original_distinct = rgb.TransformerActor.embed_frames, rgb.embed_distinct_frames
+
+        def counting_embed(self, frames):  # outside BC's embed_distinct_frames: acting, evaluating, stage 2
+            (bc_frames if in_bc else embedded).append((frames.shape[:-3].numel(), torch.is_grad_enabled()))
+            return original_embed(self, frames)
+
+        def counting_distinct(transformer, frames, keys):
+            in_bc.append(True)
+            out = original_distinct(transformer, frames, keys)
+            in_bc.clear()
+            distinct.append((keys.numel(), len(keys.unique()), sum(n for n, _ in bc_frames)))
+            bc_frames.clear()
+            return out
+
+        mp.setattr(rgb.TransformerActor, "embed_frames", counting_embed)
+        original_critic_update = rgb.sac_critic_update
+
+        def checked_critic_update(learner, batch, policy, args, next_frames=None):
+            if next_frames is not None:  # stage 2: the shared embedding must be w_{t+1}'s, slot by slot
+                with torch.no_grad():
+                    expected = original_embed(learner.transformer, batch.next_windows.rgb)
+                next_frames_match.append(torch.allclose(next_frames, expected, rtol=1e-4, atol=1e-6))
+            return original_critic_update(learner, batch, policy, args, next_frames)
+
+        mp.setattr(rgb, "sac_critic_update", checked_critic_update)
+        mp.setattr(rgb, "embed_distinct_frames", counting_distinct)
         out = io.StringIO()
         with contextlib.redirect_stdout(out):
             code, run_dir = run_script(rgb, RUN, tmp, mp)
     finally:
         mp.undo()
     assert code == 0
-    return dict(run_dir=run_dir, pushed=pushed, stage2_entry=stage2_entry.calls, out=out.getvalue(), soft_updates=soft_updates)
+    return dict(run_dir=run_dir, pushed=pushed, stage2_entry=stage2_entry.calls, out=out.getvalue(), soft_updates=soft_updates,
+                embedded=embedded, distinct=distinct, next_frames_match=next_frames_match)  # fmt: skip
 
 
 def test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start(maniskill_ok, rgb_run):
     pushed = rgb_run["pushed"]
     assert len(pushed) == 250 - 100  # every step after the random phase
     distinct_last_two = 0
-    for (window, current, step, episode), previous in zip(pushed, [None] + pushed[:-1]):
+    for (window, current, step, episode, keys), previous in zip(pushed, [None] + pushed[:-1]):
+        assert keys.tolist() == [[episode * 2**32 + max(step - back, 0) for back in (2, 1, 0)]]  # frame keys
         window = window[0]  # [C, H, W, 3] of the one env
         assert torch.equal(window[-1], current[0])  # ends with the frame the accelerator acted on
         padding = max(3 - 1 - step, 0)
@@ -505,7 +609,21 @@ def test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_star
             distinct_last_two += not torch.equal(window[-1], window[-2])
     # Not C copies of the current frame: with the shift check above, frames that differ prove real history.
     # (About 80% of consecutive 32x32 frames differ here; a slow arm leaves some pixel-identical.)
-    assert distinct_last_two > 0.5 * sum(step >= 1 for _, _, step, _ in pushed)
+    assert distinct_last_two > 0.5 * sum(step >= 1 for _, _, step, _, _ in pushed)
+
+
+def test_each_distinct_frame_runs_the_transformers_cnn_once_per_gradient_step(maniskill_ok, rgb_run):
+    """BC: a minibatch of T's windows embeds each distinct frame once (they share most frames). Stage 2: an update
+    embeds w_t's frames once, with gradients, and o_{t+1}'s without: never w_{t+1}'s C frames a second time."""
+    distinct, embedded = rgb_run["distinct"], rgb_run["embedded"]
+    assert distinct and all(frames == unique for _, unique, frames in distinct)
+    assert sum(unique for _, unique, _ in distinct) < 0.8 * sum(slots for slots, _, _ in distinct)  # 0.61 here
+    B, C = 32, 3
+    stage2_updates = load_checkpoint_file(rgb_run["run_dir"], "final")["run"]["update_count"] - load_checkpoint_file(
+        rgb_run["run_dir"], "stage1")["run"]["update_count"]  # fmt: skip
+    assert embedded.count((B * C, True)) == embedded.count((B, False)) == stage2_updates > 0
+    assert (B * C, False) not in embedded
+    assert len(rgb_run["next_frames_match"]) == stage2_updates and all(rgb_run["next_frames_match"])
 
 
 def test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch(maniskill_ok, rgb_run):
@@ -726,14 +844,14 @@ def switch_run(tmp_path_factory):
         stage2 = Capture(mp, rgb, "run_stage2", lambda s: s)
         original_add, original_bc_round = rgb.TrajectoryBuffer.add, rgb.bc_round
 
-        def recording_add(self, windows, labels):
+        def recording_add(self, windows, labels, keys):
             learner, seen = sessions[0].learner, sessions[0].rollout.window.windows
             with torch.no_grad():
                 label_of = lambda w: torch.cat(learner.actor(learner.encode(w[:, -1])), 1)
                 pushed.append({"windows": Obs(windows.rgb.clone(), windows.state.clone()),
                                "seen": Obs(seen.rgb.clone(), seen.state.clone()), "labels": labels.clone(),
                                "label_of_pushed": label_of(windows), "label_of_seen": label_of(seen)})  # fmt: skip
-            original_add(self, windows, labels)
+            original_add(self, windows, labels, keys)
 
         def recording_bc_round(learner, trajectories, args):
             bc_rounds.append(trajectories.windows.rgb[: trajectories.size].clone())

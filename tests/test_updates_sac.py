@@ -184,7 +184,7 @@ class Setup:
         windows = self.sequences(n, seed)[:, :C]
         g = torch.Generator().manual_seed(seed + 1)
         labels = torch.cat([torch.randn(n, A, generator=g), -3 + torch.rand(n, A, generator=g) * 3], 1)
-        T.add(windows, labels)
+        T.add(windows, labels, *([torch.arange(n * C).view(n, C)] if self.rgb else []))  # RGB: every frame distinct
         return T, windows, labels
 
     def to_stage2(self):

@@ -8,6 +8,7 @@ the first run's stage-1 checkpoint (a resume at the switch), which must repeat t
     python tools/same_behaviour.py record before.json          # run every case (about 3 minutes)
     python tools/same_behaviour.py record after.json --cases mlp lstm
     python tools/same_behaviour.py compare before.json after.json
+    python tools/same_behaviour.py compare before.json after.json --rtol 1e-3   # the same up to float rounding
 """
 
 import argparse
@@ -87,7 +88,7 @@ def record(path: str, cases: list[str]) -> None:
         json.dump(out, f)
 
 
-def compare(a_path: str, b_path: str) -> int:
+def compare(a_path: str, b_path: str, rtol: float | None = None) -> int:
     a, b = json.load(open(a_path)), json.load(open(b_path))
     bad = 0
     for case in sorted(set(a) | set(b)):
@@ -99,8 +100,19 @@ def compare(a_path: str, b_path: str) -> int:
         differ = sorted(t for t in tags if a[case].get(t) != b[case].get(t))
         n = sum(len(v) for v in a[case].values())
         print(f"{case}: {n} scalars in {len(tags)} tags, " + (f"DIFFER in {differ}" if differ else "identical"))
+        if differ and rtol is not None:  # a change meant to compute the same up to float rounding
+            worst = max(relative_gap(a[case].get(t), b[case].get(t)) for t in differ)
+            print(f"  largest relative difference {worst:.2e} (rtol {rtol:g}): " + ("close" if worst <= rtol else "NOT close"))
+            differ = [] if worst <= rtol else differ
         bad += bool(differ)
     return 1 if bad else 0
+
+
+def relative_gap(a: list | None, b: list | None) -> float:
+    """max |x - y| / max(|x|, |y|, 1e-8) over two tags' (step, value) lists; inf if their steps differ."""
+    if a is None or b is None or [s for s, _ in a] != [s for s, _ in b]:
+        return float("inf")
+    return max((abs(x - y) / max(abs(x), abs(y), 1e-8) for (_, x), (_, y) in zip(a, b)), default=0.0)
 
 
 def main() -> int:
@@ -112,11 +124,12 @@ def main() -> int:
     cmp = sub.add_parser("compare")
     cmp.add_argument("a")
     cmp.add_argument("b")
+    cmp.add_argument("--rtol", type=float, help="accept scalars that differ by at most this relative amount")
     options = parser.parse_args()
     if options.command == "record":
         record(options.path, options.cases)
         return 0
-    return compare(options.a, options.b)
+    return compare(options.a, options.b, options.rtol)
 
 
 if __name__ == "__main__":
