@@ -23,17 +23,20 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sac_accel_rgb as rgb  # noqa: E402
 
 
-def timed(step, repeats: int, device: torch.device) -> float:
-    """Median seconds of `step` over `repeats` calls, after one warm-up call."""
-    step()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+def timed(steps: tuple, repeats: int, device: torch.device) -> list[float]:
+    """Median seconds of each of `steps` over `repeats` rounds, after one warm-up call each; the steps alternate within
+    a round, so a change in the machine's load reaches all of them alike."""
+    times = [[] for _ in steps]
+    for step in steps:
         step()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - start)
-    return sorted(times)[len(times) // 2]
+    for _ in range(repeats):
+        for step, t in zip(steps, times):
+            start = time.perf_counter()
+            step()
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            t.append(time.perf_counter() - start)
+    return [sorted(t)[len(t) // 2] for t in times]
 
 
 def t_keys(num_envs: int, windows: int, context_len: int, episode_len: int) -> torch.Tensor:
@@ -115,7 +118,7 @@ def main():
         ("stage-2 SAC step", stage2_before, stage2_now),
         ("BC step", bc_step(lambda: None), bc_step(bc_now)),
     ):
-        results[name] = (timed(before, a.repeats, device), timed(now, a.repeats, device))
+        results[name] = timed((before, now), a.repeats, device)
         old, new = results[name]
         print(f"{name:18s} before {old:7.3f} s  now {new:7.3f} s  ratio {old / new:5.2f}x  (medians of {a.repeats})")
     learner.monitor.check()
