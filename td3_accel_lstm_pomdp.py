@@ -1178,7 +1178,10 @@ def start(argv: list[str]):  # shared
     args, family, derived = resolve_args(cli_args, given, saved_args, cuda, derived_before)
     device = torch.device("cuda" if cuda else "cpu")
     run = RunState(**checkpoint["run"]) if checkpoint else RunState(stage1_done=args.stage1_steps == 0)
-    run_dir = os.path.join("runs", f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    base, stamp = os.path.join("runs", f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__"), int(time.time())
+    while os.path.exists(f"{base}{stamp}"):  # a run started in the same second as an earlier one gets its own directory
+        stamp += 1
+    run_dir = f"{base}{stamp}"
     if args.capture_video and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo videos without a display: Mesa's EGL renders on the CPU
     show_mujoco_warnings_once()
