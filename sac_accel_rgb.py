@@ -759,8 +759,8 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
         transformer.eval()
         # In minibatches: C frames per window through the CNN at once would take gigabytes for a full T.
-        fresh_loss = sum(bc_loss_of(output(windows[i : i + B], keys[i : i + B]), labels[i : i + B]) * len(labels[i : i + B])
-                         for i in range(0, n, B)) / n  # fmt: skip
+        chunks = [(windows[i : i + B], keys[i : i + B], labels[i : i + B]) for i in range(0, n, B)]
+        fresh_loss = sum(bc_loss_of(output(w, k), y) * len(y) for w, k, y in chunks) / n
     transformer.train()
     losses, ascent_losses = [], []
     for _ in range(args.bc_epochs):
