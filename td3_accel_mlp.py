@@ -24,7 +24,6 @@ import math
 import os
 import signal
 import sys
-import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
@@ -613,7 +612,7 @@ def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int
         next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
         if frames is not None:
             if done[0]:  # the env has already reset: its final frame is gone, the episode is complete
-                write_video(video, frames, render_fps(envs))
+                write_video(video, frames, envs)
                 frames = None
             else:
                 frames.append(render_first(envs))
@@ -895,10 +894,9 @@ class LossMonitor:  # shared
 
     def __init__(self, names: tuple[str, ...], device: torch.device):
         self.names, self.sums = names, torch.zeros(len(names), device=device)
-        self.slots = {name: self.sums[i] for i, name in enumerate(names)}  # views into sums
 
     def watch(self, name: str, loss: torch.Tensor) -> None:
-        self.slots[name].add_(loss.detach())
+        self.sums[self.names.index(name)].add_(loss.detach())
 
     def check(self, host_sums: Optional[np.ndarray] = None) -> None:
         sums = self.sums.cpu().numpy() if host_sums is None else host_sums
@@ -1124,15 +1122,13 @@ def start(argv: list[str]):  # shared
 def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
-    line = "stage 1: " + (
-        f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
-    )
+    stage1 = f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
     if args.stage2_steps == 0:
-        return line + "; stage 2: none (the accelerator alone)"
-    line += f"; stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr "
-    line += f"{stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, learning starts {args.stage2_learning_starts}"
+        return f"stage 1: {stage1}; stage 2: none (the accelerator alone)"
     carry = args.stage1_steps and args.stage2_carry_transitions
-    return line + (f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if carry else "")
+    return (f"stage 1: {stage1}; stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr "
+            f"{stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, learning starts {args.stage2_learning_starts}"
+            + (f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if carry else ""))  # fmt: skip
 
 
 def show_mujoco_warnings_once() -> None:  # shared
@@ -1146,26 +1142,16 @@ def show_mujoco_warnings_once() -> None:  # shared
 
 @contextlib.contextmanager
 def maniskill_errors(env_id: str):  # shared
-    """ManiSkill's failures as one UsageError line. Without a Vulkan device SAPIEN's renderer logs three lines (from
-    C++, to file descriptor 2) before it fails: they are held back, and replayed if the env is made."""
-    held, saved_stderr = tempfile.TemporaryFile(), os.dup(2)
-    sys.stderr.flush()
-    os.dup2(held.fileno(), 2)
+    """ManiSkill's failures (a bad controller name, no Vulkan device, ...) as one UsageError line at the end."""
     try:
         yield
-    except UsageError:
-        raise
-    except Exception as e:  # ManiSkill raises assorted types for bad controller names, missing Vulkan, ...
+    except Exception as e:  # ManiSkill raises assorted types
+        if isinstance(e, UsageError):
+            raise
         if "vk" in str(e).lower() or "vulkan" in str(e).lower():
             raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
                              ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
         raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
-    finally:
-        sys.stderr.flush()
-        os.dup2(saved_stderr, 2)
-        os.close(saved_stderr)
-    held.seek(0)
-    sys.stderr.write(held.read().decode(errors="replace"))
 
 
 def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:  # shared
@@ -1185,15 +1171,12 @@ def render_first(envs: VecEnv) -> np.ndarray:  # shared
     return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
 
 
-def render_fps(envs: VecEnv) -> float:  # shared
-    return float((envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30)
-
-
-def write_video(path: str, frames: list[np.ndarray], fps: float) -> None:  # shared
+def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # shared
     import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
+    fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    imageio.mimwrite(path, frames, fps=fps, macro_block_size=1)  # macro_block_size 1: the frame size as rendered
+    imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 
 
 def load_checkpoint(path: str) -> dict:  # shared
@@ -1219,8 +1202,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     rng = {"torch": torch.get_rng_state()}
     if rollout.obs.device.type == "cuda":
         rng["cuda"] = torch.cuda.get_rng_state()
-    parts = [n for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None]
-    learner_state = {n: getattr(learner, n).state_dict() for n in parts}
+    learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
                  rng=rng, derived=derived)  # fmt: skip
     note, carried_stage2 = "", run.stage == 2 and bool(run.switch_step) and args.stage2_carry_transitions > 0

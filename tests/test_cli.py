@@ -118,13 +118,12 @@ def test_bad_input_from_the_real_command_line(hide_libvulkan, script, tmp_path):
 
 
 @pytest.mark.slow
-def test_maniskill_without_vulkan_is_one_line_naming_the_fix(script, spec, tmp_path):
+def test_maniskill_without_vulkan_ends_with_one_line_naming_the_fix(script, spec, tmp_path):
     env = {**os.environ, "VK_ICD_FILENAMES": "/nonexistent/icd.json", "VK_DRIVER_FILES": "/nonexistent/icd.json"}
     result = subprocess.run([sys.executable, "-c", HIDE_SYSTEM_LIBVULKAN, os.path.join(REPO, f"{script.SCRIPT_NAME}.py"),
                              "--env-id", spec["maniskill_env"]], cwd=tmp_path, capture_output=True, text=True,
                             timeout=300, env=env)  # fmt: skip
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Vulkan" in lines[0], lines
-    assert "mesa-vulkan-drivers" in lines[0]
+    assert result.returncode == 2 and "Traceback" not in result.stderr  # SAPIEN's own log lines may come first
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ManiSkill needs a Vulkan device") and "mesa-vulkan-drivers" in last, result.stderr
     assert not glob.glob(os.path.join(tmp_path, "runs", "*"))  # nothing left behind

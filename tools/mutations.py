@@ -148,9 +148,8 @@ MUTATIONS = [
     Mutation(
         "M5",
         "checkpoint omits the critic and actor optimizers",
-        old="for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None]\n",
-        new="for n in learner.MODULES + learner.OPTIMIZERS if getattr(learner, n) is not None "
-        'and n not in ("q_optimizer", "actor_optimizer")]\n',
+        old="if (p := getattr(learner, n)) is not None}\n",
+        new='if (p := getattr(learner, n)) is not None and n not in ("q_optimizer", "actor_optimizer")}\n',
         tests=(RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
     ),
     Mutation(
