@@ -350,30 +350,16 @@ class Learner:
     OPTIMIZERS = ("actor_optimizer", "q_optimizer", "transformer_optimizer", "ascent_optimizer")
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
-        def critic():
-            return QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
-
-        def actor():
-            return Actor(obs_dim, act_dim, args.hidden_dim).to(device)
-
-        def transformer():
-            config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
-            return TransformerActor(obs_dim, act_dim, *config).to(device)
-
-        # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets.
-        self.actor, self.actor_target = actor(), actor()
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = critic(), critic(), critic(), critic()
-        self.transformer, self.transformer_target = transformer(), transformer()
+        mlp = (obs_dim, act_dim, args.hidden_dim)
+        transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
+        # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets. Dropout only in
+        # updates: the transformer acts in eval mode.
+        self.actor, self.actor_target = (Actor(*mlp).to(device) for _ in range(2))
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*mlp).to(device) for _ in range(4))
+        self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
         for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
             getattr(self, f"{name}_target").load_state_dict(getattr(self, name).state_dict())
             getattr(self, f"{name}_target").requires_grad_(False)
-        # Dropout only inside updates: the transformer acts in eval mode, its target always is.
-        self.transformer.eval()
-        self.transformer_target.eval()
-        self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
-        self.q_optimizer = adam([*self.qf1.parameters(), *self.qf2.parameters()], args.learning_rate)
-        self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
-        self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         # Parameter lists of the foreach soft updates; stage 1 moves the critics and the actor in one call.
         self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]
         self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
@@ -381,6 +367,10 @@ class Learner:
         self.stage1_target_params = self.critic_target_params + list(self.actor_target.parameters())
         self.transformer_params = list(self.transformer.parameters())
         self.transformer_target_params = list(self.transformer_target.parameters())
+        self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
+        self.q_optimizer = adam(self.critic_params, args.learning_rate)
+        self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
+        self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         self.monitor = LossMonitor(LOSS_NAMES, device)
         for name in self.MODULES if args.compile else ():
             getattr(self, name).compile()
@@ -745,8 +735,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             results = run_evaluation(args, learner, eval_envs, run, log, stage1=True)
             if run.bc_steps > 0:  # before the first BC round the transformer is still random
                 run.transformer_evals.append(eval_metric(results["transformer"]))
-            reason = switch_reason(args, step, run.transformer_evals)
-            if reason is not None:
+            if (reason := switch_reason(args, step, run.transformer_evals)) is not None:
                 run.stage1_done = True
                 return reason
         if crossed(step - N, step, args.checkpoint_frequency):
@@ -824,17 +813,13 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
 
 
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
-    """T, for one BC round of (window, label) pairs (labels: the accelerator's actions), and the makers of the
-    replay buffers of stage 1 and stage 2."""
+    """T, for one BC round of (window, label) pairs, and the makers of the stage-1 and stage-2 replay buffers."""
 
-    def stage1_buffer(size: int = args.buffer_size) -> ReplayBuffer:
-        return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
-
-    def stage2_buffer(size: int = args.stage2_buffer_size) -> ReplayBuffer:
+    def replay_buffer(size: int) -> ReplayBuffer:
         return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
 
     T = TrajectoryBuffer(args.bc_frequency + args.num_envs, args.context_len, envs.obs_dim, envs.act_dim, device)
-    return T, stage1_buffer, stage2_buffer
+    return T, lambda size=args.buffer_size: replay_buffer(size), lambda size=args.stage2_buffer_size: replay_buffer(size)
 
 
 def train(argv: list[str]) -> None:  # shared
