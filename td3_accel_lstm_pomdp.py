@@ -345,32 +345,17 @@ class Learner:
     OPTIMIZERS = ("actor_optimizer", "q_optimizer", "transformer_optimizer", "ascent_optimizer")
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
-        def critic():
-            return QNetwork(obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout).to(device)
-
-        def actor():
-            return Actor(obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout).to(device)
-
-        def transformer():
-            config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
-            return TransformerActor(obs_dim, act_dim, *config).to(device)
-
-        # Alg. 1, lines 1-2: the LSTM accelerator's actor and twin critics, the transformer, all with targets.
-        self.actor, self.actor_target = actor(), actor()
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = critic(), critic(), critic(), critic()
-        self.transformer, self.transformer_target = transformer(), transformer()
+        lstm = (obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout)
+        transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
+        # Alg. 1, lines 1-2: the LSTM accelerator's actor and twin critics, the transformer, all with targets. Dropout
+        # only inside updates: the actors act in eval mode, the targets always are. The critics are used only inside
+        # updates and stay in train mode (cuDNN's LSTM backward needs it, also through Q1).
+        self.actor, self.actor_target = (Actor(*lstm).to(device).eval() for _ in range(2))
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*lstm).to(device) for _ in range(4))
+        self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
         for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
             getattr(self, f"{name}_target").load_state_dict(getattr(self, name).state_dict())
             getattr(self, f"{name}_target").requires_grad_(False).eval()
-        # Dropout only inside updates: the actors act in eval mode, the targets always are. The critics are used only
-        # inside updates and stay in train mode (cuDNN's LSTM backward needs it, also through Q1).
-        self.actor.eval()
-        self.transformer.eval()
-        self.max_grad_norm = args.max_grad_norm  # of every TD3 critic and actor step
-        self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
-        self.q_optimizer = adam([*self.qf1.parameters(), *self.qf2.parameters()], args.learning_rate)
-        self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
-        self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         # Parameter lists of the foreach soft updates; stage 1 moves the critics and the actor in one call.
         self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]
         self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
@@ -378,6 +363,11 @@ class Learner:
         self.stage1_target_params = self.critic_target_params + list(self.actor_target.parameters())
         self.transformer_params = list(self.transformer.parameters())
         self.transformer_target_params = list(self.transformer_target.parameters())
+        self.max_grad_norm = args.max_grad_norm  # of every TD3 critic and actor step
+        self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
+        self.q_optimizer = adam(self.critic_params, args.learning_rate)
+        self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
+        self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         self.monitor = LossMonitor(LOSS_NAMES, device)
         for name in self.MODULES if args.compile else ():
             getattr(self, name).compile()
@@ -826,25 +816,15 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
 
 # ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
-def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
-    """Each env masked as it is made (pomdp_mask); the note is the start line that says what the mask keeps."""
-    envs = VecEnv(args.env_id, num_envs, device, render, lambda env: pomdp_mask(args, env))
-    envs.note = pomdp_note(args, envs.envs.envs[0])
-    return envs
-
-
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
-    """T, for one BC round of (window, label) pairs (labels: the accelerator's actions), and the makers of the
-    replay buffers of stage 1 and stage 2."""
+    """T, for one BC round of (window, label) pairs, and the makers of the replay buffers of stage 1 and stage 2
+    (of the flag's size unless given one)."""
 
-    def stage1_buffer(size: int = args.buffer_size) -> ReplayBuffer:
-        return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
-
-    def stage2_buffer(size: int = args.stage2_buffer_size) -> ReplayBuffer:
+    def replay_buffer(size: int) -> ReplayBuffer:
         return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
 
     T = TrajectoryBuffer(args.bc_frequency + args.num_envs, args.context_len, envs.obs_dim, envs.act_dim, device)
-    return T, stage1_buffer, stage2_buffer
+    return T, lambda size=args.buffer_size: replay_buffer(size), lambda size=args.stage2_buffer_size: replay_buffer(size)
 
 
 def train(argv: list[str]) -> None:  # shared
@@ -1120,7 +1100,14 @@ def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tu
     positions, else (--pomdp-keep all) every entry."""
     layout = POMDP_LAYOUTS.get(env_id)
     if obs_indices is not None:
-        kept = parse_obs_indices(obs_indices)
+        try:
+            kept = tuple(int(part) for part in obs_indices.split(",") if part.strip())
+        except ValueError:
+            raise UsageError(f"--obs-indices takes comma-separated integers such as 3,4,5 (got '{obs_indices}')")
+        if not kept:
+            raise UsageError("--obs-indices selects no observation entry (give some, such as 3,4,5)")
+        if repeated := sorted({i for i in kept if kept.count(i) > 1}):
+            raise UsageError(f"--obs-indices names entry {repeated[0]} more than once")
     elif keep == "all":
         kept = tuple(range(n))
     elif layout is None:
@@ -1136,37 +1123,26 @@ def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tu
     return kept
 
 
-def parse_obs_indices(text: str) -> tuple[int, ...]:
-    try:
-        indices = tuple(int(part) for part in text.split(",") if part.strip())
-    except ValueError:
-        raise UsageError(f"--obs-indices takes comma-separated integers such as 3,4,5 (got '{text}')")
-    if not indices:
-        raise UsageError("--obs-indices selects no observation entry (give some, such as 3,4,5)")
-    if repeated := sorted({i for i in indices if indices.count(i) > 1}):
-        raise UsageError(f"--obs-indices names entry {repeated[0]} more than once")
-    return indices
-
-
 def index_ranges(indices) -> str:
     """(8, 9, 10, 12) -> '8-10,12': a run of consecutive entries keeps index minus position constant."""
     runs = [[i for _, i in run] for _, run in itertools.groupby(enumerate(indices), lambda p: p[1] - p[0])]
     return ",".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in runs)
 
 
-def pomdp_mask(args: Args, env: gym.Env) -> gym.Env:
-    """One env wrapped by PomdpObservation; an env without Box spaces stays as it is, for VecEnv to refuse with the
-    message every script gives."""
-    if not all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
-        return env
-    return PomdpObservation(env, pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0]))
+def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
+    """Each env masked as it is made; the note is the start line that says what the mask keeps."""
 
+    def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for VecEnv's usual refusal
+        if not all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
+            return env
+        n = env.observation_space.shape[0]
+        return PomdpObservation(env, pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, n))
 
-def pomdp_note(args: Args, env: PomdpObservation) -> str:
-    """The start line that says what the mask keeps."""
-    kept, n = env.indices, env.env.observation_space.shape[0]
+    envs = VecEnv(args.env_id, num_envs, device, render, mask)
+    kept, n = envs.envs.envs[0].indices, envs.envs.envs[0].env.observation_space.shape[0]
     source = "--obs-indices" if args.obs_indices is not None else f"--pomdp-keep {args.pomdp_keep}"
-    return f"  observation ({source}): entries {index_ranges(kept)} of {n}, size {n} -> {len(kept)}"
+    envs.note = f"  observation ({source}): entries {index_ranges(kept)} of {n}, size {n} -> {len(kept)}"
+    return envs
 
 
 def start(argv: list[str]):  # shared
