@@ -1,5 +1,4 @@
-"""TD3 Accelerator with an LSTM accelerator on partially observable MuJoCo (Alg. 1-4 of the method's paper;
-docs/method.md).
+"""TD3 Accelerator with an LSTM accelerator on partially observable MuJoCo (Alg. 1-4 of the paper; docs/method.md).
 
 An LSTM actor-critic learns the task by TD3 from windows of the last C observations and, while it learns, trains a
 transformer actor by behaviour cloning on the same windows (stage 1). Then the transformer takes over, keeps the
@@ -237,9 +236,8 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: C
 
 # ---- Partial observability: the policies see only some entries of each observation ----------------------------------
 class PomdpObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
-    """Keeps the observation entries `indices` (pomdp_indices: by default the velocities of POMDP_LAYOUTS), in that
-    order, with the reduced Box space. Records its arguments, as gymnasium's own wrappers do, so env.spec rebuilds the
-    masked env."""
+    """Keeps the observation entries `indices`, in that order, with the reduced Box space. Records its arguments, as
+    gymnasium's own wrappers do, so env.spec rebuilds the masked env."""
 
     def __init__(self, env: gym.Env, indices: tuple[int, ...]):
         gym.utils.RecordConstructorArgs.__init__(self, indices=tuple(int(i) for i in indices))
@@ -259,8 +257,7 @@ def window_lstm(obs_dim: int, hidden_dim: int, num_layers: int, dropout: float) 
 
 
 class Actor(nn.Module):
-    """The accelerator's actor pi_phi: window w_t [B, C, obs_dim] -> a in [-1, 1], from the top LSTM layer's output at
-    the last step."""
+    """The accelerator's actor pi_phi: window w_t [B, C, obs_dim] -> a in [-1, 1], from the top LSTM layer's last step."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int, dropout: float):
         super().__init__()
@@ -273,8 +270,7 @@ class Actor(nn.Module):
 
 # own version: an LSTM encodes the window w_t
 class QNetwork(nn.Module):
-    """Critic Q_phi(w_t, a): its own LSTM encodes the window [B, C, obs_dim], an MLP reads the last step's output and
-    the action."""
+    """Critic Q_phi(w_t, a): its own LSTM encodes the window [B, C, obs_dim]; an MLP reads the last step and a."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int, dropout: float):
         super().__init__()
@@ -347,9 +343,8 @@ class Learner:
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
         lstm = (obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout)
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
-        # Alg. 1, lines 1-2: the LSTM accelerator's actor and twin critics, the transformer, all with targets. Dropout
-        # only inside updates: the actors act in eval mode, the targets always are. The critics are used only inside
-        # updates and stay in train mode (cuDNN's LSTM backward needs it, also through Q1).
+        # Alg. 1, lines 1-2: the LSTM actor and twin critics, the transformer, all with targets. Dropout only in updates:
+        # the actors act in eval mode; the critics stay in train mode (cuDNN's LSTM backward needs it, also through Q1).
         self.actor, self.actor_target = (Actor(*lstm).to(device).eval() for _ in range(2))
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*lstm).to(device) for _ in range(4))
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
@@ -380,8 +375,7 @@ class Learner:
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     def policies(self, stage1: bool, bc_steps: int) -> dict[str, Callable]:
-        """Deterministic policies on windows [N, C, obs_dim]: the transformer (once BC has trained it, or in stage 2)
-        and, in stage 1, the LSTM accelerator."""
+        """Deterministic policies on windows: the transformer (once BC has trained it, or in stage 2), in stage 1 pi_phi."""
         self.transformer.eval()
         policies = {"transformer": self.transformer} if bc_steps > 0 or not stage1 else {}
         if stage1:
@@ -742,8 +736,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             results = run_evaluation(args, learner, eval_envs, run, log, stage1=True)
             if run.bc_steps > 0:  # before the first BC round the transformer is still random
                 run.transformer_evals.append(eval_metric(results["transformer"]))
-            reason = switch_reason(args, step, run.transformer_evals)
-            if reason is not None:
+            if (reason := switch_reason(args, step, run.transformer_evals)) is not None:
                 run.stage1_done = True
                 return reason
         if crossed(step - N, step, args.checkpoint_frequency):
@@ -817,8 +810,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
 # ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
-    """T, for one BC round of (window, label) pairs, and the makers of the replay buffers of stage 1 and stage 2
-    (of the flag's size unless given one)."""
+    """T, for one BC round of (window, label) pairs, and the makers of the stage-1 and stage-2 replay buffers."""
 
     def replay_buffer(size: int) -> ReplayBuffer:
         return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
