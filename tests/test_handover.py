@@ -72,3 +72,14 @@ def test_every_target_network_moves_by_tau_per_update(mujoco_run):
     expected = SCRIPTS[mujoco_run["module"].SCRIPT_NAME]["soft_update_counts"](stage1, final)
     assert all(n > 0 for n in expected.values()), expected
     assert counts == expected
+
+
+def test_the_transformer_and_its_target_are_built_in_eval_mode(script):
+    """The from-scratch baseline and --bc-epochs 0 act with a transformer no update has touched, and TD3's critic
+    target reads the target transformer: they are built without dropout, which only updates switch on."""
+    args = tiny_args(script, dropout=0.5)
+    learner = script.Learner(args, 5 if script.SCRIPT_NAME != "sac_accel_rgb" else 3, 2, torch.device("cpu"))
+    transformers = [n for n in learner.MODULES if n.startswith("transformer")]  # and TD3's transformer_target
+    assert transformers and not any(getattr(learner, n).training for n in transformers)
+    learner.hand_over(args.stage2_actor_lr)
+    assert not any(getattr(learner, n).training for n in transformers)

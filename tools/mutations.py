@@ -1595,6 +1595,22 @@ MUTATIONS = [
         scripts=RGB_ONLY,
     ),
     Mutation(
+        "M175",
+        "TD3: the transformer and its target are built in train mode (the from-scratch baseline acts with dropout)",
+        old="(TransformerActor(*transformer).to(device).eval() for _ in range(2))",
+        new="(TransformerActor(*transformer).to(device) for _ in range(2))",
+        tests=(HANDOVER + "test_the_transformer_and_its_target_are_built_in_eval_mode",),
+        scripts=TD3_ONLY,
+    ),
+    Mutation(
+        "M176",
+        "SAC: the transformer is built in train mode (the from-scratch baseline acts and samples with dropout)",
+        old="        self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode\n",
+        new="",
+        tests=(HANDOVER + "test_the_transformer_and_its_target_are_built_in_eval_mode",),
+        scripts=("sac_accel_state", "sac_accel_rgb"),
+    ),
+    Mutation(
         "M170",
         "a shared definition loses its marker in one script (an unmarked copy that could drift unseen)",
         old="def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared\n",
