@@ -43,12 +43,10 @@ SCRIPT_NAME = "sac_accel_state"
 @dataclass
 class Args:
     """SAC Accelerator: an MLP accelerator trains a transformer actor by behaviour cloning (stage 1), then the
-    transformer is fine-tuned online with the accelerator's critics and temperature (stage 2).
-
-    Examples: `python sac_accel_state.py --env-id HalfCheetah-v4`; resume: `--checkpoint runs/RUN/checkpoints/latest.pt`.
-    The values below are gymnasium's (MuJoCo); FAMILY_DEFAULTS lists what ManiSkill ids get instead (default depends
-    on the env family: shown as 'ManiSkill: ...').
-    """
+    transformer is fine-tuned online with the accelerator's critics and temperature (stage 2). Examples:
+    `python sac_accel_state.py --env-id HalfCheetah-v4`; resume: `--checkpoint runs/RUN/checkpoints/latest.pt`. The
+    values below are gymnasium's (MuJoCo); where the default depends on the env family, 'ManiSkill: ...' says what
+    ManiSkill ids get (FAMILY_DEFAULTS)."""
 
     exp_name: str = SCRIPT_NAME
     """name of the experiment (part of the run directory under runs/)"""
@@ -127,12 +125,11 @@ class Args:
     stage2_batch_size: int = 256
     """stage-2 minibatch"""
     stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; the from-scratch baseline uses
-    learning_rate); from the TD3 measurement, re-checked with SAC on HalfCheetah-v4 (docs/results.md)"""
+    """Adam learning rate of the pretrained transformer in stage 2, a fresh optimizer (from scratch: learning_rate);
+    measured with TD3, re-checked with SAC on HalfCheetah-v4 (docs/results.md)"""
     stage2_carry_transitions: Optional[int] = None
-    """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
-    were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2); it removed the
-    hand-over dip on HalfCheetah-v4 (docs/results.md)"""
+    """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep their data (it
+    removed the hand-over dip, docs/results.md); default: half of stage2_buffer_size; 0: empty, the paper's stage 2"""
     stage2_learning_starts: int = 1_000
     """stage-2 env steps during which the pretrained transformer acts (samples) before any update (ManiSkill: 5_000)"""
 
@@ -182,7 +179,6 @@ class Args:
 # simulates one env per instance. Gymnasium also takes num_eval_envs = eval_episodes (one env per episode).
 # fmt: off
 FAMILY_DEFAULTS = {
-    "gymnasium": {},
     "maniskill": dict(gamma=0.99, tau=0.005, batch_size=256, buffer_size=50_000, learning_starts=5_000, utd=0.5,
                       stage1_steps=100_000, stage2_steps=100_000, stage2_buffer_size=30_000, stage2_learning_starts=5_000,
                       num_envs=50, num_eval_envs=16, eval_episodes=16),
@@ -380,28 +376,24 @@ class Learner:
     OPTIMIZERS = ("actor_optimizer", "q_optimizer", "alpha_optimizer", "transformer_optimizer", "ascent_optimizer")
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
-        def critic():
-            return QNetwork(obs_dim, act_dim, args.hidden_dim).to(device)
-
-        # Alg. 1, lines 1-2: the accelerator's actor, twin critics with targets, the transformer; SAC has no target
-        # actors, so no target transformer either.
+        # Alg. 1, lines 1-2: the accelerator's actor, twin critics with targets, the transformer (SAC: no target actors).
         self.actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = critic(), critic(), critic(), critic()
-        C, d, layers, heads, ff, dropout = args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout
-        self.transformer = TransformerActor(obs_dim, 2 * act_dim, C, d, layers, heads, ff, dropout).to(device)
+        critics = [QNetwork(obs_dim, act_dim, args.hidden_dim).to(device) for _ in range(4)]
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = critics
+        config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
+        self.transformer = TransformerActor(obs_dim, 2 * act_dim, *config).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:
             target.load_state_dict(online.state_dict())
             target.requires_grad_(False)
         self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode
+        self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]  # also the soft updates' lists
+        self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
-        self.q_optimizer = adam([*self.qf1.parameters(), *self.qf2.parameters()], args.q_learning_rate)
+        self.q_optimizer = adam(self.critic_params, args.q_learning_rate)
         self.alpha_optimizer = adam(self.temperature.parameters(), args.alpha_learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
-        # Parameter lists of the foreach soft updates, built once.
-        self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]
-        self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
         self.monitor = LossMonitor(LOSS_NAMES, device)
         for name in self.MODULES if args.compile else ():
             getattr(self, name).compile()
@@ -418,9 +410,7 @@ class Learner:
         self.transformer.eval()
         transformer, actor = self.transformer, self.actor
         policies = {"transformer": lambda w: torch.tanh(transformer(w)[0])} if bc_steps > 0 or not stage1 else {}
-        if stage1:
-            policies["accelerator"] = lambda w: torch.tanh(actor(w[:, -1])[0])
-        return policies
+        return {**policies, "accelerator": lambda w: torch.tanh(actor(w[:, -1])[0])} if stage1 else policies
 
 
 def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
@@ -553,6 +543,15 @@ class ReplayBuffer:  # shared
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
+def descend(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:
+    """One gradient step of `optimizer` on `loss`, watched for non-finite values; returns the loss, detached."""
+    learner.monitor.watch(name, loss)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
+
+
 def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, next_actor_input: torch.Tensor, args: Args):
     # Alg. 1 lines 10-13 / Alg. 2 lines 5-8, for SAC: clipped double-Q soft target, a' sampled from the policy.
     with torch.no_grad():
@@ -563,11 +562,8 @@ def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, next_ac
         target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
     qf1_values = learner.qf1(batch.obs, batch.actions)
     qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(batch.obs, batch.actions), target_q)
-    learner.monitor.watch("qf_loss", qf_loss)
-    learner.q_optimizer.zero_grad()
-    qf_loss.backward()
-    learner.q_optimizer.step()
-    return qf_loss.detach(), qf1_values.detach()  # reduced only when logged
+    qf_loss = descend(learner, "qf_loss", qf_loss, learner.q_optimizer)
+    return {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}  # reduced only when logged
 
 
 def sac_actor_loss(learner: Learner, actor: nn.Module, obs: torch.Tensor, actor_input: torch.Tensor):
@@ -582,16 +578,10 @@ def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch
     # Alg. 1 lines 17-18 / Alg. 2 lines 10-11, for SAC: the policy step, then the temperature step toward the target
     # entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one).
     actor_loss, log_pi = sac_actor_loss(learner, actor, batch.obs, actor_input)
-    learner.monitor.watch("actor_loss", actor_loss)
-    optimizer.zero_grad()
-    actor_loss.backward()
-    optimizer.step()
+    actor_loss = descend(learner, "actor_loss", actor_loss, optimizer)
     alpha_loss = (-learner.temperature() * (log_pi.detach() + learner.target_entropy)).mean()
-    learner.monitor.watch("alpha_loss", alpha_loss)
-    learner.alpha_optimizer.zero_grad()
-    alpha_loss.backward()
-    learner.alpha_optimizer.step()
-    return {"actor_loss": actor_loss.detach(), "alpha_loss": alpha_loss.detach(), "alpha": learner.temperature().detach()}
+    alpha_loss = descend(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
+    return {"actor_loss": actor_loss, "alpha_loss": alpha_loss, "alpha": learner.temperature().detach()}
 
 
 def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:  # shared
@@ -618,24 +608,14 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             w, y = windows[idx], labels[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free mean and log-std.
             bc_loss = bc_loss_of(transformer(w), y)
-            learner.monitor.watch("bc_loss", bc_loss)
-            learner.transformer_optimizer.zero_grad()
-            bc_loss.backward()
-            learner.transformer_optimizer.step()
-            losses.append(bc_loss.detach())
+            losses.append(descend(learner, "bc_loss", bc_loss, learner.transformer_optimizer))
             if args.ascent:  # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w), same minibatch
                 ascent_loss, _ = sac_actor_loss(learner, transformer, w[:, -1], w)
-                learner.monitor.watch("ascent_loss", ascent_loss)
-                learner.ascent_optimizer.zero_grad()
-                ascent_loss.backward()
-                learner.ascent_optimizer.step()
-                ascent_losses.append(ascent_loss.detach())
+                ascent_losses.append(descend(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
     transformer.eval()
     trajectories.clear()  # Alg. 1, line 15: T holds only fresh data
     stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
-    if ascent_losses:
-        stats["ascent_loss"] = torch.stack(ascent_losses).mean()
-    return stats
+    return stats | ({"ascent_loss": torch.stack(ascent_losses).mean()} if ascent_losses else {})
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
@@ -739,18 +719,14 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         safe_point()  # SIGINT/SIGTERM stop the run here, between env steps (after the divider)
         step = run.global_step
         # Alg. 1, lines 5-6: uniform random actions first, then a sample of pi_phi(.|o_t).
-        random_phase = step < args.learning_starts
         with torch.no_grad():
-            if random_phase:
-                actions = torch.rand(N, envs.act_dim, device=rollout.obs.device) * 2 - 1
-            else:
-                mean, log_std = learner.actor(rollout.obs)
-                actions, _ = sample_action(mean, log_std)
+            mean, log_std = learner.actor(rollout.obs)
+            actions = sample_action(mean, log_std)[0] if step >= args.learning_starts else torch.rand_like(mean) * 2 - 1
         next_obs, final_obs, rewards, terminations, done, finished = env_step(envs, learner.monitor, actions)
         # Alg. 1, line 7: store the transition; o_{t+1} is the true final observation at an episode end.
         rb.add(rollout.obs, final_obs, actions, rewards, terminations, rollout.episode_ids, rollout.episode_steps)
         # Alg. 1, lines 8-9: push (w_t, noise-free label: pi_phi's pre-tanh mean and log-std) into T.
-        if not random_phase and args.bc_epochs > 0:
+        if step >= args.learning_starts and args.bc_epochs > 0:
             if args.bc_state_noise > 0:
                 noised = rollout.window.windows + torch.randn_like(rollout.window.windows) * args.bc_state_noise
                 with torch.no_grad():
@@ -765,9 +741,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         if step > args.learning_starts and rb.size >= max(args.batch_size, rb.min_fill):
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.batch_size, 1)
-                latest["qf_loss"], latest["qf1_values"] = sac_critic_update(
-                    learner, batch, learner.actor, batch.next_obs, args
-                )
+                latest.update(sac_critic_update(learner, batch, learner.actor, batch.next_obs, args))
                 if run.update_count % args.policy_frequency == 0:
                     for _ in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
                         latest.update(sac_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs))
@@ -786,8 +760,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             results = run_evaluation(args, learner, eval_envs, run, log, stage1=True)
             if run.bc_steps > 0:  # before the first BC round the transformer is still random
                 run.transformer_evals.append(eval_metric(results["transformer"]))
-            reason = switch_reason(args, step, run.transformer_evals)
-            if reason is not None:
+            if (reason := switch_reason(args, step, run.transformer_evals)) is not None:
                 run.stage1_done = True
                 return reason
         if crossed(step - N, step, args.checkpoint_frequency):
@@ -814,8 +787,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
 # own version: SAC: the transformer samples; no target transformer
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
     """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for stage2_steps.
-    The from-scratch baseline (switch at step 0) is this loop alone: fresh critics and temperature, random actions
-    for learning_starts."""
+    The from-scratch baseline (switch at step 0) is this loop alone, with random actions for learning_starts."""
     N, C, latest = args.num_envs, args.context_len, {}
     from_scratch, end = run.switch_step == 0, run.switch_step + args.stage2_steps
     while run.global_step < end:
@@ -841,9 +813,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
                 transformer, optimizer = learner.transformer, learner.transformer_optimizer
-                latest["qf_loss"], latest["qf1_values"] = sac_critic_update(
-                    learner, batch, transformer, batch.next_windows, args
-                )
+                latest.update(sac_critic_update(learner, batch, transformer, batch.next_windows, args))
                 if run.update_count % args.policy_frequency == 0:
                     transformer.train()  # dropout in updates only
                     for _ in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
@@ -867,16 +837,13 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
 
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
     """T, for one BC round of (window, label) pairs (labels: the accelerator's pre-tanh mean and log-std), and the makers of the
-    replay buffers of stage 1 and stage 2."""
+    replay buffers of stage 1 and stage 2 (of the stage's size unless given one)."""
 
-    def stage1_buffer(size: int = args.buffer_size) -> ReplayBuffer:
-        return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
-
-    def stage2_buffer(size: int = args.stage2_buffer_size) -> ReplayBuffer:
-        return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
+    def maker(default_size: int) -> Callable[..., ReplayBuffer]:
+        return lambda size=default_size: ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
 
     T = TrajectoryBuffer(args.bc_frequency + args.num_envs, args.context_len, envs.obs_dim, 2 * envs.act_dim, device)
-    return T, stage1_buffer, stage2_buffer
+    return T, maker(args.buffer_size), maker(args.stage2_buffer_size)
 
 
 def train(argv: list[str]) -> None:  # shared

@@ -148,10 +148,10 @@ class Setup:
         policy = learner.transformer if stage == 2 else learner.actor
         if self.rgb:
             out = self.m.sac_critic_update(learner, batch, policy, self.args)
-        else:
-            next_input = batch.next_windows if stage == 2 else batch.next_obs
-            out = self.m.sac_critic_update(learner, batch, policy, next_input, self.args)
-        return out[0], out[1]
+            return out[0], out[1]
+        next_input = batch.next_windows if stage == 2 else batch.next_obs
+        out = self.m.sac_critic_update(learner, batch, policy, next_input, self.args)
+        return out["qf_loss"], out["qf1_values"]
 
     def actor_and_input(self, learner, batch, stage):
         """The actor of the stage and what it reads: the accelerator o_t (encoded), the transformer w_t."""
@@ -537,7 +537,7 @@ def test_state_script_stage_loops_give_the_updates_o_t1_and_w_t1(tmp_path, monke
             )
         torch.set_rng_state(rng)
         out = critic_update(learner, batch, policy, next_input, args)
-        torch.testing.assert_close(out[0], expected, **TOL)
+        torch.testing.assert_close(out["qf_loss"], expected, **TOL)
         calls["critic", stage] += 1
         return out
 
