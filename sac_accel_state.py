@@ -836,8 +836,7 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
 
 
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
-    """T, for one BC round of (window, label) pairs (labels: the accelerator's pre-tanh mean and log-std), and the makers of the
-    replay buffers of stage 1 and stage 2 (of the stage's size unless given one)."""
+    """T, for one BC round of windows labelled by pi_phi's pre-tanh mean and log-std, and the replay buffers' makers."""
 
     def maker(default_size: int) -> Callable[..., ReplayBuffer]:
         return lambda size=default_size: ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
