@@ -376,18 +376,19 @@ class Learner:
     OPTIMIZERS = ("actor_optimizer", "q_optimizer", "alpha_optimizer", "transformer_optimizer", "ascent_optimizer")
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
-        # Alg. 1, lines 1-2: the accelerator's actor, twin critics with targets, the transformer (SAC: no target actors).
-        self.actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
-        critics = [QNetwork(obs_dim, act_dim, args.hidden_dim).to(device) for _ in range(4)]
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = critics
+        mlp = (obs_dim, act_dim, args.hidden_dim)
         config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
+        # Alg. 1, lines 1-2: the accelerator's actor, twin critics with targets, the transformer (SAC: no target actors).
+        self.actor = Actor(*mlp).to(device)
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*mlp).to(device) for _ in range(4))
         self.transformer = TransformerActor(obs_dim, 2 * act_dim, *config).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:
             target.load_state_dict(online.state_dict())
             target.requires_grad_(False)
         self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode
-        self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]  # also the soft updates' lists
+        # Parameter lists of the foreach soft updates.
+        self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]
         self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
         self.q_optimizer = adam(self.critic_params, args.q_learning_rate)
@@ -836,13 +837,13 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
 
 
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
-    """T, for one BC round of windows labelled by pi_phi's pre-tanh mean and log-std, and the replay buffers' makers."""
+    """T, for one BC round of (window, label) pairs, and the makers of the stage-1 and stage-2 replay buffers."""
 
-    def maker(default_size: int) -> Callable[..., ReplayBuffer]:
-        return lambda size=default_size: ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
+    def replay_buffer(size: int) -> ReplayBuffer:
+        return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
 
     T = TrajectoryBuffer(args.bc_frequency + args.num_envs, args.context_len, envs.obs_dim, 2 * envs.act_dim, device)
-    return T, maker(args.buffer_size), maker(args.stage2_buffer_size)
+    return T, lambda size=args.buffer_size: replay_buffer(size), lambda size=args.stage2_buffer_size: replay_buffer(size)
 
 
 def train(argv: list[str]) -> None:  # shared
