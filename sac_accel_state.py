@@ -543,8 +543,8 @@ class ReplayBuffer:  # shared
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
-def descend(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:
-    """One gradient step of `optimizer` on `loss`, watched for non-finite values; returns the loss, detached."""
+def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:  # shared
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
     learner.monitor.watch(name, loss)
     optimizer.zero_grad()
     loss.backward()
@@ -562,7 +562,7 @@ def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, next_ac
         target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
     qf1_values = learner.qf1(batch.obs, batch.actions)
     qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(batch.obs, batch.actions), target_q)
-    qf_loss = descend(learner, "qf_loss", qf_loss, learner.q_optimizer)
+    qf_loss = gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer)
     return {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}  # reduced only when logged
 
 
@@ -578,9 +578,9 @@ def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch
     # Alg. 1 lines 17-18 / Alg. 2 lines 10-11, for SAC: the policy step, then the temperature step toward the target
     # entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one).
     actor_loss, log_pi = sac_actor_loss(learner, actor, batch.obs, actor_input)
-    actor_loss = descend(learner, "actor_loss", actor_loss, optimizer)
+    actor_loss = gradient_step(learner, "actor_loss", actor_loss, optimizer)
     alpha_loss = (-learner.temperature() * (log_pi.detach() + learner.target_entropy)).mean()
-    alpha_loss = descend(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
+    alpha_loss = gradient_step(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
     return {"actor_loss": actor_loss, "alpha_loss": alpha_loss, "alpha": learner.temperature().detach()}
 
 
@@ -608,10 +608,10 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             w, y = windows[idx], labels[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free mean and log-std.
             bc_loss = bc_loss_of(transformer(w), y)
-            losses.append(descend(learner, "bc_loss", bc_loss, learner.transformer_optimizer))
+            losses.append(gradient_step(learner, "bc_loss", bc_loss, learner.transformer_optimizer))
             if args.ascent:  # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w), same minibatch
                 ascent_loss, _ = sac_actor_loss(learner, transformer, w[:, -1], w)
-                ascent_losses.append(descend(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
+                ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
     transformer.eval()
     trajectories.clear()  # Alg. 1, line 15: T holds only fresh data
     stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}

@@ -513,6 +513,15 @@ class ReplayBuffer:  # shared
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
+def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:  # shared
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
+    learner.monitor.watch(name, loss)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
+
+
 def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, next_actor_input: torch.Tensor, args: Args):
     # Alg. 1 lines 10-13 / Alg. 2 lines 5-8: clipped double-Q target with policy smoothing; the critics read windows.
     with torch.no_grad():
@@ -529,7 +538,7 @@ def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, n
     qf_loss.backward()
     nn.utils.clip_grad_norm_(learner.critic_params, learner.max_grad_norm, foreach=True)
     learner.q_optimizer.step()
-    return qf_loss.detach(), qf1_values.detach()  # reduced only when logged
+    return {"qf_loss": qf_loss.detach(), "qf1_values": qf1_values.detach()}  # reduced only when logged
 
 
 def td3_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch, actor_input: torch.Tensor) -> dict:
@@ -563,28 +572,18 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             w, y = windows[idx], labels[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free action.
             bc_loss = F.mse_loss(transformer(w), y)
-            learner.monitor.watch("bc_loss", bc_loss)
-            learner.transformer_optimizer.zero_grad()
-            bc_loss.backward()
-            learner.transformer_optimizer.step()
+            losses.append(gradient_step(learner, "bc_loss", bc_loss, learner.transformer_optimizer))
             soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5
-            losses.append(bc_loss.detach())
             if args.ascent:  # Alg. 4, lines 2-5: ascend Q1(w, pi_theta(w)) on the same minibatch
                 with torch.no_grad():  # as in the actor update: the critic's window encoding needs no graph
                     critic_features = learner.qf1.features(w)
                 ascent_loss = -learner.qf1.value(critic_features, transformer(w)).mean()
-                learner.monitor.watch("ascent_loss", ascent_loss)
-                learner.ascent_optimizer.zero_grad()
-                ascent_loss.backward()
-                learner.ascent_optimizer.step()
+                ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
                 soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)
-                ascent_losses.append(ascent_loss.detach())
     transformer.eval()
     trajectories.clear()  # Alg. 1, line 15: T holds only fresh data
     stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
-    if ascent_losses:
-        stats["ascent_loss"] = torch.stack(ascent_losses).mean()
-    return stats
+    return stats | ({"ascent_loss": torch.stack(ascent_losses).mean()} if ascent_losses else {})
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
@@ -714,9 +713,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         if step > args.learning_starts and rb.size >= max(args.batch_size, rb.min_fill):
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.batch_size, args.context_len)
-                latest["qf_loss"], latest["qf1_values"] = td3_critic_update(
-                    learner, batch, learner.actor_target, batch.next_windows, args
-                )
+                latest.update(td3_critic_update(learner, batch, learner.actor_target, batch.next_windows, args))
                 if run.update_count % args.policy_frequency == 0:
                     learner.actor.train()  # dropout between LSTM layers in updates only (and cuDNN's backward needs it)
                     latest.update(td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.windows))
@@ -789,9 +786,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
                 transformer, optimizer = learner.transformer, learner.transformer_optimizer
-                latest["qf_loss"], latest["qf1_values"] = td3_critic_update(
-                    learner, batch, learner.transformer_target, batch.next_windows, args
-                )
+                latest.update(td3_critic_update(learner, batch, learner.transformer_target, batch.next_windows, args))
                 if run.update_count % args.policy_frequency == 0:
                     transformer.train()  # dropout in updates only
                     latest.update(td3_actor_update(learner, transformer, optimizer, batch, batch.windows))

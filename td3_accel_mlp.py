@@ -523,6 +523,15 @@ class ReplayBuffer:  # shared
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
+def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:  # shared
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
+    learner.monitor.watch(name, loss)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
+
+
 def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, next_actor_input: torch.Tensor, args: Args):
     # Alg. 1 lines 10-13 / Alg. 2 lines 5-8: clipped double-Q target with policy smoothing.
     with torch.no_grad():
@@ -533,21 +542,14 @@ def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, n
         target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
     qf1_values = learner.qf1(batch.obs, batch.actions)
     qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(batch.obs, batch.actions), target_q)
-    learner.monitor.watch("qf_loss", qf_loss)
-    learner.q_optimizer.zero_grad()
-    qf_loss.backward()
-    learner.q_optimizer.step()
-    return qf_loss.detach(), qf1_values.detach()  # reduced only when logged
+    qf_loss = gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer)
+    return {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}  # reduced only when logged
 
 
 def td3_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch, actor_input: torch.Tensor) -> dict:
     # Alg. 1 lines 17-18 / Alg. 2 lines 10-11: deterministic policy gradient through Q1.
     actor_loss = -learner.qf1(batch.obs, actor(actor_input)).mean()
-    learner.monitor.watch("actor_loss", actor_loss)
-    optimizer.zero_grad()
-    actor_loss.backward()
-    optimizer.step()
-    return {"actor_loss": actor_loss.detach()}
+    return {"actor_loss": gradient_step(learner, "actor_loss", actor_loss, optimizer)}
 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
@@ -566,26 +568,16 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             w, y = windows[idx], labels[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free action.
             bc_loss = F.mse_loss(transformer(w), y)
-            learner.monitor.watch("bc_loss", bc_loss)
-            learner.transformer_optimizer.zero_grad()
-            bc_loss.backward()
-            learner.transformer_optimizer.step()
+            losses.append(gradient_step(learner, "bc_loss", bc_loss, learner.transformer_optimizer))
             soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5
-            losses.append(bc_loss.detach())
             if args.ascent:  # Alg. 4, lines 2-5: ascend Q1(o_t, pi_theta(w)) on the same minibatch
                 ascent_loss = -learner.qf1(w[:, -1], transformer(w)).mean()
-                learner.monitor.watch("ascent_loss", ascent_loss)
-                learner.ascent_optimizer.zero_grad()
-                ascent_loss.backward()
-                learner.ascent_optimizer.step()
+                ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
                 soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)
-                ascent_losses.append(ascent_loss.detach())
     transformer.eval()
     trajectories.clear()  # Alg. 1, line 15: T holds only fresh data
     stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
-    if ascent_losses:
-        stats["ascent_loss"] = torch.stack(ascent_losses).mean()
-    return stats
+    return stats | ({"ascent_loss": torch.stack(ascent_losses).mean()} if ascent_losses else {})
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
@@ -715,9 +707,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         if step > args.learning_starts and rb.size >= max(args.batch_size, rb.min_fill):
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.batch_size, 1)
-                latest["qf_loss"], latest["qf1_values"] = td3_critic_update(
-                    learner, batch, learner.actor_target, batch.next_obs, args
-                )
+                latest.update(td3_critic_update(learner, batch, learner.actor_target, batch.next_obs, args))
                 if run.update_count % args.policy_frequency == 0:
                     latest.update(td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs))
                     soft_update(learner.stage1_target_params, learner.stage1_params, args.tau)
@@ -788,9 +778,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
                 transformer, optimizer = learner.transformer, learner.transformer_optimizer
-                latest["qf_loss"], latest["qf1_values"] = td3_critic_update(
-                    learner, batch, learner.transformer_target, batch.next_windows, args
-                )
+                latest.update(td3_critic_update(learner, batch, learner.transformer_target, batch.next_windows, args))
                 if run.update_count % args.policy_frequency == 0:
                     transformer.train()  # dropout in updates only
                     latest.update(td3_actor_update(learner, transformer, optimizer, batch, batch.windows))

@@ -236,7 +236,7 @@ def test_critic_update_matches_clipped_double_q_by_hand(m, stage, monkeypatch):
     targets = spy_mse_targets(m, monkeypatch)
     seen, hook = grads_at_step(learner.q_optimizer)
     torch.manual_seed(SEED)
-    qf_loss, qf1_values = m.td3_critic_update(learner, batch, target_actor, next_actor_input, args)
+    qf_loss, qf1_values = m.td3_critic_update(learner, batch, target_actor, next_actor_input, args).values()
     hook.remove()
 
     assert len(targets) == 2

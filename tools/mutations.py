@@ -134,10 +134,8 @@ MUTATIONS = [
     Mutation(
         "M4",
         "BC target soft-updated once per round instead of per step",
-        old="            learner.transformer_optimizer.step()\n"
-        "            soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
-        new="            learner.transformer_optimizer.step()\n"
-        "            if _ == args.bc_epochs - 1 and start + args.bc_batch_size >= trajectories.size:  # the last step\n"
+        old="            soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
+        new="            if _ == args.bc_epochs - 1 and start + args.bc_batch_size >= trajectories.size:  # the last step\n"
         "                soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
         tests=(
             BUFFERS + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
@@ -243,9 +241,8 @@ MUTATIONS = [
     Mutation(
         "M16",
         "BC target never soft-updated",
-        old="            learner.transformer_optimizer.step()\n"
-        "            soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
-        new="            learner.transformer_optimizer.step()\n",
+        old="            soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
+        new="",
         tests=(
             BUFFERS + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
             HANDOVER + "test_every_target_network_moves_by_tau_per_update",
@@ -494,8 +491,8 @@ MUTATIONS = [
     Mutation(
         "M41",
         "the temperature is never stepped (alpha optimizer step skipped)",
-        old='descend(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)',
-        new='descend(learner, "alpha_loss", alpha_loss, torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0))',
+        old='gradient_step(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)',
+        new='gradient_step(learner, "alpha_loss", alpha_loss, torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=0.0))',
         tests=(SAC + "test_temperature_moves_toward_the_target_entropy",),
         scripts=SAC_ONLY,
     ),
@@ -871,32 +868,32 @@ MUTATIONS = [
     Mutation(
         "M87",
         "MLP stage 1: accelerator target actor reads o_t instead of o_{t+1}",
-        old="                    learner, batch, learner.actor_target, batch.next_obs, args\n",
-        new="                    learner, batch, learner.actor_target, batch.obs, args\n",
+        old="learner, batch, learner.actor_target, batch.next_obs, args))\n",
+        new="learner, batch, learner.actor_target, batch.obs, args))\n",
         tests=(TD3_UPDATES + "test_both_stages_call_the_updates_on_the_right_networks_and_inputs",),
         scripts=("td3_accel_mlp",),
     ),
     Mutation(
         "M88",
         "LSTM stage 1: accelerator target actor reads w_t instead of w_{t+1}",
-        old="                    learner, batch, learner.actor_target, batch.next_windows, args\n",
-        new="                    learner, batch, learner.actor_target, batch.windows, args\n",
+        old="learner, batch, learner.actor_target, batch.next_windows, args))\n",
+        new="learner, batch, learner.actor_target, batch.windows, args))\n",
         tests=(TD3_UPDATES + "test_both_stages_call_the_updates_on_the_right_networks_and_inputs",),
         scripts=("td3_accel_lstm_pomdp",),
     ),
     Mutation(
         "M89",
         "stage 2: target transformer reads w_t instead of w_{t+1}",
-        old="learner, batch, learner.transformer_target, batch.next_windows, args\n",
-        new="learner, batch, learner.transformer_target, batch.windows, args\n",
+        old="learner, batch, learner.transformer_target, batch.next_windows, args))\n",
+        new="learner, batch, learner.transformer_target, batch.windows, args))\n",
         tests=(TD3_UPDATES + "test_both_stages_call_the_updates_on_the_right_networks_and_inputs",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp"),
     ),
     Mutation(
         "M90",
         "stage 2: the online transformer computes the target action",
-        old="learner, batch, learner.transformer_target, batch.next_windows, args\n",
-        new="learner, batch, learner.transformer, batch.next_windows, args\n",
+        old="learner, batch, learner.transformer_target, batch.next_windows, args))\n",
+        new="learner, batch, learner.transformer, batch.next_windows, args))\n",
         tests=(TD3_UPDATES + "test_both_stages_call_the_updates_on_the_right_networks_and_inputs",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp"),
     ),
@@ -948,7 +945,17 @@ MUTATIONS = [
         old='    optimizer.step()\n    return {"actor_loss": actor_loss.detach()}\n',
         new='    optimizer.step()\n    learner.q_optimizer.step()\n    return {"actor_loss": actor_loss.detach()}\n',
         tests=(TD3_UPDATES + "test_actor_update_ascends_q1_and_changes_only_the_actor",),
-        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp"),
+        scripts=("td3_accel_lstm_pomdp",),
+    ),
+    Mutation(
+        "M177",
+        "actor update also steps the critics (the MLP script's gradient_step form)",
+        old='    return {"actor_loss": gradient_step(learner, "actor_loss", actor_loss, optimizer)}\n',
+        new='    loss = gradient_step(learner, "actor_loss", actor_loss, optimizer)\n'
+        "    learner.q_optimizer.step()\n"
+        '    return {"actor_loss": loss}\n',
+        tests=(TD3_UPDATES + "test_actor_update_ascends_q1_and_changes_only_the_actor",),
+        scripts=("td3_accel_mlp",),
     ),
     Mutation(
         "M97",
@@ -1029,9 +1036,8 @@ MUTATIONS = [
     Mutation(
         "M105",
         "no soft update of the target transformer after the ascent step",
-        old="                soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n"
-        "                ascent_losses.append",
-        new="                ascent_losses.append",
+        old="learner.ascent_optimizer))\n                soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
+        new="learner.ascent_optimizer))\n",
         tests=(
             TD3_UPDATES + "test_bc_step_moves_the_target_transformer_by_tau",
             TD3_UPDATES + "test_bc_round_matches_plain_bc_steps",
