@@ -317,8 +317,7 @@ class Encoder(nn.Module):
             nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2, 2),
             nn.Conv2d(64, 64, 1), nn.ReLU(), nn.Flatten(),
         )  # fmt: skip
-        with torch.no_grad():
-            flat = self.cnn(torch.zeros(1, 3, camera_size, camera_size)).shape[1]
+        flat = self.cnn(torch.zeros(1, 3, camera_size, camera_size)).shape[1]
         self.fc = nn.Sequential(nn.Linear(flat, features), nn.ReLU())
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
@@ -447,16 +446,15 @@ class Learner:
             target.load_state_dict(online.state_dict())
             target.requires_grad_(False)
         self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode
-        self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
-        # The encoder is trained by the critic loss only: it sits here, once, and nowhere else.
-        q_params = [*self.encoder.parameters(), *self.qf1.parameters(), *self.qf2.parameters()]
-        self.q_optimizer = adam(q_params, args.q_learning_rate)
-        self.alpha_optimizer = adam(self.temperature.parameters(), args.alpha_learning_rate)
-        self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
-        self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         # Parameter lists of the foreach soft updates, built once.
         self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]
         self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
+        self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
+        # The encoder is trained by the critic loss only: it sits here, once, and nowhere else.
+        self.q_optimizer = adam([*self.encoder.parameters(), *self.critic_params], args.q_learning_rate)
+        self.alpha_optimizer = adam(self.temperature.parameters(), args.alpha_learning_rate)
+        self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
+        self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         self.monitor = LossMonitor(LOSS_NAMES, device)
         self.autocast = partial(torch.autocast, device.type, torch.bfloat16, enabled=args.bf16)  # forward passes only
         for name in self.MODULES if args.compile else ():
@@ -602,21 +600,20 @@ class ReplayBuffer:
         self.num_envs, self.episode_len, self.device = num_envs, episode_len, device
         self.capacity = math.ceil(capacity / num_envs) * num_envs
         on = self.storage = storage or device
-        self.rgb = torch.zeros(self.capacity, *frame_shape, dtype=torch.uint8, device=on)
-        self.state = torch.zeros(self.capacity, state_dim, device=on)
-        self.actions = torch.zeros(self.capacity, act_dim, device=on)
-        self.rewards, self.terminations = torch.zeros(self.capacity, device=on), torch.zeros(self.capacity, device=on)
-        self.dones = torch.zeros(self.capacity, dtype=torch.bool, device=on)
-        self.episode_ids = torch.full((self.capacity,), -1, dtype=torch.long, device=on)
-        self.episode_steps = torch.zeros(self.capacity, dtype=torch.long, device=on)
+        zeros, n = partial(torch.zeros, device=on), self.capacity
+
+        def frames_and_states(rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+            return zeros(rows, *frame_shape, dtype=torch.uint8), zeros(rows, state_dim)
+
+        self.rgb, self.state = frames_and_states(n)
+        self.actions, self.rewards, self.terminations = zeros(n, act_dim), zeros(n), zeros(n)
+        self.dones, self.episode_steps = zeros(n, dtype=torch.bool), zeros(n, dtype=torch.long)
+        self.episode_ids = torch.full((n,), -1, dtype=torch.long, device=on)
         # The side store's extra last row takes the writes of envs whose episode goes on: an add needs no host sync.
         self.final_capacity = math.ceil(self.capacity / episode_len) + 2 * num_envs
-        self.final_rgb = torch.zeros(self.final_capacity + 1, *frame_shape, dtype=torch.uint8, device=on)
-        self.final_state = torch.zeros(self.final_capacity + 1, state_dim, device=on)
-        self.final_entry = torch.zeros(self.capacity, dtype=torch.long, device=on)
-        self.final_pos = torch.zeros((), dtype=torch.long, device=on)
-        self.pending_rgb = torch.zeros(num_envs, *frame_shape, dtype=torch.uint8, device=on)  # o_{t+1} of the newest step
-        self.pending_state = torch.zeros(num_envs, state_dim, device=on)
+        self.final_rgb, self.final_state = frames_and_states(self.final_capacity + 1)
+        self.final_entry, self.final_pos = zeros(n, dtype=torch.long), zeros((), dtype=torch.long)
+        self.pending_rgb, self.pending_state = frames_and_states(num_envs)  # o_{t+1} of the newest step
         self.pos, self.stored = 0, 0
         self.min_fill = 0  # a resume without the saved buffer waits for this many fresh transitions
 
@@ -655,8 +652,8 @@ class ReplayBuffer:
         return where(self.dones[idx], final, Obs(self.rgb[following], self.state[following]))
 
     def sample(self, batch_size: int, context_len: int) -> Batch:
-        newest = self.pos - self.num_envs - 1  # the newest slot whose o_{t+1} is stored
-        idx = (newest - torch.randint(0, self.size, (batch_size,), device=self.storage)) % self.capacity
+        # Back from the newest slot whose o_{t+1} is stored.
+        idx = (self.pos - self.num_envs - 1 - torch.randint(0, self.size, (batch_size,), device=self.storage)) % self.capacity
         obs, next_obs = Obs(self.rgb[idx], self.state[idx]), self.next_obs_of(idx)
         if context_len == 1:  # the CNN accelerator: views, no copies
             windows, next_windows = obs[:, None], next_obs[:, None]
@@ -689,6 +686,15 @@ class ReplayBuffer:
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
+def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
+    learner.monitor.watch(name, loss)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
+
+
 def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: Args, next_frames=None):
     """Returns the loss, Q1's values and the encoded o_t, detached, for the actor step to reuse. next_frames: the
     frames of w_{t+1} already through the transformer's CNN (stage 2)."""
@@ -706,11 +712,7 @@ def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: A
         encoded = learner.encode(batch.obs)  # with gradients: the critic loss trains the encoder
         qf1_values = learner.qf1(encoded, batch.actions)
         qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(encoded, batch.actions), target_q)
-    learner.monitor.watch("qf_loss", qf_loss)
-    learner.q_optimizer.zero_grad()
-    qf_loss.backward()
-    learner.q_optimizer.step()
-    return qf_loss.detach(), qf1_values.detach(), encoded.detach()  # reduced only when logged
+    return gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer), qf1_values.detach(), encoded.detach()
 
 
 def sac_actor_loss(learner: Learner, actor: nn.Module, encoded: torch.Tensor, actor_input):
@@ -726,16 +728,10 @@ def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, encoded: tor
     # entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one).
     with learner.autocast():
         actor_loss, log_pi = sac_actor_loss(learner, actor, encoded, actor_input)
-    learner.monitor.watch("actor_loss", actor_loss)
-    optimizer.zero_grad()
-    actor_loss.backward()
-    optimizer.step()
+    actor_loss = gradient_step(learner, "actor_loss", actor_loss, optimizer)
     alpha_loss = (-learner.temperature() * (log_pi.detach() + learner.target_entropy)).mean()
-    learner.monitor.watch("alpha_loss", alpha_loss)
-    learner.alpha_optimizer.zero_grad()
-    alpha_loss.backward()
-    learner.alpha_optimizer.step()
-    return {"actor_loss": actor_loss.detach(), "alpha_loss": alpha_loss.detach(), "alpha": learner.temperature().detach()}
+    alpha_loss = gradient_step(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
+    return {"actor_loss": actor_loss, "alpha_loss": alpha_loss, "alpha": learner.temperature().detach()}
 
 
 def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:  # shared
@@ -769,21 +765,12 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             idx = order[start : start + args.bc_batch_size]
             w, y, k = windows[idx], labels[idx], keys[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free mean and log-std.
-            bc_loss = bc_loss_of(output(w, k), y)
-            learner.monitor.watch("bc_loss", bc_loss)
-            learner.transformer_optimizer.zero_grad()
-            bc_loss.backward()
-            learner.transformer_optimizer.step()
-            losses.append(bc_loss.detach())
+            losses.append(gradient_step(learner, "bc_loss", bc_loss_of(output(w, k), y), learner.transformer_optimizer))
             if args.ascent:  # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w), same minibatch
                 with torch.no_grad():
                     encoded = learner.encode(w[:, -1])
                 ascent_loss, _ = sac_actor_loss(learner, lambda w: output(w, k), encoded, w)  # the CNN has moved
-                learner.monitor.watch("ascent_loss", ascent_loss)
-                learner.ascent_optimizer.zero_grad()
-                ascent_loss.backward()
-                learner.ascent_optimizer.step()
-                ascent_losses.append(ascent_loss.detach())
+                ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
     transformer.eval()
     trajectories.clear()  # Alg. 1, line 15: T holds only fresh data
     stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
@@ -1030,21 +1017,16 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
     """T, for one BC round of (window, label) pairs (labels: the accelerator's pre-tanh mean and log-std), and the
     makers of the replay buffers of stage 1 and stage 2, each said in a start line when made at its stage's size."""
-
-    def replay_buffer(size: int, name: str, said: bool) -> ReplayBuffer:
-        rb = make_replay_buffer(size, envs, device)
-        if said:
-            print(describe_buffer(rb, name, args.context_len), flush=True)
-        return rb
+    C = args.context_len
 
     def stage1_buffer(size: Optional[int] = None) -> ReplayBuffer:
-        return replay_buffer(size or args.buffer_size, "replay buffer", size is None)
+        return make_replay_buffer(size or args.buffer_size, envs, device, "" if size else "replay buffer", C)
 
     def stage2_buffer(size: Optional[int] = None) -> ReplayBuffer:
-        return replay_buffer(size or args.stage2_buffer_size, "stage-2 replay buffer", size is None)
+        return make_replay_buffer(size or args.stage2_buffer_size, envs, device, "" if size else "stage-2 replay buffer", C)
 
     capacity = args.bc_frequency + args.num_envs  # the windows of one BC round
-    T = TrajectoryBuffer(capacity, args.context_len, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device)
+    T = TrajectoryBuffer(capacity, C, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device)
     return T, stage1_buffer, stage2_buffer
 
 
@@ -1533,13 +1515,16 @@ def newest_transitions(rb: ReplayBuffer, count: int) -> dict:
     return buffer_state(newest)
 
 
-def make_replay_buffer(capacity: int, envs: VecEnv, device: torch.device) -> ReplayBuffer:
+def make_replay_buffer(capacity: int, envs: VecEnv, device: torch.device, name: str = "", context_len: int = 1):
     """On the training device if the buffer takes at most half of its free memory, else on the host (sized on the
-    meta device first, which allocates nothing)."""
+    meta device first, which allocates nothing); a named one is said in a start line."""
     shape = (envs.frame_shape, envs.obs_dim, envs.act_dim, envs.num_envs, envs.episode_len)
     nbytes = buffer_bytes(ReplayBuffer(capacity, *shape, device, storage=torch.device("meta")))
     on_host = device.type == "cuda" and nbytes > torch.cuda.mem_get_info(device)[0] // 2
-    return ReplayBuffer(capacity, *shape, device, storage=torch.device("cpu") if on_host else device)
+    rb = ReplayBuffer(capacity, *shape, device, storage=torch.device("cpu") if on_host else device)
+    if name:
+        print(describe_buffer(rb, name, context_len), flush=True)
+    return rb
 
 
 def buffer_bytes(rb: ReplayBuffer) -> int:

@@ -670,9 +670,9 @@ def record_buffer_capacities(monkeypatch):
     """The capacity of every replay buffer a run allocates, in order."""
     capacities, original = [], rgb.make_replay_buffer
 
-    def recording(capacity, envs, device):
+    def recording(capacity, *rest):
         capacities.append(capacity)
-        return original(capacity, envs, device)
+        return original(capacity, *rest)
 
     monkeypatch.setattr(rgb, "make_replay_buffer", recording)
     return capacities
