@@ -183,13 +183,6 @@ class Args:
     """with --checkpoint: evaluate its policies on eval_episodes deterministic episodes; trains nothing"""
 
 
-# What the device changes in Args where no flag is given: the paper's 50 GPU envs, or the one env per process of
-# ManiSkill's CPU simulation. utd stays 0.25 on a CPU: the same gradient steps per transition.
-FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
-                   "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
-LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
-
-
 # ---- Environments: ManiSkill with a camera, observations as (frame, state) on the training device --------------------
 @dataclass
 class Obs:
@@ -217,69 +210,6 @@ class Obs:
 def where(done: torch.Tensor, a: Obs, b: Obs) -> Obs:
     """a where done [N], else b: torch.where over the leading dimension."""
     return a.map(lambda x, y: torch.where(done.reshape(-1, *[1] * (x.dim() - 1)), x, y), b)
-
-
-# own version: ManiSkill with a camera, observations as Obs
-class VecEnv:
-    """ManiSkill vector env with a camera, actions in [-1, 1], returning Obs on `device`; step() returns what the state
-    scripts' VecEnv does. The frames never leave the device: on a GPU no step copies an image to the host."""
-
-    note = ""  # a start line about these envs, if any
-
-    def __init__(self, env_id: str, num_envs: int, control_mode: str, camera_size: int, device: torch.device, render=False):
-        self.family, self.num_envs, self.device = "maniskill", num_envs, device
-        self.envs = make_maniskill_env(env_id, num_envs, control_mode, camera_size, device, render)
-        spaces, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        if not isinstance(act_space, gym.spaces.Box):
-            raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")  # fmt: skip
-        self.frame_shape = tuple(spaces["rgb"].shape)  # (H, W, 3)
-        self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
-        from mani_skill.utils import gym_utils  # ignore_terminations: every episode lasts this long (sizes the buffer)
-
-        self.episode_len = int(gym_utils.find_max_episode_steps_value(self.envs) or 1)
-        low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
-        self.act_low, self.act_half_range = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
-
-    def observation(self, obs: dict) -> Obs:
-        return Obs(obs["rgb"].to(self.device), obs["state"].to(self.device, torch.float32))
-
-    def reset(self, seed: int) -> Obs:
-        return self.observation(self.envs.reset(seed=seed)[0])
-
-    def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
-        """actions in [-1, 1]; host_actions: unused (ManiSkill takes the device tensor), kept for env_step."""
-        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (actions + 1) * self.act_half_range)
-        done, finished = (terminated | truncated).to(self.device), []
-        final_obs = obs = self.observation(obs)
-        if "final_info" in info:
-            final_obs = where(done, self.observation(info["final_observation"]), obs)
-            episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
-            # Tasks without a success signal have no success_* entries: they are evaluated by return.
-            stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
-            stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
-            finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
-        # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
-        return obs, final_obs, reward.to(self.device, torch.float32), terminated.to(self.device, torch.float32), done, finished
-
-    def close(self):
-        self.envs.close()
-
-
-# own version: obs_mode rgb with one camera of --camera-size, flattened by ManiSkill
-def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, camera_size: int, device: torch.device, render=False):
-    from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
-    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-    with maniskill_errors(env_id):
-        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
-        env = gym.make(env_id, num_envs=num_envs, obs_mode="rgb", control_mode=control_mode,
-                       sensor_configs={"width": camera_size, "height": camera_size}, render_backend="gpu" if cuda else "cpu",
-                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
-        if len(env.unwrapped._sensors) != 1:
-            env.close()
-            raise UsageError(f"{env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
-        env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)  # {"rgb": uint8 [N, H, W, 3], "state"}
-    return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
@@ -310,13 +240,12 @@ class Encoder(nn.Module):
 
     def __init__(self, camera_size: int, features: int):
         super().__init__()
-        self.cnn = nn.Sequential(
-            nn.Conv2d(3, 16, 3, padding=1), nn.ReLU(), nn.MaxPool2d(4, 4) if camera_size >= 128 else nn.MaxPool2d(2, 2),
-            nn.Conv2d(16, 32, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2, 2),
-            nn.Conv2d(32, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2, 2),
-            nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2, 2),
-            nn.Conv2d(64, 64, 1), nn.ReLU(), nn.Flatten(),
-        )  # fmt: skip
+        pool = 4 if camera_size >= 128 else 2  # the first pooling (see above)
+        self.cnn = nn.Sequential(nn.Conv2d(3, 16, 3, padding=1), nn.ReLU(), nn.MaxPool2d(pool),
+                                 nn.Conv2d(16, 32, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
+                                 nn.Conv2d(32, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
+                                 nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
+                                 nn.Conv2d(64, 64, 1), nn.ReLU(), nn.Flatten())  # fmt: skip
         flat = self.cnn(torch.zeros(1, 3, camera_size, camera_size)).shape[1]
         self.fc = nn.Sequential(nn.Linear(flat, features), nn.ReLU())
 
@@ -368,16 +297,17 @@ class TransformerActor(nn.Module):
     log-std) from the last token. The transformer's own CNN embeds each frame (one for all C slots), joined with its
     step's state before the projection to d_model."""
 
-    def __init__(self, camera_size, cnn_features, state_dim, out_dim, context_len, d_model, n_layers, n_heads, d_ff, dropout):
+    def __init__(self, args: Args, state_dim: int, out_dim: int):
         super().__init__()
-        self.frame_encoder = Encoder(camera_size, cnn_features)
-        self.embed = nn.Linear(cnn_features + state_dim, d_model)
-        self.pos_embed = nn.Parameter(torch.randn(1, context_len, d_model) * 0.02)
-        layer = nn.TransformerEncoderLayer(d_model, n_heads, d_ff, dropout, batch_first=True, norm_first=True)
-        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(d_model)
-        self.head = nn.Linear(d_model, out_dim)
-        self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(context_len), persistent=False)
+        C, d = args.context_len, args.d_model
+        self.frame_encoder = Encoder(args.camera_size, args.cnn_features)
+        self.embed = nn.Linear(args.cnn_features + state_dim, d)
+        self.pos_embed = nn.Parameter(torch.randn(1, C, d) * 0.02)
+        layer = nn.TransformerEncoderLayer(d, args.n_heads, args.d_ff, args.dropout, batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(layer, args.n_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+        self.head = nn.Linear(d, out_dim)
+        self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(C), persistent=False)
 
     def embed_frames(self, rgb: torch.Tensor) -> torch.Tensor:
         """The transformer's CNN on frames [..., H, W, 3] -> [..., cnn_features]."""
@@ -430,17 +360,13 @@ class Learner:
 
     def __init__(self, args: Args, state_dim: int, act_dim: int, device: torch.device):
         encoded_dim = args.cnn_features + state_dim
-
-        def critic():
-            return QNetwork(encoded_dim, act_dim, args.hidden_dim).to(device)
-
         # Alg. 1, lines 1-2: the CNN encoder, the accelerator's actor, twin critics with targets, the transformer; SAC
         # has no target actors, and the critic targets read the online encoder.
         self.encoder = Encoder(args.camera_size, args.cnn_features).to(device)
         self.actor = Actor(encoded_dim, act_dim, args.hidden_dim).to(device)
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = critic(), critic(), critic(), critic()
-        self.transformer = TransformerActor(args.camera_size, args.cnn_features, state_dim, 2 * act_dim, args.context_len,
-                                            args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout).to(device)  # fmt: skip
+        critics = (QNetwork(encoded_dim, act_dim, args.hidden_dim).to(device) for _ in range(4))
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = critics
+        self.transformer = TransformerActor(args, state_dim, 2 * act_dim).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:
             target.load_state_dict(online.state_dict())
@@ -475,10 +401,9 @@ class Learner:
         """Deterministic policies on windows (Obs [N, C, ...]), tanh of the Gaussian's mean: the transformer (once BC
         has trained it, or in stage 2) and, in stage 1, the accelerator on the window's last observation."""
         self.transformer.eval()
-        transformer, actor = self.transformer, self.actor
-        policies = {"transformer": lambda w: torch.tanh(transformer(w)[0])} if bc_steps > 0 or not stage1 else {}
+        policies = {"transformer": lambda w: torch.tanh(self.transformer(w)[0])} if bc_steps > 0 or not stage1 else {}
         if stage1:
-            policies["accelerator"] = lambda w: torch.tanh(actor(self.encode(w[:, -1]))[0])
+            policies["accelerator"] = lambda w: torch.tanh(self.actor(self.encode(w[:, -1]))[0])
         return policies
 
 
@@ -509,8 +434,7 @@ class ContextWindow:
 
     def advance(self, next_obs: Obs, done: torch.Tensor) -> None:
         """next_obs: the observation the env returned (the reset observation where done)."""
-        C = self.windows.state.shape[1]
-        self.windows = where(done, repeat_step(next_obs, C), append_step(self.windows, next_obs))
+        self.windows = where(done, repeat_step(next_obs, self.windows.state.shape[1]), append_step(self.windows, next_obs))
 
 
 class Rollout:  # shared
@@ -531,28 +455,29 @@ class Rollout:  # shared
         self.obs = next_obs
 
 
+def frames_and_states(shape: tuple, frame_shape: tuple, state_dim: int, device: torch.device) -> tuple[torch.Tensor, ...]:
+    """Zeros of the given leading shape for frames (uint8, as rendered) and states (float32)."""
+    return torch.zeros(*shape, *frame_shape, dtype=torch.uint8, device=device), torch.zeros(*shape, state_dim, device=device)
+
+
 # own version: uint8 frame windows with their states
 class TrajectoryBuffer:
     """T: (window, label) pairs for behaviour cloning, cleared after each BC round; frames as uint8."""
 
     def __init__(self, capacity, context_len, frame_shape, state_dim, label_dim, device):
-        self.windows = Obs(torch.zeros(capacity, context_len, *frame_shape, dtype=torch.uint8, device=device),
-                           torch.zeros(capacity, context_len, state_dim, device=device))  # fmt: skip
+        self.windows = Obs(*frames_and_states((capacity, context_len), frame_shape, state_dim, device))
         self.labels = torch.zeros(capacity, label_dim, device=device)
         self.frame_keys = torch.zeros(capacity, context_len, dtype=torch.long, device=device)  # see frame_keys
         self.size = 0
 
-    def add(self, windows: Obs, labels: torch.Tensor, frame_keys: torch.Tensor) -> None:
+    def add(self, windows: Obs, labels: torch.Tensor, keys: torch.Tensor) -> None:
         n = windows.state.shape[0]
         if self.size + n > self.labels.shape[0]:
             raise RuntimeError("trajectory buffer overflow: BC rounds must clear T every bc_frequency steps")
         s = slice(self.size, self.size + n)
-        self.windows.rgb[s], self.windows.state[s], self.labels[s] = windows.rgb, windows.state, labels
-        self.frame_keys[s] = frame_keys
+        self.windows.rgb[s], self.windows.state[s] = windows.rgb, windows.state
+        self.labels[s], self.frame_keys[s] = labels, keys
         self.size += n
-
-    def clear(self) -> None:
-        self.size = 0
 
 
 def frame_keys(rollout: Rollout, context_len: int) -> torch.Tensor:
@@ -594,28 +519,22 @@ class ReplayBuffer:
     """
 
     KEYS = ("rgb", "state", "actions", "rewards", "terminations", "dones", "episode_ids", "episode_steps")
-    FINAL_KEYS = ("final_rgb", "final_state", "final_entry", "final_pos", "pending_rgb", "pending_state")
 
     def __init__(self, capacity, frame_shape, state_dim, act_dim, num_envs, episode_len, device, storage=None):
         self.num_envs, self.episode_len, self.device = num_envs, episode_len, device
         self.capacity = math.ceil(capacity / num_envs) * num_envs
         on = self.storage = storage or device
         zeros, n = partial(torch.zeros, device=on), self.capacity
-
-        def frames_and_states(rows: int) -> tuple[torch.Tensor, torch.Tensor]:
-            return zeros(rows, *frame_shape, dtype=torch.uint8), zeros(rows, state_dim)
-
-        self.rgb, self.state = frames_and_states(n)
+        self.rgb, self.state = frames_and_states((n,), frame_shape, state_dim, on)
         self.actions, self.rewards, self.terminations = zeros(n, act_dim), zeros(n), zeros(n)
         self.dones, self.episode_steps = zeros(n, dtype=torch.bool), zeros(n, dtype=torch.long)
         self.episode_ids = torch.full((n,), -1, dtype=torch.long, device=on)
         # The side store's extra last row takes the writes of envs whose episode goes on: an add needs no host sync.
         self.final_capacity = math.ceil(self.capacity / episode_len) + 2 * num_envs
-        self.final_rgb, self.final_state = frames_and_states(self.final_capacity + 1)
+        self.final_rgb, self.final_state = frames_and_states((self.final_capacity + 1,), frame_shape, state_dim, on)
         self.final_entry, self.final_pos = zeros(n, dtype=torch.long), zeros((), dtype=torch.long)
-        self.pending_rgb, self.pending_state = frames_and_states(num_envs)  # o_{t+1} of the newest step
-        self.pos, self.stored = 0, 0
-        self.min_fill = 0  # a resume without the saved buffer waits for this many fresh transitions
+        self.pending_rgb, self.pending_state = frames_and_states((num_envs,), frame_shape, state_dim, on)  # newest o_{t+1}
+        self.pos, self.stored, self.min_fill = 0, 0, 0  # min_fill: a resume without its buffer waits for as many fresh ones
 
     @property
     def size(self) -> int:
@@ -628,11 +547,9 @@ class ReplayBuffer:
         self.rgb[s], self.state[s] = obs.rgb.to(on), obs.state.to(on)
         self.actions[s], self.rewards[s], self.terminations[s] = actions.to(on), rewards.to(on), terminations.to(on)
         self.dones[s], self.episode_ids[s], self.episode_steps[s] = done, episode_ids.to(on), episode_steps.to(on)
-        ends = done.long()
-        entry = torch.where(done, (self.final_pos + ends.cumsum(0) - 1) % self.final_capacity, self.final_capacity)
+        entry = torch.where(done, (self.final_pos + done.cumsum(0) - 1) % self.final_capacity, self.final_capacity)
         self.final_rgb[entry], self.final_state[entry] = final_obs.rgb.to(on), final_obs.state.to(on)
-        self.final_entry[s] = entry
-        self.final_pos += ends.sum()
+        self.final_entry[s], self.final_pos = entry, self.final_pos + done.sum()
         self.pending_rgb.copy_(final_obs.rgb), self.pending_state.copy_(final_obs.state)  # o_{t+1} for every env
         self.pos, self.stored = (self.pos + self.num_envs) % self.capacity, min(self.stored + self.num_envs, self.capacity)
 
@@ -677,8 +594,7 @@ class ReplayBuffer:
         from_entry = source.final_entry[slots[ended.to(source.storage)]]
         self.final_rgb[: len(ended)] = source.final_rgb[from_entry].to(self.storage)
         self.final_state[: len(ended)] = source.final_state[from_entry].to(self.storage)
-        self.final_entry[:count] = self.final_capacity
-        self.final_entry[ended] = torch.arange(len(ended), device=self.storage)
+        self.final_entry[:count] = torch.where(self.dones[:count], self.dones[:count].cumsum(0) - 1, self.final_capacity)
         self.final_pos.fill_(len(ended))
         self.pending_rgb.copy_(source.pending_rgb), self.pending_state.copy_(source.pending_state)
         self.pos, self.stored = count % self.capacity, count
@@ -744,8 +660,7 @@ def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
     """Alg. 3 (and with --ascent Alg. 4): bc_epochs shuffled passes over T, then clear T. SAC has no target actor, so
     Alg. 3, line 5 has no target transformer to update."""
-    transformer = learner.transformer
-    n, B = trajectories.size, args.bc_batch_size
+    n, B, transformer = trajectories.size, args.bc_batch_size, learner.transformer
     windows, labels, keys = trajectories.windows[:n], trajectories.labels[:n], trajectories.frame_keys[:n]
 
     def output(w: Obs, k: torch.Tensor):  # pi_theta(w), each distinct frame of the minibatch through the CNN once
@@ -772,7 +687,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
                 ascent_loss, _ = sac_actor_loss(learner, lambda w: output(w, k), encoded, w)  # the CNN has moved
                 ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
     transformer.eval()
-    trajectories.clear()  # Alg. 1, line 15: T holds only fresh data
+    trajectories.size = 0  # Alg. 1, line 15: cleared, T holds only fresh data
     stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
     if ascent_losses:
         stats["ascent_loss"] = torch.stack(ascent_losses).mean()
@@ -892,14 +807,12 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         rb.add(rollout.obs, final_obs, actions, rewards, terminations, done, rollout.episode_ids, rollout.episode_steps)
         # Alg. 1, lines 8-9: push (w_t, noise-free label: pi_phi's pre-tanh mean and log-std) into T.
         if not random_phase and args.bc_epochs > 0:
-            keys = frame_keys(rollout, args.context_len)
-            if args.bc_state_noise > 0:
-                windows = rollout.window.windows  # the states are noised, the frames cloned as seen
-                noised = Obs(windows.rgb, windows.state + torch.randn_like(windows.state) * args.bc_state_noise)
+            windows, labels = rollout.window.windows, torch.cat([mean, log_std], 1)
+            if args.bc_state_noise > 0:  # the states are noised and labelled anew, the frames cloned as seen
+                windows = Obs(windows.rgb, windows.state + torch.randn_like(windows.state) * args.bc_state_noise)
                 with torch.no_grad():
-                    trajectories.add(noised, torch.cat(learner.actor(learner.encode(noised[:, -1])), 1), keys)
-            else:
-                trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1), keys)
+                    labels = torch.cat(learner.actor(learner.encode(windows[:, -1])), 1)
+            trajectories.add(windows, labels, frame_keys(rollout, args.context_len))
         rollout.advance(next_obs, done)
         run.global_step = step = step + N
         log.episodes(finished, step)
@@ -957,7 +870,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
     """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for stage2_steps.
     The from-scratch baseline (switch at step 0) is this loop alone: fresh critics and temperature, random actions
     for learning_starts."""
-    N, C, latest = args.num_envs, args.context_len, {}
+    N, C, latest, transformer = args.num_envs, args.context_len, {}, learner.transformer
     from_scratch, end = run.switch_step == 0, run.switch_step + args.stage2_steps
     while run.global_step < end:
         safe_point()
@@ -968,7 +881,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             if from_scratch and step < args.learning_starts:
                 actions = torch.rand(N, envs.act_dim, device=rollout.obs.device) * 2 - 1
             else:
-                actions, _ = sample_action(*learner.transformer(rollout.window.windows))
+                actions, _ = sample_action(*transformer(rollout.window.windows))
         next_obs, final_obs, rewards, terminations, done, finished = env_step(envs, learner.monitor, actions)
         # Alg. 2, line 4: store one transition per slot; windows are gathered by index at sample time.
         rb.add(rollout.obs, final_obs, actions, rewards, terminations, done, rollout.episode_ids, rollout.episode_steps)
@@ -981,7 +894,6 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         if ready and rb.size >= max(args.stage2_batch_size, rb.min_fill):
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                transformer, optimizer = learner.transformer, learner.transformer_optimizer
                 # w_t and w_{t+1} share C-1 frames: each frame through the transformer's CNN once, with gradients for
                 # the actor step, and o_{t+1} without (the target's only). The CNN has no dropout: the target
                 # (eval mode) and the actor step (train mode) read the same embeddings.
@@ -996,7 +908,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
                     transformer.train()  # dropout in updates only
                     for i in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
                         actor = partial(transformer, frames=frames) if i == 0 else transformer  # later: the CNN moved
-                        latest.update(sac_actor_update(learner, actor, optimizer, encoded, batch.windows))
+                        latest.update(sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows))
                     transformer.eval()
                 soft_update(learner.critic_target_params, learner.critic_params, args.tau)
         log.losses(latest, step, run.stage)
@@ -1010,24 +922,12 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
 
 # ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
-def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
-    return VecEnv(args.env_id, num_envs, args.control_mode, args.camera_size, device, render)
-
-
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
     """T, for one BC round of (window, label) pairs (labels: the accelerator's pre-tanh mean and log-std), and the
-    makers of the replay buffers of stage 1 and stage 2, each said in a start line when made at its stage's size."""
-    C = args.context_len
-
-    def stage1_buffer(size: Optional[int] = None) -> ReplayBuffer:
-        return make_replay_buffer(size or args.buffer_size, envs, device, "" if size else "replay buffer", C)
-
-    def stage2_buffer(size: Optional[int] = None) -> ReplayBuffer:
-        return make_replay_buffer(size or args.stage2_buffer_size, envs, device, "" if size else "stage-2 replay buffer", C)
-
+    makers of the replay buffers of stage 1 and stage 2 (make_replay_buffer)."""
     capacity = args.bc_frequency + args.num_envs  # the windows of one BC round
-    T = TrajectoryBuffer(capacity, C, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device)
-    return T, stage1_buffer, stage2_buffer
+    T = TrajectoryBuffer(capacity, args.context_len, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device)
+    return T, partial(make_replay_buffer, envs, device, args, 1), partial(make_replay_buffer, envs, device, args, 2)
 
 
 def train(argv: list[str]) -> None:  # shared
@@ -1081,6 +981,9 @@ def train(argv: list[str]) -> None:  # shared
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
 # ======================================================================================================================
+LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
+
+
 class LossMonitor:  # shared
     """Running sum of each loss on the device: one NaN or inf makes its sum non-finite for good. One in-place add per
     loss and no host sync; the sums travel to the host with the actions, once per env step (env_step)."""
@@ -1216,6 +1119,12 @@ def env_family(env_id: str) -> str:  # shared
     if env_id in gym.registry:
         return "gymnasium"
     raise UsageError(f"unknown env id '{env_id}'" + ("" if REGISTERED_ENVS else " (ManiSkill is not installed)"))
+
+
+# What the device changes in Args where no flag is given: the paper's 50 GPU envs, or the one env per process of
+# ManiSkill's CPU simulation. utd stays 0.25 on a CPU: the same gradient steps per transition.
+FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
+                   "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
 
 
 def family_defaults(family: str, cuda: bool) -> dict:  # shared
@@ -1369,6 +1278,69 @@ def maniskill_errors(env_id: str):  # shared
     sys.stderr.write(held.read().decode(errors="replace"))
 
 
+def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
+    return VecEnv(args.env_id, num_envs, args.control_mode, args.camera_size, device, render)
+
+
+# own version: ManiSkill with a camera, observations as Obs
+class VecEnv:
+    """ManiSkill vector env with a camera, actions in [-1, 1], returning Obs on `device`; step() returns what the state
+    scripts' VecEnv does. The frames never leave the device: on a GPU no step copies an image to the host."""
+
+    note = ""  # a start line about these envs, if any
+
+    def __init__(self, env_id: str, num_envs: int, control_mode: str, camera_size: int, device: torch.device, render=False):
+        from mani_skill.utils import gym_utils
+        from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
+        from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+        self.family, self.num_envs, self.device = "maniskill", num_envs, device
+        with maniskill_errors(env_id):  # obs_mode rgb with one camera of --camera-size, flattened by ManiSkill
+            cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
+            env = gym.make(env_id, num_envs=num_envs, obs_mode="rgb", control_mode=control_mode,
+                           sensor_configs={"width": camera_size, "height": camera_size},
+                           render_backend="gpu" if cuda else "cpu", sim_backend="physx_cuda" if cuda else "physx_cpu",
+                           render_mode="rgb_array" if render else None)  # fmt: skip
+            if len(env.unwrapped._sensors) != 1:
+                env.close()
+                raise UsageError(f"{env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
+            env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)  # {"rgb": uint8 [N, H, W, 3], "state"}
+        self.envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
+        spaces, act_space = self.envs.single_observation_space, self.envs.single_action_space
+        if not isinstance(act_space, gym.spaces.Box):
+            raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")  # fmt: skip
+        self.frame_shape = tuple(spaces["rgb"].shape)  # (H, W, 3)
+        self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
+        # ignore_terminations: every episode lasts this long (sizes the final-frame store)
+        self.episode_len = int(gym_utils.find_max_episode_steps_value(self.envs) or 1)
+        low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
+        self.act_low, self.act_half_range = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
+
+    def observation(self, obs: dict) -> Obs:
+        return Obs(obs["rgb"].to(self.device), obs["state"].to(self.device, torch.float32))
+
+    def reset(self, seed: int) -> Obs:
+        return self.observation(self.envs.reset(seed=seed)[0])
+
+    def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
+        """actions in [-1, 1]; host_actions: unused (ManiSkill takes the device tensor), kept for env_step."""
+        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (actions + 1) * self.act_half_range)
+        done, finished = (terminated | truncated).to(self.device), []
+        final_obs = obs = self.observation(obs)
+        if "final_info" in info:
+            final_obs = where(done, self.observation(info["final_observation"]), obs)
+            episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
+            # Tasks without a success signal have no success_* entries: they are evaluated by return.
+            stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
+            stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
+            finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
+        # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
+        return obs, final_obs, reward.to(self.device, torch.float32), terminated.to(self.device, torch.float32), done, finished
+
+    def close(self):
+        self.envs.close()
+
+
 def render_first(envs: VecEnv) -> np.ndarray:  # shared
     """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
     return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
@@ -1473,9 +1445,13 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # s
         raise UsageError(f"{path} does not match this script's networks ({str(e).splitlines()[0]})")
 
 
+# Saved with the slots' KEYS: the side store of final observations and the newest step's o_{t+1}.
+FINAL_KEYS = ("final_rgb", "final_state", "final_entry", "final_pos", "pending_rgb", "pending_state")
+
+
 # own version: frames, the side store of final observations and the newest step's o_{t+1}
 def buffer_state(rb: ReplayBuffer) -> dict:
-    return {**{k: getattr(rb, k) for k in rb.KEYS + rb.FINAL_KEYS}, "pos": rb.pos, "stored": rb.stored}
+    return {**{k: getattr(rb, k) for k in rb.KEYS + FINAL_KEYS}, "pos": rb.pos, "stored": rb.stored}
 
 
 # own version: a resume's envs start new episodes, so the newest step's are sealed
@@ -1515,15 +1491,17 @@ def newest_transitions(rb: ReplayBuffer, count: int) -> dict:
     return buffer_state(newest)
 
 
-def make_replay_buffer(capacity: int, envs: VecEnv, device: torch.device, name: str = "", context_len: int = 1):
-    """On the training device if the buffer takes at most half of its free memory, else on the host (sized on the
-    meta device first, which allocates nothing); a named one is said in a start line."""
+def make_replay_buffer(envs: VecEnv, device: torch.device, args: Args, stage: int, size: Optional[int] = None):
+    """The replay buffer of a stage, said in a start line unless it takes another size (a carry read from a
+    checkpoint). On the training device if it takes at most half of its free memory, else on the host (sized on the
+    meta device first, which allocates nothing)."""
+    capacity = size or (args.buffer_size if stage == 1 else args.stage2_buffer_size)
     shape = (envs.frame_shape, envs.obs_dim, envs.act_dim, envs.num_envs, envs.episode_len)
     nbytes = buffer_bytes(ReplayBuffer(capacity, *shape, device, storage=torch.device("meta")))
     on_host = device.type == "cuda" and nbytes > torch.cuda.mem_get_info(device)[0] // 2
     rb = ReplayBuffer(capacity, *shape, device, storage=torch.device("cpu") if on_host else device)
-    if name:
-        print(describe_buffer(rb, name, context_len), flush=True)
+    if size is None:
+        print(describe_buffer(rb, "replay buffer" if stage == 1 else "stage-2 replay buffer", args.context_len), flush=True)
     return rb
 
 

@@ -670,9 +670,10 @@ def record_buffer_capacities(monkeypatch):
     """The capacity of every replay buffer a run allocates, in order."""
     capacities, original = [], rgb.make_replay_buffer
 
-    def recording(capacity, *rest):
-        capacities.append(capacity)
-        return original(capacity, *rest)
+    def recording(*args, **kwargs):
+        rb = original(*args, **kwargs)
+        capacities.append(rb.capacity)
+        return rb
 
     monkeypatch.setattr(rgb, "make_replay_buffer", recording)
     return capacities

@@ -519,8 +519,8 @@ MUTATIONS = [
     Mutation(
         "M48",
         "the actor loss reaches the CNN encoder (its features not detached)",
-        old="    return qf_loss.detach(), qf1_values.detach(), encoded.detach()",
-        new="    return qf_loss.detach(), qf1_values.detach(), encoded",
+        old="qf1_values.detach(), encoded.detach()",
+        new="qf1_values.detach(), encoded",
         tests=(RGB + "test_encoder_is_moved_by_the_critic_loss_and_not_by_the_actor_loss",),
         scripts=RGB_ONLY,
     ),
@@ -535,8 +535,9 @@ MUTATIONS = [
     Mutation(
         "M50",
         "acting windows hold C copies of the current frame (the authors' act-time defect)",
-        old="        self.windows = where(done, repeat_step(next_obs, C), append_step(self.windows, next_obs))",
-        new="        self.windows = where(done, repeat_step(next_obs, C), Obs(repeat_step(next_obs, C).rgb, append_step(self.windows, next_obs).state))",
+        old="        self.windows = where(done, repeat_step(next_obs, self.windows.state.shape[1]), append_step(self.windows, next_obs))",
+        new="        C = self.windows.state.shape[1]\n"
+        "        self.windows = where(done, repeat_step(next_obs, C), Obs(repeat_step(next_obs, C).rgb, append_step(self.windows, next_obs).state))",
         tests=(
             RGB + "test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after_reset",
             RGB + "test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start",
@@ -692,8 +693,8 @@ MUTATIONS = [
     Mutation(
         "M69",
         "the RGB CNN pools by 4 first at every camera size (a 2x2 map at 64x64)",
-        old="nn.ReLU(), nn.MaxPool2d(4, 4) if camera_size >= 128 else nn.MaxPool2d(2, 2),\n",
-        new="nn.ReLU(), nn.MaxPool2d(4, 4),\n",
+        old="        pool = 4 if camera_size >= 128 else 2",
+        new="        pool = 4",
         tests=(RGB + "test_the_cnn_is_maniskills_baseline_at_every_camera_size",),
         scripts=RGB_ONLY,
     ),
@@ -1354,8 +1355,8 @@ MUTATIONS = [
     Mutation(
         "M143",
         "the transformer shares the accelerator's CNN encoder, so BC moves it",
-        old="args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout).to(device)  # fmt: skip\n",
-        new="args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout).to(device)  # fmt: skip\n"
+        old="        self.transformer = TransformerActor(args, state_dim, 2 * act_dim).to(device)\n",
+        new="        self.transformer = TransformerActor(args, state_dim, 2 * act_dim).to(device)\n"
         "        self.transformer.frame_encoder = self.encoder\n",
         tests=(SAC_UPDATES + "test_bc_round_takes_the_plain_gaussian_bc_steps_in_randperm_order",),
         scripts=("sac_accel_rgb",),
@@ -1476,8 +1477,8 @@ MUTATIONS = [
     Mutation(
         "M158",
         "RGB BC rounds never step the transformer",
-        old="            learner.transformer_optimizer.step()",
-        new="            pass",
+        old='bc_loss_of(output(w, k), y), learner.transformer_optimizer))',
+        new="bc_loss_of(output(w, k), y), torch.optim.SGD(transformer.parameters(), lr=0.0)))",
         tests=(RGB + "test_bc_rounds_reduce_the_loss_on_fixed_frame_windows",),
         scripts=RGB_ONLY,
     ),
@@ -1541,8 +1542,8 @@ MUTATIONS = [
     Mutation(
         "M166",
         "RGB --bc-state-noise labels the un-noised window",
-        old="trajectories.add(noised, torch.cat(learner.actor(learner.encode(noised[:, -1])), 1), keys)",
-        new="trajectories.add(noised, torch.cat(learner.actor(learner.encode(windows[:, -1])), 1), keys)",
+        old="labels = torch.cat(learner.actor(learner.encode(windows[:, -1])), 1)",
+        new="labels = torch.cat(learner.actor(learner.encode(rollout.window.windows[:, -1])), 1)",
         tests=(RGB + "test_bc_state_noise_noises_only_the_states_of_pushed_windows_and_ascent_steps",),
         scripts=RGB_ONLY,
     ),
