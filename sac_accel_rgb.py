@@ -233,14 +233,12 @@ def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tens
 
 
 class Encoder(nn.Module):
-    """CNN: frames uint8 [B, H, W, 3] -> features [B, features]. ManiSkill's SAC-RGBD baseline encoder: 3x3
-    convolutions of 16, 32, 64, 64 channels, each followed by max-pooling (the first by 4 from 128 pixels, as the
-    baseline does, so 64x64 and 128x128 frames both end on a 4x4x64 map), a 1x1 convolution, then a linear layer with
-    ReLU on the flattened map (its size computed for the camera size)."""
+    """CNN: frames uint8 [B, H, W, 3] -> features [B, features]; ManiSkill's SAC-RGBD baseline encoder. Its first
+    pooling is by 4 from 128 pixels, as the baseline's, so 64x64 and 128x128 frames both end on a 4x4x64 map."""
 
     def __init__(self, camera_size: int, features: int):
         super().__init__()
-        pool = 4 if camera_size >= 128 else 2  # the first pooling (see above)
+        pool = 4 if camera_size >= 128 else 2
         self.cnn = nn.Sequential(nn.Conv2d(3, 16, 3, padding=1), nn.ReLU(), nn.MaxPool2d(pool),
                                  nn.Conv2d(16, 32, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
                                  nn.Conv2d(32, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
@@ -504,19 +502,15 @@ class ReplayBuffer:
     """Ring buffer of transitions with each frame stored once, as uint8; windows gathered by index.
 
     Slot k holds o_t (frame and state), a_t, r_t, terminated, whether the episode ended there, its episode id and
-    step in episode; not o_{t+1}. That is the same env's next slot (the N envs write N consecutive slots per step),
-    unless the episode ended at t: then the next slot holds the next episode's reset observation, and the true final
-    observation is in a side store, one entry per episode end, which slot k points to. Every ManiSkill episode lasts
-    episode_len steps (ignore_terminations), so the side store needs capacity / episode_len + 2N entries: written in
-    order of episode ends, it overwrites an entry only after the slot pointing to it is gone. A step's slots are
-    sampled from the next step on, once their o_{t+1} is stored. A resume resets the envs, so the next slot of the
-    newest saved step would hold another episode's first frame: the buffer keeps that step's o_{t+1} (`pending_*`),
-    and `load_buffer` ends its episodes there (`seal`), so no transition pairs frames of two episodes.
-
-    Windows follow the state scripts' rule: a slot k steps back belongs to the window only if it holds the same
-    episode id and step s-k, else the window is padded with the earliest slot that does. The buffer lives on
-    `storage` (see make_replay_buffer) and samples batches onto `device`.
-    """
+    step in episode; not o_{t+1}: that is the same env's next slot (the N envs write N consecutive slots per step),
+    unless the episode ended at t, when the true final observation is in a side store, one entry per episode end,
+    that slot k points to. ManiSkill episodes all last episode_len steps, so capacity / episode_len + 2N entries
+    suffice: written in order of episode ends, an entry is overwritten only after the slot pointing to it is gone. A
+    step's slots are sampled once their o_{t+1} is stored (from the next step on). A resume resets the envs, so the
+    buffer keeps the newest step's o_{t+1} (`pending_*`) and `seal` ends its episodes there: no transition pairs
+    frames of two episodes. Windows follow the state scripts' rule (a slot k steps back joins only with the same
+    episode id and step s-k, else the earliest slot that does pads it). The buffer lives on `storage`
+    (make_replay_buffer) and samples batches onto `device`."""
 
     KEYS = ("rgb", "state", "actions", "rewards", "terminations", "dones", "episode_ids", "episode_steps")
 
@@ -1492,16 +1486,18 @@ def newest_transitions(rb: ReplayBuffer, count: int) -> dict:
 
 
 def make_replay_buffer(envs: VecEnv, device: torch.device, args: Args, stage: int, size: Optional[int] = None):
-    """The replay buffer of a stage, said in a start line unless it takes another size (a carry read from a
-    checkpoint). On the training device if it takes at most half of its free memory, else on the host (sized on the
-    meta device first, which allocates nothing)."""
+    """The replay buffer of a stage: on the training device if it takes at most half of its free memory, else on the
+    host (sized on the meta device first, which allocates nothing); said in a start line at its stage's size."""
     capacity = size or (args.buffer_size if stage == 1 else args.stage2_buffer_size)
     shape = (envs.frame_shape, envs.obs_dim, envs.act_dim, envs.num_envs, envs.episode_len)
     nbytes = buffer_bytes(ReplayBuffer(capacity, *shape, device, storage=torch.device("meta")))
     on_host = device.type == "cuda" and nbytes > torch.cuda.mem_get_info(device)[0] // 2
     rb = ReplayBuffer(capacity, *shape, device, storage=torch.device("cpu") if on_host else device)
-    if size is None:
-        print(describe_buffer(rb, "replay buffer" if stage == 1 else "stage-2 replay buffer", args.context_len), flush=True)
+    if size is None:  # not a carry read from a checkpoint
+        windows = window_buffer_bytes(args.context_len, envs.frame_shape, envs.obs_dim, envs.act_dim)
+        print(f"  {'replay buffer' if stage == 1 else 'stage-2 replay buffer'}: {nbytes // rb.capacity} bytes per transition, "
+              f"{nbytes / 2**20:.1f} MiB for {rb.capacity} transitions on {rb.storage.type}; C-frame float32 windows would "
+              f"take {windows} bytes per transition", flush=True)  # fmt: skip
     return rb
 
 
@@ -1513,14 +1509,6 @@ def window_buffer_bytes(context_len: int, frame_shape: tuple, state_dim: int, ac
     """Bytes per transition of the layout this buffer avoids (the method's authors' code): w_t and w_{t+1} as C-frame
     float32 windows, with the action, reward and done."""
     return 2 * context_len * (math.prod(frame_shape) + state_dim) * 4 + (act_dim + 2) * 4
-
-
-def describe_buffer(rb: ReplayBuffer, name: str, context_len: int) -> str:
-    """The start line of a replay buffer: its bytes per transition, against C-frame float32 windows."""
-    nbytes = buffer_bytes(rb)
-    windows = window_buffer_bytes(context_len, tuple(rb.rgb.shape[1:]), rb.state.shape[1], rb.actions.shape[1])
-    return (f"  {name}: {nbytes // rb.capacity} bytes per transition, {nbytes / 2**20:.1f} MiB for {rb.capacity} "
-            f"transitions on {rb.storage.type}; C-frame float32 windows would take {windows} bytes per transition")  # fmt: skip
 
 
 SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arrived
