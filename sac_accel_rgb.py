@@ -183,7 +183,7 @@ class Args:
     """with --checkpoint: evaluate its policies on eval_episodes deterministic episodes; trains nothing"""
 
 
-# ---- Environments: ManiSkill with a camera, observations as (frame, state) on the training device --------------------
+# ---- Observations: (frame, state) on the training device; the ManiSkill envs that return them follow the divider -----
 @dataclass
 class Obs:
     """Observations of a batch (or windows of them): camera frames and proprioceptive states, indexed together over
@@ -973,7 +973,7 @@ def train(argv: list[str]) -> None:  # shared
 
 # ======================================================================================================================
 # === Beyond the algorithm ===
-# The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
+# The machinery: envs, non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
 # ======================================================================================================================
 LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
 
