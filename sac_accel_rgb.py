@@ -182,6 +182,12 @@ class Args:
     """with --checkpoint: evaluate its policies on eval_episodes deterministic episodes; trains nothing"""
 
 
+# What the device changes in Args where no flag is given: the paper's 50 GPU envs, or the one env per process of
+# ManiSkill's CPU simulation. utd stays 0.25 on a CPU: the same gradient steps per transition.
+FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
+                   "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
+
+
 # ---- Observations: (frame, state) on the training device; the ManiSkill envs that return them follow the divider -----
 @dataclass
 class Obs:
@@ -595,7 +601,7 @@ class ReplayBuffer:
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
-def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:
+def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:  # shared
     """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
     learner.monitor.watch(name, loss)
     optimizer.zero_grad()
@@ -1111,12 +1117,6 @@ def env_family(env_id: str) -> str:  # shared
     if env_id in gym.registry:
         return "gymnasium"
     raise UsageError(f"unknown env id '{env_id}'" + ("" if REGISTERED_ENVS else " (ManiSkill is not installed)"))
-
-
-# What the device changes in Args where no flag is given: the paper's 50 GPU envs, or the one env per process of
-# ManiSkill's CPU simulation. utd stays 0.25 on a CPU: the same gradient steps per transition.
-FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
-                   "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
 
 
 def family_defaults(family: str, cuda: bool) -> dict:  # shared
