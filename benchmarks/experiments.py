@@ -69,6 +69,11 @@ def experiments() -> dict[str, list[Run]]:
             Run(td3, hc, "paper_stage2", s, ["--stage2-actor-lr", "3e-4", "--stage2-carry-transitions", "0"], after=stage1(s))
             for s in seeds(3)
         ],
+        # 2b. Which of the two settings of experiment 2 costs the late return: each one alone, same checkpoints.
+        "halfcheetah_td3_stage2_factors": [
+            *[Run(td3, hc, "carry_lr3e-4", s, ["--stage2-actor-lr", "3e-4"], after=stage1(s)) for s in seeds(3)],
+            *[Run(td3, hc, "empty_lr3e-5", s, ["--stage2-carry-transitions", "0"], after=stage1(s)) for s in seeds(3)],
+        ],
         # 3. RQ5, small replay buffers: the carry is derived again (half the buffer) at the resume.
         "halfcheetah_td3_small_buffers": [
             *[Run(td3, hc, f"buffer{k}k", s, ["--stage2-buffer-size", str(k * 1000)], after=stage1(s)) for k in (20, 10) for s in seeds(3)],
