@@ -688,9 +688,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     transformer.eval()
     trajectories.size = 0  # Alg. 1, line 15: cleared, T holds only fresh data
     stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
-    if ascent_losses:
-        stats["ascent_loss"] = torch.stack(ascent_losses).mean()
-    return stats
+    return stats | ({"ascent_loss": torch.stack(ascent_losses).mean()} if ascent_losses else {})
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
@@ -839,8 +837,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             results = run_evaluation(args, learner, eval_envs, run, log, stage1=True)
             if run.bc_steps > 0:  # before the first BC round the transformer is still random
                 run.transformer_evals.append(eval_metric(results["transformer"]))
-            reason = switch_reason(args, step, run.transformer_evals)
-            if reason is not None:
+            if (reason := switch_reason(args, step, run.transformer_evals)) is not None:
                 run.stage1_done = True
                 return reason
         if crossed(step - N, step, args.checkpoint_frequency):
@@ -864,7 +861,28 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
 
 
 # ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
-# own version: frame windows; the critics encode o_t once per update
+def stage2_update(learner: Learner, batch: Batch, args: Args, actor_step: bool) -> dict:
+    """Alg. 2, lines 5-15: a SAC step of the critics and, every policy_frequency-th update, of the transformer. w_t and
+    w_{t+1} share C-1 frames: each frame goes through the transformer's CNN once, with gradients for the actor step,
+    and o_{t+1} without (the target's only). The CNN has no dropout: the target (eval mode) and the actor step (train
+    mode) read the same embeddings."""
+    transformer, latest = learner.transformer, {}
+    with torch.set_grad_enabled(actor_step), learner.autocast():
+        frames = transformer.embed_frames(batch.windows.rgb)
+    with torch.no_grad(), learner.autocast():
+        next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
+    latest["qf_loss"], latest["qf1_values"], encoded = sac_critic_update(learner, batch, transformer, args, next_frames)
+    if actor_step:
+        transformer.train()  # dropout in updates only
+        for i in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
+            actor = partial(transformer, frames=frames) if i == 0 else transformer  # later: the CNN moved
+            latest.update(sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows))
+        transformer.eval()
+    soft_update(learner.critic_target_params, learner.critic_params, args.tau)
+    return latest
+
+
+# own version: frame windows; the critics encode o_t once per update (stage2_update)
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
     """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for stage2_steps.
     The from-scratch baseline (switch at step 0) is this loop alone: fresh critics and temperature, random actions
@@ -893,23 +911,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         if ready and rb.size >= max(args.stage2_batch_size, rb.min_fill):
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                # w_t and w_{t+1} share C-1 frames: each frame through the transformer's CNN once, with gradients for
-                # the actor step, and o_{t+1} without (the target's only). The CNN has no dropout: the target
-                # (eval mode) and the actor step (train mode) read the same embeddings.
-                actor_step = run.update_count % args.policy_frequency == 0
-                with torch.set_grad_enabled(actor_step), learner.autocast():
-                    frames = transformer.embed_frames(batch.windows.rgb)
-                with torch.no_grad(), learner.autocast():
-                    next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
-                latest["qf_loss"], latest["qf1_values"], encoded = sac_critic_update(learner, batch, transformer, args,
-                                                                                     next_frames)  # fmt: skip
-                if actor_step:
-                    transformer.train()  # dropout in updates only
-                    for i in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
-                        actor = partial(transformer, frames=frames) if i == 0 else transformer  # later: the CNN moved
-                        latest.update(sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows))
-                    transformer.eval()
-                soft_update(learner.critic_target_params, learner.critic_params, args.tau)
+                latest.update(stage2_update(learner, batch, args, actor_step=run.update_count % args.policy_frequency == 0))
         log.losses(latest, step, run.stage)
 
         # Evaluation: dense right after the switch, where the hand-over dip happens.

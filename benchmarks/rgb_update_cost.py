@@ -78,22 +78,15 @@ def main():
         _, _, encoded = rgb.sac_critic_update(learner, batch, learner.actor, args)
         rgb.sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded)
 
-    def stage2_before():  # every slot of w_{t+1} and of w_t through the CNN
+    def stage2_before():  # stage2_update before encode-once: every slot of w_{t+1} and of w_t through the CNN
         _, _, encoded = rgb.sac_critic_update(learner, batch, transformer, args)
         transformer.train()
         rgb.sac_actor_update(learner, transformer, learner.transformer_optimizer, encoded, batch.windows)
         transformer.eval()
+        rgb.soft_update(learner.critic_target_params, learner.critic_params, args.tau)  # as stage2_update does
 
-    def stage2_now():  # run_stage2's update with policy_frequency 1
-        with learner.autocast():
-            frames = transformer.embed_frames(batch.windows.rgb)
-        with torch.no_grad(), learner.autocast():
-            next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
-        _, _, encoded = rgb.sac_critic_update(learner, batch, transformer, args, next_frames)
-        transformer.train()
-        actor = rgb.partial(transformer, frames=frames)
-        rgb.sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows)
-        transformer.eval()
+    def stage2_now():  # the script's own stage-2 update, as run_stage2 calls it
+        rgb.stage2_update(learner, batch, args, actor_step=True)
 
     def bc_step(frames_of):
         def step():
