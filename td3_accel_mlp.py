@@ -183,7 +183,6 @@ class Args:
 # simulates one env per instance. Gymnasium also takes num_eval_envs = eval_episodes (one env per episode).
 # fmt: off
 FAMILY_DEFAULTS = {
-    "gymnasium": {},
     "maniskill": dict(gamma=0.8, tau=0.01, batch_size=600, buffer_size=50_000, learning_starts=600, utd=0.5,
                       stage1_steps=100_000, stage2_steps=100_000, stage2_buffer_size=10_000,
                       num_envs=50, num_eval_envs=16, eval_episodes=16),
