@@ -128,8 +128,8 @@ class Args:
     stage2_batch_size: int = 256
     """stage-2 minibatch"""
     stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; the from-scratch baseline uses
-    learning_rate); 3e-5 shrank the hand-over dip against 3e-4 on HalfCheetah-v4 (docs/results.md)"""
+    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; from scratch: learning_rate); 3e-5
+    shrank the hand-over dip, but the paper's 3e-4 with an empty buffer ended higher on HalfCheetah-v4 (docs/results.md)"""
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
     were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2); it removed the
