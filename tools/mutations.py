@@ -1482,7 +1482,7 @@ MUTATIONS = [
     Mutation(
         "M158",
         "RGB BC rounds never step the transformer",
-        old='bc_loss_of(output(w, k), y), learner.transformer_optimizer))',
+        old="bc_loss_of(output(w, k), y), learner.transformer_optimizer))",
         new="bc_loss_of(output(w, k), y), torch.optim.SGD(transformer.parameters(), lr=0.0)))",
         tests=(RGB + "test_bc_rounds_reduce_the_loss_on_fixed_frame_windows",),
         scripts=RGB_ONLY,
