@@ -345,9 +345,10 @@ class Temperature(nn.Module):  # shared
 
 
 @torch.no_grad()
-def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:  # shared
-    """theta' <- tau * theta + (1 - tau) * theta' for all tensors in one fused foreach kernel."""
-    torch._foreach_lerp_(target, online, tau)
+def soft_update(learner: Learner, names: tuple[str, ...], tau: float) -> None:  # shared
+    """theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets, in one fused foreach kernel."""
+    online = [p for name in names for p in getattr(learner, name).parameters()]
+    torch._foreach_lerp_([p for name in names for p in getattr(learner, f"{name}_target").parameters()], online, tau)
 
 
 def adam(params, lr: float) -> torch.optim.Adam:  # shared
@@ -375,12 +376,11 @@ class Learner:
             target.load_state_dict(online.state_dict())
             target.requires_grad_(False)
         self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode
-        # Parameter lists of the foreach soft updates, built once.
-        self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]
-        self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
         # The encoder is trained by the critic loss only: it sits here, once, and nowhere else.
-        self.q_optimizer = adam([*self.encoder.parameters(), *self.critic_params], args.q_learning_rate)
+        self.q_optimizer = adam(
+            [*self.encoder.parameters(), *self.qf1.parameters(), *self.qf2.parameters()], args.q_learning_rate
+        )
         self.alpha_optimizer = adam(self.temperature.parameters(), args.alpha_learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
@@ -822,7 +822,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
                 if run.update_count % args.policy_frequency == 0:
                     for _ in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
                         latest.update(sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded))
-                soft_update(learner.critic_target_params, learner.critic_params, args.tau)
+                soft_update(learner, ("qf1", "qf2"), args.tau)
 
         # Alg. 1, lines 14-16: a behaviour-cloning round on T (Alg. 3), then T is cleared.
         if args.bc_epochs > 0 and crossed(step - N, step, args.bc_frequency) and trajectories.size > 0:
@@ -878,7 +878,7 @@ def stage2_update(learner: Learner, batch: Batch, args: Args, actor_step: bool) 
             actor = partial(transformer, frames=frames) if i == 0 else transformer  # later: the CNN moved
             latest.update(sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows))
         transformer.eval()
-    soft_update(learner.critic_target_params, learner.critic_params, args.tau)
+    soft_update(learner, ("qf1", "qf2"), args.tau)
     return latest
 
 
@@ -954,23 +954,19 @@ def train(argv: list[str]) -> None:  # shared
         return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, derived)
 
     with stopping_safely(save, run, run_dir, [log.writer, envs, eval_envs]):
-        if run.stage == 1:
-            at_switch = run.stage1_done or run.global_step >= args.stage1_steps  # --stage1-steps 0, or a stage1.pt
-            if not at_switch:
-                reason = run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save)
-                if args.stage2_steps > 0:
-                    save("stage1")
-            else:  # --stage1-steps 0, or stage 2 from a stage-1 checkpoint
-                run.stage1_done = True
-                reason = (
-                    "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
-                )
+        at_switch = run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps)  # --stage1-steps 0, stage1.pt
+        if run.stage == 1 and not at_switch:
+            reason = run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save)
             if args.stage2_steps > 0:
-                stage1_rb, rb = (rb if args.stage2_carry_transitions else None), None  # no carry: freed before stage 2's
-                rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
-                del stage1_rb  # stage 2 holds one buffer
-                if at_switch and run.global_step > 0:
-                    run_evaluation(args, learner, eval_envs, run, log, stage1=False)  # the transformer at the switch
+                save("stage1")
+        elif at_switch:
+            reason = "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
+        if run.stage == 1 and args.stage2_steps > 0:
+            stage1_rb, rb = (rb if args.stage2_carry_transitions else None), None  # no carry: freed before stage 2's
+            rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
+            del stage1_rb  # stage 2 holds one buffer
+            if at_switch and run.global_step > 0:
+                run_evaluation(args, learner, eval_envs, run, log, stage1=False)  # the transformer at the switch
         if run.stage == 2:
             run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save)
         else:
@@ -1107,18 +1103,13 @@ def env_family(env_id: str) -> str:  # shared
     """'maniskill' for ManiSkill ids, 'gymnasium' for everything gymnasium can make."""
     if ":" in env_id or (env_id in gym.registry and "mani_skill" not in sys.modules):
         return "gymnasium"
-    try:
-        with warnings.catch_warnings():  # SAPIEN's fallback to its own Vulkan loader is harmless here
-            warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
-            import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
-            from mani_skill.utils.registration import REGISTERED_ENVS
-    except ImportError:
-        REGISTERED_ENVS = {}
-    if env_id in REGISTERED_ENVS:
-        return "maniskill"
-    if env_id in gym.registry:
-        return "gymnasium"
-    raise UsageError(f"unknown env id '{env_id}'" + ("" if REGISTERED_ENVS else " (ManiSkill is not installed)"))
+    with contextlib.suppress(ImportError), warnings.catch_warnings():  # SAPIEN's own Vulkan loader is a fine fallback
+        warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
+        import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
+    registered = getattr(sys.modules.get("mani_skill.utils.registration"), "REGISTERED_ENVS", {})
+    if env_id in registered or env_id in gym.registry:
+        return "maniskill" if env_id in registered else "gymnasium"
+    raise UsageError(f"unknown env id '{env_id}'" + ("" if registered else " (ManiSkill is not installed)"))
 
 
 def family_defaults(family: str, cuda: bool) -> dict:  # shared
@@ -1520,31 +1511,27 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
         SIGNALLED.append(signal.Signals(signum).name)
         print(f"{SIGNALLED[0]}: saving at the next safe point (send it again to stop without saving)", file=sys.stderr)
 
-    def stop(message: str, code: int):
-        print(message, file=sys.stderr)
-        sys.exit(code)
-
     SIGNALLED.clear()
     previous = {sig: signal.signal(sig, handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-    kept = f"(earlier checkpoints under {run_dir}/checkpoints stay valid)"
+    kept, stop = f"(earlier checkpoints under {run_dir}/checkpoints stay valid)", None
     try:
         try:
             yield
         except Interrupted as e:
             path = save("latest")
-            stop(
-                f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}",
-                130 if str(e) == "SIGINT" else 143,
-            )
+            stop = f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", 130 if str(e) == "SIGINT" else 143  # fmt: skip
     except KeyboardInterrupt:
-        stop(f"stopped at step {run.global_step} without saving {kept}", 130)
+        stop = f"stopped at step {run.global_step} without saving {kept}", 130
     except NonFiniteLoss as e:
-        stop(f"error: non-finite {e} by step {run.global_step}; stopping without saving the poisoned state {kept}", 1)
+        stop = f"error: non-finite {e} by step {run.global_step}; stopping without saving the poisoned state {kept}", 1
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         for thing in closing:
             thing.close()
+    if stop:
+        print(stop[0], file=sys.stderr)
+        sys.exit(stop[1])
 
 
 def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:  # shared
@@ -1552,8 +1539,7 @@ def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoin
     writes nothing but the videos asked for."""
     run = RunState(**checkpoint["run"])
     print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
-    eval_envs = make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)
-    try:
+    with contextlib.closing(make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)) as eval_envs:
         learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
         if run.stage == 2:
             learner.hand_over(args.stage2_actor_lr)
@@ -1563,11 +1549,8 @@ def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoin
             episodes = evaluate(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
             r = np.array([e["return"] for e in episodes])
             line = f"{name}: return mean {r.mean():.2f} std {r.std():.2f} min {r.min():.2f} max {r.max():.2f} over {len(r)} episodes"
-            for k in ("success_once", "success_at_end") if "success_once" in episodes[0] else ():
-                line += f"; {k} {np.mean([e[k] for e in episodes]):.2f}"
+            line += "".join(f"; {k} {np.mean([e[k] for e in episodes]):.2f}" for k in ("success_once", "success_at_end") if k in episodes[0])  # fmt: skip
             print(line + (f"; video {video}" if video else ""), flush=True)
-    finally:
-        eval_envs.close()
 
 
 if __name__ == "__main__":

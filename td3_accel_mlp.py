@@ -332,9 +332,10 @@ class TransformerActor(nn.Module):  # shared
 
 
 @torch.no_grad()
-def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:  # shared
-    """theta' <- tau * theta + (1 - tau) * theta' for all tensors in one fused foreach kernel."""
-    torch._foreach_lerp_(target, online, tau)
+def soft_update(learner: Learner, names: tuple[str, ...], tau: float) -> None:  # shared
+    """theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets, in one fused foreach kernel."""
+    online = [p for name in names for p in getattr(learner, name).parameters()]
+    torch._foreach_lerp_([p for name in names for p in getattr(learner, f"{name}_target").parameters()], online, tau)
 
 
 def adam(params, lr: float) -> torch.optim.Adam:  # shared
@@ -359,15 +360,8 @@ class Learner:
         for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
             getattr(self, f"{name}_target").load_state_dict(getattr(self, name).state_dict())
             getattr(self, f"{name}_target").requires_grad_(False)
-        # Parameter lists of the foreach soft updates; stage 1 moves the critics and the actor in one call.
-        self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]
-        self.critic_target_params = [*self.qf1_target.parameters(), *self.qf2_target.parameters()]
-        self.stage1_params = self.critic_params + list(self.actor.parameters())
-        self.stage1_target_params = self.critic_target_params + list(self.actor_target.parameters())
-        self.transformer_params = list(self.transformer.parameters())
-        self.transformer_target_params = list(self.transformer_target.parameters())
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
-        self.q_optimizer = adam(self.critic_params, args.learning_rate)
+        self.q_optimizer = adam([*self.qf1.parameters(), *self.qf2.parameters()], args.learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         self.monitor = LossMonitor(LOSS_NAMES, device)
@@ -378,7 +372,6 @@ class Learner:
         """Alg. 2, line 1: keep the critics, their targets and Adam state; drop pi_phi. The transformer gets a fresh
         Adam: BC and policy gradients differ in scale."""
         self.actor = self.actor_target = self.actor_optimizer = self.ascent_optimizer = None
-        self.stage1_params = self.stage1_target_params = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     def policies(self, stage1: bool, bc_steps: int) -> dict[str, Callable]:
@@ -568,11 +561,11 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free action.
             bc_loss = F.mse_loss(transformer(w), y)
             losses.append(gradient_step(learner, "bc_loss", bc_loss, learner.transformer_optimizer))
-            soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5
+            soft_update(learner, ("transformer",), args.tau)  # Alg. 3, line 5
             if args.ascent:  # Alg. 4, lines 2-5: ascend Q1(o_t, pi_theta(w)) on the same minibatch
                 ascent_loss = -learner.qf1(w[:, -1], transformer(w)).mean()
                 ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
-                soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)
+                soft_update(learner, ("transformer",), args.tau)
     transformer.eval()
     trajectories.clear()  # Alg. 1, line 15: T holds only fresh data
     stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
@@ -709,7 +702,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
                 latest.update(td3_critic_update(learner, batch, learner.actor_target, batch.next_obs, args))
                 if run.update_count % args.policy_frequency == 0:
                     latest.update(td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs))
-                    soft_update(learner.stage1_target_params, learner.stage1_params, args.tau)
+                    soft_update(learner, ("qf1", "qf2", "actor"), args.tau)
 
         # Alg. 1, lines 14-16: a behaviour-cloning round on T (Alg. 3), then T is cleared.
         if args.bc_epochs > 0 and crossed(step - N, step, args.bc_frequency) and trajectories.size > 0:
@@ -782,8 +775,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
                     transformer.train()  # dropout in updates only
                     latest.update(td3_actor_update(learner, transformer, optimizer, batch, batch.windows))
                     transformer.eval()
-                    soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)
-                    soft_update(learner.critic_target_params, learner.critic_params, args.tau)
+                    soft_update(learner, ("transformer", "qf1", "qf2"), args.tau)
         log.losses(latest, step, run.stage)
 
         # Evaluation: dense right after the switch, where the hand-over dip happens.
@@ -832,23 +824,19 @@ def train(argv: list[str]) -> None:  # shared
         return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, derived)
 
     with stopping_safely(save, run, run_dir, [log.writer, envs, eval_envs]):
-        if run.stage == 1:
-            at_switch = run.stage1_done or run.global_step >= args.stage1_steps  # --stage1-steps 0, or a stage1.pt
-            if not at_switch:
-                reason = run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save)
-                if args.stage2_steps > 0:
-                    save("stage1")
-            else:  # --stage1-steps 0, or stage 2 from a stage-1 checkpoint
-                run.stage1_done = True
-                reason = (
-                    "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
-                )
+        at_switch = run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps)  # --stage1-steps 0, stage1.pt
+        if run.stage == 1 and not at_switch:
+            reason = run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save)
             if args.stage2_steps > 0:
-                stage1_rb, rb = (rb if args.stage2_carry_transitions else None), None  # no carry: freed before stage 2's
-                rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
-                del stage1_rb  # stage 2 holds one buffer
-                if at_switch and run.global_step > 0:
-                    run_evaluation(args, learner, eval_envs, run, log, stage1=False)  # the transformer at the switch
+                save("stage1")
+        elif at_switch:
+            reason = "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
+        if run.stage == 1 and args.stage2_steps > 0:
+            stage1_rb, rb = (rb if args.stage2_carry_transitions else None), None  # no carry: freed before stage 2's
+            rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
+            del stage1_rb  # stage 2 holds one buffer
+            if at_switch and run.global_step > 0:
+                run_evaluation(args, learner, eval_envs, run, log, stage1=False)  # the transformer at the switch
         if run.stage == 2:
             run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save)
         else:
@@ -982,18 +970,13 @@ def env_family(env_id: str) -> str:  # shared
     """'maniskill' for ManiSkill ids, 'gymnasium' for everything gymnasium can make."""
     if ":" in env_id or (env_id in gym.registry and "mani_skill" not in sys.modules):
         return "gymnasium"
-    try:
-        with warnings.catch_warnings():  # SAPIEN's fallback to its own Vulkan loader is harmless here
-            warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
-            import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
-            from mani_skill.utils.registration import REGISTERED_ENVS
-    except ImportError:
-        REGISTERED_ENVS = {}
-    if env_id in REGISTERED_ENVS:
-        return "maniskill"
-    if env_id in gym.registry:
-        return "gymnasium"
-    raise UsageError(f"unknown env id '{env_id}'" + ("" if REGISTERED_ENVS else " (ManiSkill is not installed)"))
+    with contextlib.suppress(ImportError), warnings.catch_warnings():  # SAPIEN's own Vulkan loader is a fine fallback
+        warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
+        import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
+    registered = getattr(sys.modules.get("mani_skill.utils.registration"), "REGISTERED_ENVS", {})
+    if env_id in registered or env_id in gym.registry:
+        return "maniskill" if env_id in registered else "gymnasium"
+    raise UsageError(f"unknown env id '{env_id}'" + ("" if registered else " (ManiSkill is not installed)"))
 
 
 def family_defaults(family: str, cuda: bool) -> dict:  # shared
@@ -1278,31 +1261,27 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
         SIGNALLED.append(signal.Signals(signum).name)
         print(f"{SIGNALLED[0]}: saving at the next safe point (send it again to stop without saving)", file=sys.stderr)
 
-    def stop(message: str, code: int):
-        print(message, file=sys.stderr)
-        sys.exit(code)
-
     SIGNALLED.clear()
     previous = {sig: signal.signal(sig, handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-    kept = f"(earlier checkpoints under {run_dir}/checkpoints stay valid)"
+    kept, stop = f"(earlier checkpoints under {run_dir}/checkpoints stay valid)", None
     try:
         try:
             yield
         except Interrupted as e:
             path = save("latest")
-            stop(
-                f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}",
-                130 if str(e) == "SIGINT" else 143,
-            )
+            stop = f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", 130 if str(e) == "SIGINT" else 143  # fmt: skip
     except KeyboardInterrupt:
-        stop(f"stopped at step {run.global_step} without saving {kept}", 130)
+        stop = f"stopped at step {run.global_step} without saving {kept}", 130
     except NonFiniteLoss as e:
-        stop(f"error: non-finite {e} by step {run.global_step}; stopping without saving the poisoned state {kept}", 1)
+        stop = f"error: non-finite {e} by step {run.global_step}; stopping without saving the poisoned state {kept}", 1
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         for thing in closing:
             thing.close()
+    if stop:
+        print(stop[0], file=sys.stderr)
+        sys.exit(stop[1])
 
 
 def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:  # shared
@@ -1310,8 +1289,7 @@ def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoin
     writes nothing but the videos asked for."""
     run = RunState(**checkpoint["run"])
     print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
-    eval_envs = make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)
-    try:
+    with contextlib.closing(make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)) as eval_envs:
         learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
         if run.stage == 2:
             learner.hand_over(args.stage2_actor_lr)
@@ -1321,11 +1299,8 @@ def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoin
             episodes = evaluate(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
             r = np.array([e["return"] for e in episodes])
             line = f"{name}: return mean {r.mean():.2f} std {r.std():.2f} min {r.min():.2f} max {r.max():.2f} over {len(r)} episodes"
-            for k in ("success_once", "success_at_end") if "success_once" in episodes[0] else ():
-                line += f"; {k} {np.mean([e[k] for e in episodes]):.2f}"
+            line += "".join(f"; {k} {np.mean([e[k] for e in episodes]):.2f}" for k in ("success_once", "success_at_end") if k in episodes[0])  # fmt: skip
             print(line + (f"; video {video}" if video else ""), flush=True)
-    finally:
-        eval_envs.close()
 
 
 if __name__ == "__main__":

@@ -93,6 +93,12 @@ RGB_COVERED_ELSEWHERE = {
 CRITIC_PARTS = ("qf1", "qf2", "qf1_target", "qf2_target", "q_optimizer")
 
 
+def soft_update_parameters(learner, names):
+    """The target and online parameters that soft_update(learner, names, tau) must move, listed here independently."""
+    target = [p for n in names for p in getattr(learner, f"{n}_target").parameters()]
+    return target, [p for n in names for p in getattr(learner, n).parameters()]
+
+
 def td3_soft_updates(stage1, final):
     """TD3: critics and accelerator actor together with every delayed actor update of stage 1; in stage 2 the
     critics with every delayed update; the target transformer after every BC step and every delayed stage-2
@@ -101,15 +107,15 @@ def td3_soft_updates(stage1, final):
     stage1_delayed = stage1["run"]["update_count"] // d
     stage2_delayed = final["run"]["update_count"] // d - stage1_delayed
     return {
-        "stage1_target_params": stage1_delayed,
-        "critic_target_params": stage2_delayed,
-        "transformer_target_params": stage1["run"]["bc_steps"] + stage2_delayed,
+        ("qf1", "qf2", "actor"): stage1_delayed,
+        ("transformer",): stage1["run"]["bc_steps"],
+        ("transformer", "qf1", "qf2"): stage2_delayed,
     }
 
 
 def sac_soft_updates(stage1, final):
     """SAC: no target actors; the critic targets after every gradient step of both stages."""
-    return {"critic_target_params": final["run"]["update_count"]}
+    return {("qf1", "qf2"): final["run"]["update_count"]}
 
 
 # Every script of the project, with what its tiny end-to-end runs need: `gym_env` is a fast gymnasium env
@@ -120,7 +126,7 @@ def sac_soft_updates(stage1, final):
 #   label_dim(act_dim)     width of T's labels (TD3: the action; SAC: pre-tanh mean and log-std)
 #   bc_target_updates      whether each BC step soft-updates a target transformer (SAC has no target actor)
 #   kept_at_switch         learner parts that carry into stage 2 bit for bit
-#   soft_update_counts     (stage1.pt, final.pt) -> soft updates expected per target list of the Learner
+#   soft_update_counts     (stage1.pt, final.pt) -> soft updates expected per tuple of networks updated together
 #   resume_lr_flags        (flag, value, optimizers it sets): every stage-1 optimizer, each rate a flag
 #   maniskill_defaults     args a ManiSkill run on CPU gets from the env-family defaults
 #   bc_labels(learner, w)  the noise-free label that stage 1 pushes into T for windows w [N, C, obs_dim]
@@ -392,12 +398,12 @@ def mujoco_run(request, tmp_path_factory):
         Capture(mp, module, "run_stage1", lambda s: learners.append(s.learner))
         original = module.soft_update
 
-        def checked_soft_update(target, online, tau):
+        def checked_soft_update(learner, names, tau):
+            target, online = soft_update_parameters(learner, names)
             expected = [t + tau * (o - t) for t, o in zip(target, online)]
-            original(target, online, tau)
+            original(learner, names, tau)
             exact = all(torch.allclose(t, e, rtol=0, atol=1e-6) for t, e in zip(target, expected))
-            names = [n for n, v in vars(learners[0]).items() if v is target]
-            soft_updates.append((names[0] if names else "?", exact))
+            soft_updates.append((tuple(names), exact))
 
         mp.setattr(module, "soft_update", checked_soft_update)
         argv = ["--env-id", spec["mujoco_env"], "--stage1-steps", "400", "--stage2-steps", "200", *spec["tiny"]]

@@ -5,7 +5,7 @@ and the ring's wrap, the true final observation, T and the BC round, and what a 
 import pytest
 import torch
 
-from tests.conftest import Capture, gym_vec_env, load_checkpoint_file, run_script, scalars, steps_of
+from tests.conftest import Capture, gym_vec_env, load_checkpoint_file, run_script, scalars, soft_update_parameters, steps_of
 from tests.helpers import check_counter_windows, check_windows, fill_buffer, tiny_args
 
 
@@ -115,10 +115,11 @@ def test_bc_round_trains_transformer_updates_target_per_step_and_clears_T(script
     target_updates = []
     original = script.soft_update
 
-    def checked_soft_update(target, online, tau):
+    def checked_soft_update(learner, names, tau):
+        target, online = soft_update_parameters(learner, names)
         expected = [t + tau * (o - t) for t, o in zip(target, online)]
-        original(target, online, tau)
-        if target is getattr(learner, "transformer_target_params", None):
+        original(learner, names, tau)
+        if tuple(names) == ("transformer",):
             assert tau == args.tau
             for t, e in zip(target, expected):
                 torch.testing.assert_close(t, e, rtol=0, atol=1e-6)

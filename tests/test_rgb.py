@@ -31,6 +31,7 @@ from tests.conftest import (
     load_checkpoint_file,
     run_script,
     scalars,
+    soft_update_parameters,
     steps_of,
 )
 
@@ -540,12 +541,12 @@ def rgb_run(tmp_path_factory):
         stage2_entry = Capture(mp, rgb, "run_stage2", learner_snapshot)
         original_soft_update = rgb.soft_update
 
-        def checked_soft_update(target, online, tau):
+        def checked_soft_update(learner, names, tau):
+            target, online = soft_update_parameters(learner, names)
             expected = [t + tau * (o - t) for t, o in zip(target, online)]
-            original_soft_update(target, online, tau)
+            original_soft_update(learner, names, tau)
             exact = all(torch.allclose(t, e, rtol=0, atol=1e-6) for t, e in zip(target, expected))
-            names = [n for n, v in vars(sessions[0].learner).items() if v is target]
-            soft_updates.append((names[0] if names else "?", tau, exact))
+            soft_updates.append((tuple(names), tau, exact))
 
         mp.setattr(rgb, "soft_update", checked_soft_update)
         original_add = rgb.TrajectoryBuffer.add
@@ -714,7 +715,7 @@ def test_every_critic_target_moves_by_tau_per_update_in_the_rgb_run(maniskill_ok
     assert 0 < stage1["run"]["update_count"] < final["run"]["update_count"]  # updates in both stages
     assert all(exact for *_, exact in updates), "a soft update did not move its target by exactly tau"
     assert {tau for _, tau, _ in updates} == {final["args"]["tau"]} == {0.005}  # ManiSkill's default
-    assert [name for name, *_ in updates] == ["critic_target_params"] * final["run"]["update_count"]
+    assert [name for name, *_ in updates] == [("qf1", "qf2")] * final["run"]["update_count"]
 
 
 def test_maniskill_episode_ends_are_time_limits_stored_as_not_terminated(maniskill_ok, rgb_run):

@@ -134,9 +134,9 @@ MUTATIONS = [
     Mutation(
         "M4",
         "BC target soft-updated once per round instead of per step",
-        old="            soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
+        old='            soft_update(learner, ("transformer",), args.tau)  # Alg. 3, line 5\n',
         new="            if _ == args.bc_epochs - 1 and start + args.bc_batch_size >= trajectories.size:  # the last step\n"
-        "                soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
+        '                soft_update(learner, ("transformer",), args.tau)\n',
         tests=(
             BUFFERS + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
             HANDOVER + "test_every_target_network_moves_by_tau_per_update",
@@ -164,10 +164,10 @@ MUTATIONS = [
         "M7",
         "TD3 target networks never soft-updated in either stage",
         old=(
-            "soft_update(learner.stage1_target_params, learner.stage1_params, args.tau)",
-            "soft_update(learner.critic_target_params, learner.critic_params, args.tau)",
+            'soft_update(learner, ("qf1", "qf2", "actor"), args.tau)',
+            'soft_update(learner, ("transformer", "qf1", "qf2"), args.tau)',
         ),
-        new=("pass", "pass"),
+        new=("pass", 'soft_update(learner, ("transformer",), args.tau)'),
         tests=(HANDOVER + "test_every_target_network_moves_by_tau_per_update",),
         scripts=TD3_ONLY,
     ),
@@ -241,7 +241,7 @@ MUTATIONS = [
     Mutation(
         "M16",
         "BC target never soft-updated",
-        old="            soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
+        old='            soft_update(learner, ("transformer",), args.tau)  # Alg. 3, line 5\n',
         new="",
         tests=(
             BUFFERS + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",
@@ -307,8 +307,8 @@ MUTATIONS = [
         "M23",
         "transformer acts in train mode (dropout on) in stage 2",
         old="                    transformer.eval()\n"
-        "                    soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
-        new="                    soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
+        '                    soft_update(learner, ("transformer", "qf1", "qf2"), args.tau)\n',
+        new='                    soft_update(learner, ("transformer", "qf1", "qf2"), args.tau)\n',
         tests=(BUFFERS + "test_acting_labels_modes_and_noise",),
         scripts=TD3_ONLY,
     ),
@@ -395,14 +395,8 @@ MUTATIONS = [
         "M32",
         "SAC critic targets never soft-updated in either stage",
         old=(
-            (
-                "batch, batch.obs))\n"
-                "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n"
-            ),
-            (
-                "                    transformer.eval()\n"
-                "                soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n"
-            ),
+            ('batch, batch.obs))\n                soft_update(learner, ("qf1", "qf2"), args.tau)\n'),
+            ('                    transformer.eval()\n                soft_update(learner, ("qf1", "qf2"), args.tau)\n'),
         ),
         new=("batch, batch.obs))\n", "                    transformer.eval()\n"),
         tests=(HANDOVER + "test_every_target_network_moves_by_tau_per_update",),
@@ -985,7 +979,7 @@ MUTATIONS = [
     Mutation(
         "M100",
         "BC target transformer moved by 1 - tau",
-        old="soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
+        old='soft_update(learner, ("transformer",), args.tau)  # Alg. 3, line 5\n',
         new="soft_update(learner.transformer_target_params, learner.transformer_params, 1 - args.tau)  # Alg. 3, line 5\n",
         tests=(
             TD3_UPDATES + "test_bc_step_moves_the_target_transformer_by_tau",
@@ -996,7 +990,7 @@ MUTATIONS = [
     Mutation(
         "M101",
         "BC step does not update the target transformer",
-        old="soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)  # Alg. 3, line 5\n",
+        old='soft_update(learner, ("transformer",), args.tau)  # Alg. 3, line 5\n',
         new="pass  # Alg. 3, line 5\n",
         tests=(
             TD3_UPDATES + "test_bc_step_moves_the_target_transformer_by_tau",
@@ -1037,7 +1031,7 @@ MUTATIONS = [
     Mutation(
         "M105",
         "no soft update of the target transformer after the ascent step",
-        old="learner.ascent_optimizer))\n                soft_update(learner.transformer_target_params, learner.transformer_params, args.tau)\n",
+        old='learner.ascent_optimizer))\n                soft_update(learner, ("transformer",), args.tau)\n',
         new="learner.ascent_optimizer))\n",
         tests=(
             TD3_UPDATES + "test_bc_step_moves_the_target_transformer_by_tau",
@@ -1490,15 +1484,15 @@ MUTATIONS = [
     Mutation(
         "M159",
         "RGB soft updates move the critic targets by 2 tau",
-        old="    torch._foreach_lerp_(target, online, tau)",
-        new="    torch._foreach_lerp_(target, online, 2 * tau)",
+        old="online, tau)\n",
+        new="online, 2 * tau)\n",
         tests=(RGB + "test_every_critic_target_moves_by_tau_per_update_in_the_rgb_run",),
         scripts=RGB_ONLY,
     ),
     Mutation(
         "M160",
         "RGB stage 2 never soft-updates the critic targets",
-        old="        transformer.eval()\n    soft_update(learner.critic_target_params, learner.critic_params, args.tau)\n",
+        old='        transformer.eval()\n    soft_update(learner, ("qf1", "qf2"), args.tau)\n',
         new="        transformer.eval()\n",
         tests=(RGB + "test_every_critic_target_moves_by_tau_per_update_in_the_rgb_run",),
         scripts=RGB_ONLY,
