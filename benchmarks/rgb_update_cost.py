@@ -83,7 +83,7 @@ def main():
         transformer.train()
         rgb.sac_actor_update(learner, transformer, learner.transformer_optimizer, encoded, batch.windows)
         transformer.eval()
-        rgb.soft_update(learner.critic_target_params, learner.critic_params, args.tau)  # as stage2_update does
+        rgb.soft_update(learner, ("qf1", "qf2"), args.tau)  # as stage2_update does
 
     def stage2_now():  # the script's own stage-2 update, as run_stage2 calls it
         rgb.stage2_update(learner, batch, args, actor_step=True)
