@@ -4,10 +4,12 @@ For each configuration (run directory name without seed and time): the policy th
 transformer where a stage 2 ran, else the accelerator), its final evaluation per seed with mean and std; the env
 steps and wall time (pieces of a resumed run added up, as plot.py --x wall) at which each seed's curve first
 reaches a threshold; and, for two-stage runs, the hand-over dip: the lowest transformer eval within the first
-`--dip-window` stage-2 steps as a share of the eval at the switch (the last transformer eval of stage 1). The
-threshold reached is the delivered policy's: the transformer's curve where a stage 2 ran (its stage-1 evals count).
+`--dip-window` stage-2 steps as a share of the eval at the switch (the last transformer eval of stage 1), or, where
+that eval is not positive (Pendulum's returns), as the difference from it. The threshold reached is the delivered policy's:
+the transformer's curve where a stage 2 ran (its stage-1 evals count).
 
     python benchmarks/summarize.py runs/*/ --reference mlp_only --share 0.9
+    python benchmarks/summarize.py runs/*/ --threshold -400    # a fixed level, for returns that can be negative
 """
 
 import argparse
@@ -39,6 +41,7 @@ def main() -> int:
     parser.add_argument("--metric", default="return", choices=["return", "success"])
     parser.add_argument("--reference", help="configuration whose final mean sets the threshold (e.g. mlp_only)")
     parser.add_argument("--share", type=float, default=0.9, help="threshold as a share of the reference's final mean")
+    parser.add_argument("--threshold", type=float, help="a fixed threshold instead of --reference and --share")
     parser.add_argument("--dip-window", type=int, default=10_000)
     options = parser.parse_args()
     for env, configs in load(options.runs).items():
@@ -61,12 +64,17 @@ def main() -> int:
                 if len(before) and len(after):
                     low = after.min()
                     at = int(steps[(steps > switch) & (steps <= switch + options.dip_window)][after.argmin()])
+                    dip = f"{low / before[-1]:.0%} of" if before[-1] > 0 else f"{low - before[-1]:+.0f} from"
                     print(f"  seed {seed}: switch at {switch}, eval {before[-1]:.0f}; lowest in the next "
-                          f"{options.dip_window} steps {low:.0f} at {at} ({low / before[-1]:.0%} of the switch eval)")  # fmt: skip
+                          f"{options.dip_window} steps {low:.0f} at {at} ({dip} the switch eval)")  # fmt: skip
         reference = next((c for c in finals if c.split("__")[-1] == options.reference), None)
-        if reference is not None:
-            threshold = options.share * finals[reference].mean()
-            print(f"threshold: {options.share:.0%} of {reference}'s final mean = {threshold:.0f}")
+        if reference is not None or options.threshold is not None:
+            if options.threshold is not None:
+                threshold = options.threshold
+                print(f"threshold: {threshold:.0f} (--threshold)")
+            else:
+                threshold = options.share * finals[reference].mean()
+                print(f"threshold: {options.share:.0%} of {reference}'s final mean = {threshold:.0f}")
             for config, seeds in configs.items():
                 for seed, s in seeds.items():
                     policy = final_policy(s)  # the policy the run delivers: the transformer where a stage 2 ran

@@ -262,3 +262,23 @@ def test_plots_two_real_tiny_runs(tmp_path, monkeypatch):
         assert lines[label].get_xdata().tolist() == [s for s, _ in logged[0][tag]]
         assert lines[label].get_ydata().tolist() == pytest.approx(values.mean(axis=0).tolist())
     assert list(lines["td3_accel_mlp: switch"].get_xdata()) == [300, 300]
+
+
+def test_summarize_reports_finals_dips_and_first_reach(pendulum, monkeypatch, capsys):
+    from benchmarks import summarize
+
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(pendulum), "--threshold", "-500"])
+    assert summarize.main() == 0
+    out = capsys.readouterr().out
+    # Seed 1's resumed piece replaces the switch eval (-999 -> -600); finals -200 and -300.
+    assert "Pendulum-v1__td3_accel_mlp (transformer, 2 seeds): final -250 +- 50" in out
+    assert "seed 1: switch at 300, eval -600; lowest in the next 10000 steps -400 at 400 (+200 from the switch eval)" in out
+    assert "seed 2: switch at 300, eval -800; lowest in the next 10000 steps -500 at 400 (+300 from the switch eval)" in out
+    assert "td3_accel_mlp seed 2: first transformer eval at or above it: step 400" in out
+    assert "scratch seed 1: first transformer eval at or above it: never" in out
+    positive = pendulum.parent / "positive"
+    write_run(positive, "Hopper-v4__accel__1__1700000000",
+              {"charts/bc_steps": [(100, 8.0, 60)], "charts/switch_step": [(300, 300.0, 180)], TR: evals([100, 200, 400, 300, 500])})  # fmt: skip
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(positive)])
+    assert summarize.main() == 0
+    assert "eval 400; lowest in the next 10000 steps 300 at 400 (75% of the switch eval)" in capsys.readouterr().out
