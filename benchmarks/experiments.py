@@ -93,6 +93,15 @@ def experiments() -> dict[str, list[Run]]:
                   ("memoryless_lstm", ["--stage1-steps", "20000", "--stage2-steps", "0", "--bc-epochs", "0", "--context-len", "1"]),
               ) for s in seeds(2)],
         ],
+        # 5b. The same with a stage 1 long enough for every seed's LSTM to learn first (it took 11-18k steps above).
+        "pendulum_pomdp_cpu_30k": [
+            *[Run(lstm, "Pendulum-v1", name, s, ["--obs-indices", "0,1", "--hidden-dim", "64", "--lstm-layers", "1", "--learning-starts", "1000", "--eval-frequency", "1000", "--checkpoint-frequency", "5000", *extra])
+              for name, extra in (
+                  ("lstm_only_30k", ["--stage1-steps", "30000", "--stage2-steps", "0", "--bc-epochs", "0"]),
+                  ("accel_20k", ["--stage1-steps", "20000", "--stage2-steps", "10000"]),
+                  ("memoryless_lstm_30k", ["--stage1-steps", "30000", "--stage2-steps", "0", "--bc-epochs", "0", "--context-len", "1"]),
+              ) for s in seeds(3)],
+        ],
         # The paper's own LSTM setting (TD3 + LSTM table: 2 layers of 256, C 5), for a GPU machine.
         "halfcheetah_pomdp_paper": [
             *[Run(lstm, hc, "accel", s, ["--stage1-steps", "300000", "--stage2-steps", "200000"]) for s in seeds(3)],
