@@ -1117,10 +1117,10 @@ def family_defaults(family: str, cuda: bool) -> dict:  # shared
 
 
 def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before=()):  # shared
-    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. A default computed
-    from another field (the carry from the stage-2 buffer, gymnasium's eval envs from the episodes) is computed again
-    at a resume unless it was given, now or when the run began (derived_before), so `--stage2-buffer-size` at a resume
-    also resizes the carry. Returns the args, the env family and the fields derived this time."""
+    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. The carry's default
+    (half the stage-2 buffer) is computed again at a resume unless it was given, now or when the run began
+    (derived_before), so `--stage2-buffer-size` at a resume also resizes it. Returns the args, the env family and the
+    fields derived this time."""
     values = asdict(args)
     for name in LOCKED_FIELDS if checkpoint_args is not None else ():
         if name in values and name in given and values[name] != checkpoint_args[name]:
@@ -1130,11 +1130,8 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
     family = env_family(values["env_id"])
     if checkpoint_args is None:
         values.update({k: v for k, v in family_defaults(family, cuda).items() if k not in given})
-    derivable = ("stage2_carry_transitions", "num_eval_envs") if family == "gymnasium" else ("stage2_carry_transitions",)
-    derived = [n for n in derivable if n not in given and (checkpoint_args is None or n in derived_before)]
-    if "num_eval_envs" in derived:
-        values["num_eval_envs"] = values["eval_episodes"]
-    if "stage2_carry_transitions" in derived or values["stage2_carry_transitions"] is None:
+    derived = [n for n in ("stage2_carry_transitions",) if n not in given and (checkpoint_args is None or n in derived_before)]
+    if derived or values["stage2_carry_transitions"] is None:
         values["stage2_carry_transitions"] = values["stage2_buffer_size"] // 2
     validate(args := Args(**values))
     return args, family, derived

@@ -138,8 +138,7 @@ class Args:
     eval_episodes: int = 10
     """deterministic episodes per evaluation of each policy (ManiSkill on a GPU: 16)"""
     num_eval_envs: int = 10
-    """parallel evaluation envs, each runs its share of eval_episodes (gymnasium: eval_episodes; ManiSkill: 16 on a
-    GPU, 1 on a CPU)"""
+    """parallel evaluation envs, each runs its share of eval_episodes (ManiSkill: 16 on a GPU, 1 on a CPU)"""
     dense_eval_steps: int = 10_000
     """for this many env steps after the switch, evaluate every dense_eval_frequency steps (the hand-over dip)"""
     dense_eval_frequency: int = 1_000
@@ -175,7 +174,7 @@ class Args:
 
 
 # What an env family changes in Args where no flag is given (the paper's ManiSkill tables); ManiSkill on a CPU
-# simulates one env per instance. Gymnasium also takes num_eval_envs = eval_episodes (one env per episode).
+# simulates one env per instance.
 # fmt: off
 FAMILY_DEFAULTS = {
     "maniskill": dict(gamma=0.99, tau=0.005, batch_size=256, buffer_size=50_000, learning_starts=5_000, utd=0.5,
@@ -1029,10 +1028,10 @@ def family_defaults(family: str, cuda: bool) -> dict:  # shared
 
 
 def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before=()):  # shared
-    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. A default computed
-    from another field (the carry from the stage-2 buffer, gymnasium's eval envs from the episodes) is computed again
-    at a resume unless it was given, now or when the run began (derived_before), so `--stage2-buffer-size` at a resume
-    also resizes the carry. Returns the args, the env family and the fields derived this time."""
+    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. The carry's default
+    (half the stage-2 buffer) is computed again at a resume unless it was given, now or when the run began
+    (derived_before), so `--stage2-buffer-size` at a resume also resizes it. Returns the args, the env family and the
+    fields derived this time."""
     values = asdict(args)
     for name in LOCKED_FIELDS if checkpoint_args is not None else ():
         if name in values and name in given and values[name] != checkpoint_args[name]:
@@ -1042,11 +1041,8 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
     family = env_family(values["env_id"])
     if checkpoint_args is None:
         values.update({k: v for k, v in family_defaults(family, cuda).items() if k not in given})
-    derivable = ("stage2_carry_transitions", "num_eval_envs") if family == "gymnasium" else ("stage2_carry_transitions",)
-    derived = [n for n in derivable if n not in given and (checkpoint_args is None or n in derived_before)]
-    if "num_eval_envs" in derived:
-        values["num_eval_envs"] = values["eval_episodes"]
-    if "stage2_carry_transitions" in derived or values["stage2_carry_transitions"] is None:
+    derived = [n for n in ("stage2_carry_transitions",) if n not in given and (checkpoint_args is None or n in derived_before)]
+    if derived or values["stage2_carry_transitions"] is None:
         values["stage2_carry_transitions"] = values["stage2_buffer_size"] // 2
     validate(args := Args(**values))
     return args, family, derived

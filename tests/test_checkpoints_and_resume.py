@@ -334,17 +334,17 @@ def test_a_derived_default_is_derived_again_at_resume_unless_it_was_given(script
 
 
 def test_resolve_args_derives_again_only_what_the_run_derived(script):
-    saved = {**vars(script.Args(env_id="Pendulum-v1", eval_episodes=10, stage2_buffer_size=1000)), "num_eval_envs": 10}
+    saved = {**vars(script.Args(env_id="Pendulum-v1", stage2_buffer_size=1000)), "num_eval_envs": 3}
     saved["stage2_carry_transitions"] = 500
-    derived = ("stage2_carry_transitions", "num_eval_envs")
+    derived = ("stage2_carry_transitions",)
     if script.SCRIPT_NAME == "sac_accel_rgb":
         pytest.skip("ManiSkill ids only: tests/test_rgb.py")
     args, _, now = script.resolve_args(
         script.Args(eval_episodes=4, stage2_buffer_size=600), {"eval_episodes", "stage2_buffer_size"}, saved, False, derived
     )
-    assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (4, 300, list(derived))
+    assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (3, 300, list(derived))  # no field but the carry
     args, _, now = script.resolve_args(script.Args(stage2_buffer_size=600), {"stage2_buffer_size"}, saved, False, ())
-    assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (10, 500, [])  # given when the run began
+    assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (3, 500, [])  # given when the run began
 
 
 @pytest.mark.slow

@@ -635,8 +635,8 @@ MUTATIONS = [
     Mutation(
         "M63",
         "a derived default is frozen into the checkpoint (the carry keeps the first run's value)",
-        old="    derived = [n for n in derivable if n not in given and (checkpoint_args is None or n in derived_before)]\n",
-        new="    derived = [n for n in derivable if n not in given and checkpoint_args is None]\n",
+        old=" if n not in given and (checkpoint_args is None or n in derived_before)]\n",
+        new=" if n not in given and checkpoint_args is None]\n",
         tests=(
             RESUME + "test_resolve_args_derives_again_only_what_the_run_derived",
             RESUME + "test_a_derived_default_is_derived_again_at_resume_unless_it_was_given",
