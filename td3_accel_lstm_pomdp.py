@@ -432,9 +432,6 @@ class TrajectoryBuffer:  # shared
         self.windows[self.size : self.size + n], self.labels[self.size : self.size + n] = windows, labels
         self.size += n
 
-    def clear(self) -> None:
-        self.size = 0
-
 
 @dataclass
 class Batch:  # shared
@@ -578,7 +575,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
                 ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
                 soft_update(learner, ("transformer",), args.tau)
     transformer.eval()
-    trajectories.clear()  # Alg. 1, line 15: T holds only fresh data
+    trajectories.size = 0  # Alg. 1, line 15: cleared, T holds only fresh data
     stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
     return stats | ({"ascent_loss": torch.stack(ascent_losses).mean()} if ascent_losses else {})
 

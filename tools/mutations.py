@@ -225,7 +225,7 @@ MUTATIONS = [
     Mutation(
         "M14",
         "T not cleared after a BC round",
-        old="\n    trajectories.clear()",
+        old="\n    trajectories.size = 0",
         new="\n    pass",
         tests=(BUFFERS + "test_bc_round_trains_transformer_updates_target_per_step_and_clears_T",),
     ),
