@@ -253,9 +253,6 @@ class VecEnv:  # shared
 
 
 def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: Callable = lambda env: env):  # shared
-    if render and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-        os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo videos without a display: Mesa's EGL renders on the CPU
-
     def thunk():  # render_mode only when recording: many custom envs do not take the keyword at all
         return wrap(gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id))
 
@@ -1054,6 +1051,9 @@ def start(argv: list[str]):  # shared
     while os.path.exists(f"{base}{stamp}"):  # a run started in the same second as an earlier one gets its own directory
         stamp += 1
     run_dir = f"{base}{stamp}"
+    if args.capture_video and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+        os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo videos without a display: Mesa's EGL renders on the CPU
+    show_mujoco_warnings_once()
     if not args.evaluate:
         print(f"{SCRIPT_NAME}: {args.env_id} ({family}) on {device}; run dir {run_dir}", flush=True)
         filled = {k: v for k, v in family_defaults(family, cuda).items() if k not in given}
@@ -1077,6 +1077,15 @@ def plan_line(args: Args) -> str:  # shared
     return (f"stage 1: {stage1}; stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr "
             f"{stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, learning starts {args.stage2_learning_starts}"
             + (f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if carry else ""))  # fmt: skip
+
+
+def show_mujoco_warnings_once() -> None:  # shared
+    """MuJoCo prints each model warning for every env it builds, to stdout and MUJOCO_LOG.TXT: once, to stderr."""
+    seen = set()
+    with contextlib.suppress(ImportError):
+        import mujoco
+
+        mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
 
 
 @contextlib.contextmanager
