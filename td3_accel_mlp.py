@@ -970,8 +970,10 @@ def env_family(env_id: str) -> str:  # shared
         warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
         import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
     registered = getattr(sys.modules.get("mani_skill.utils.registration"), "REGISTERED_ENVS", {})
-    if env_id in registered or env_id in gym.registry:
-        return "maniskill" if env_id in registered else "gymnasium"
+    if env_id in registered:
+        return "maniskill"
+    if env_id in gym.registry:
+        return "gymnasium"
     raise UsageError(f"unknown env id '{env_id}'" + ("" if registered else " (ManiSkill is not installed)"))
 
 
@@ -993,9 +995,10 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
     family = env_family(values["env_id"])
     if checkpoint_args is None:
         values.update({k: v for k, v in family_defaults(family, cuda).items() if k not in given})
-    derived = [n for n in ("stage2_carry_transitions",) if n not in given and (checkpoint_args is None or n in derived_before)]
-    if derived or values["stage2_carry_transitions"] is None:
-        values["stage2_carry_transitions"] = values["stage2_buffer_size"] // 2
+    carry = "stage2_carry_transitions"
+    derived = [carry] if carry not in given and (checkpoint_args is None or carry in derived_before) else []
+    if derived or values[carry] is None:
+        values[carry] = values["stage2_buffer_size"] // 2
     validate(args := Args(**values))
     return args, family, derived
 
@@ -1254,27 +1257,29 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
         SIGNALLED.append(signal.Signals(signum).name)
         print(f"{SIGNALLED[0]}: saving at the next safe point (send it again to stop without saving)", file=sys.stderr)
 
+    def stop(message: str, code: int):
+        print(message, file=sys.stderr)
+        sys.exit(code)
+
     SIGNALLED.clear()
     previous = {sig: signal.signal(sig, handle) for sig in (signal.SIGINT, signal.SIGTERM)}
-    kept, stop = f"(earlier checkpoints under {run_dir}/checkpoints stay valid)", None
+    kept = f"(earlier checkpoints under {run_dir}/checkpoints stay valid)"
     try:
         try:
             yield
         except Interrupted as e:
             path = save("latest")
-            stop = f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", 130 if str(e) == "SIGINT" else 143  # fmt: skip
+            code = 130 if str(e) == "SIGINT" else 143
+            stop(f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", code)
     except KeyboardInterrupt:
-        stop = f"stopped at step {run.global_step} without saving {kept}", 130
+        stop(f"stopped at step {run.global_step} without saving {kept}", 130)
     except NonFiniteLoss as e:
-        stop = f"error: non-finite {e} by step {run.global_step}; stopping without saving the poisoned state {kept}", 1
+        stop(f"error: non-finite {e} by step {run.global_step}; stopping without saving the poisoned state {kept}", 1)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         for thing in closing:
             thing.close()
-    if stop:
-        print(stop[0], file=sys.stderr)
-        sys.exit(stop[1])
 
 
 def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:  # shared

@@ -585,8 +585,8 @@ MUTATIONS = [
     Mutation(
         "M58",
         "the default carries nothing",
-        old='        values["stage2_carry_transitions"] = values["stage2_buffer_size"] // 2\n',
-        new='        values["stage2_carry_transitions"] = 0\n',
+        old='        values[carry] = values["stage2_buffer_size"] // 2\n',
+        new="        values[carry] = 0\n",
         tests=(CARRY + "test_the_default_carries_half_the_stage2_buffer_and_zero_turns_it_off",),
     ),
     Mutation(
@@ -635,8 +635,8 @@ MUTATIONS = [
     Mutation(
         "M63",
         "a derived default is frozen into the checkpoint (the carry keeps the first run's value)",
-        old=" if n not in given and (checkpoint_args is None or n in derived_before)]\n",
-        new=" if n not in given and checkpoint_args is None]\n",
+        old=" if carry not in given and (checkpoint_args is None or carry in derived_before) else []\n",
+        new=" if carry not in given and checkpoint_args is None else []\n",
         tests=(
             RESUME + "test_resolve_args_derives_again_only_what_the_run_derived",
             RESUME + "test_a_derived_default_is_derived_again_at_resume_unless_it_was_given",
