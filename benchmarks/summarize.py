@@ -4,9 +4,10 @@ For each configuration (run directory name without seed and time): the policy th
 transformer where a stage 2 ran, else the accelerator), its final evaluation per seed with mean and std; the env
 steps and wall time (pieces of a resumed run added up, as plot.py --x wall) at which each seed's curve first
 reaches a threshold; and, for two-stage runs, the hand-over dip: the lowest transformer eval within the first
-`--dip-window` stage-2 steps as a share of the eval at the switch (the last transformer eval of stage 1), or, where
-that eval is not positive (Pendulum's returns), as the difference from it. The threshold reached is the delivered policy's:
-the transformer's curve where a stage 2 ran (its stage-1 evals count).
+`--dip-window` stage-2 steps as a share of the eval at the switch (the last transformer eval at or before the
+switch step: stage 1's last, or the run's own first one where it started from a stage-1 checkpoint), or, where
+that eval is not positive (Pendulum's returns), as the difference from it. The threshold reached is the delivered
+policy's: the transformer's curve where a stage 2 ran (its stage-1 evals count).
 
     python benchmarks/summarize.py runs/*/ --reference mlp_only --share 0.9
     python benchmarks/summarize.py runs/*/ --threshold -400    # a fixed level, for returns that can be negative
@@ -59,7 +60,8 @@ def main() -> int:
                 if SWITCH_TAG not in s or s[SWITCH_TAG][2][-1] <= 0:
                     continue
                 switch = int(s[SWITCH_TAG][2][-1])
-                steps, _, vals = curve(s, "transformer", options.metric)
+                # Every eval counts here: a run started from a stage-1 checkpoint evaluates at the switch step itself.
+                steps, _, vals = s[f"eval/transformer_{options.metric}"]
                 before, after = vals[steps <= switch], vals[(steps > switch) & (steps <= switch + options.dip_window)]
                 if len(before) and len(after):
                     low = after.min()

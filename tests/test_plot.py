@@ -282,3 +282,13 @@ def test_summarize_reports_finals_dips_and_first_reach(pendulum, monkeypatch, ca
     monkeypatch.setattr("sys.argv", ["summarize.py", str(positive)])
     assert summarize.main() == 0
     assert "eval 400; lowest in the next 10000 steps 300 at 400 (75% of the switch eval)" in capsys.readouterr().out
+    # Stage 2 started from a stage-1 checkpoint: no BC in this run; its own eval at the switch step is the switch eval.
+    from_stage1 = pendulum.parent / "from_stage1"
+    write_run(from_stage1, "Hopper-v4__buffer20k__1__1700000000",
+              {"charts/switch_step": [(300, 300.0, 0)], TR: evals([400, 200, 500], (300, 400, 500), (0, 60, 120))})  # fmt: skip
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(from_stage1)])
+    assert summarize.main() == 0
+    assert (
+        "switch at 300, eval 400; lowest in the next 10000 steps 200 at 400 (50% of the switch eval)"
+        in capsys.readouterr().out
+    )
