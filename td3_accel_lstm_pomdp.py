@@ -46,140 +46,85 @@ class Args:
     `--checkpoint runs/RUN/checkpoints/latest.pt`. Gymnasium envs only (default depends on the env family: there is one).
     """
 
-    exp_name: str = SCRIPT_NAME
-    """name of the experiment (part of the run directory under runs/)"""
-    seed: int = 1
-    """seed of torch and of the environments; the same seed on CPU reproduces the run"""
-    env_id: str = "HalfCheetah-v4"
-    """gymnasium id (MuJoCo, 'module:Env-v0', ...); ManiSkill ids are refused (no POMDP mask for them)"""
+    exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
+    seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
+    env_id: str = "HalfCheetah-v4"  # gymnasium id (MuJoCo, 'module:Env-v0', ...); not ManiSkill (no POMDP mask for it)
     pomdp_keep: Literal["velocities", "positions", "all"] = "velocities"
     """which observation entries the policies see, from POMDP_LAYOUTS (HalfCheetah, Hopper, Walker2d, Ant); all: no mask"""
-    obs_indices: str | None = None
-    """comma-separated observation indices to keep, e.g. 3,4,5 (any gymnasium env; wins over --pomdp-keep)"""
-    stage1_steps: int = 300_000
-    """stage-1 budget in env steps; 0: the transformer from scratch"""
-    stage2_steps: int = 200_000
-    """stage-2 env steps after the switch; 0: the accelerator alone"""
+    obs_indices: str | None = None  # observation indices to keep, e.g. 3,4,5 (any gymnasium env; wins over --pomdp-keep)
+    stage1_steps: int = 300_000  # stage-1 budget in env steps; 0: the transformer from scratch
+    stage2_steps: int = 200_000  # stage-2 env steps after the switch; 0: the accelerator alone
 
     # TD3 (the accelerator in stage 1, the transformer in stage 2)
-    gamma: float = 0.99
-    """discount factor"""
-    tau: float = 0.007
-    """target smoothing coefficient of every target network"""
-    learning_rate: float = 3e-4
-    """Adam learning rate of the accelerator's actor and of the critics"""
-    batch_size: int = 256
-    """stage-1 minibatch"""
-    buffer_size: int = 1_000_000
-    """stage-1 replay buffer"""
-    learning_starts: int = 0
-    """env steps of uniform random actions before the accelerator learns"""
-    utd: float = 1.0
-    """gradient steps per env step"""
-    policy_noise: float = 0.2
-    """std of the target policy smoothing noise"""
-    noise_clip: float = 0.2
-    """clip of the target policy smoothing noise"""
-    exploration_noise: float = 0.1
-    """std of the Gaussian exploration noise"""
-    policy_frequency: int = 2
-    """TD3's delay d: actor and target updates every d critic updates"""
-    hidden_dim: int = 256
-    """units of each LSTM layer (actor and each critic) and width of the critics' two MLP layers"""
-    lstm_layers: int = 2
-    """stacked LSTM layers of the accelerator's actor and of each critic"""
-    lstm_dropout: float = 0.05
-    """dropout between the LSTM layers, only inside updates"""
-    max_grad_norm: float = 1e5
-    """clip of the gradient norm of every TD3 critic and actor step, both stages (the table's 1e5: effectively off)"""
+    gamma: float = 0.99  # discount factor
+    tau: float = 0.007  # target smoothing coefficient of every target network
+    learning_rate: float = 3e-4  # Adam learning rate of the accelerator's actor and of the critics
+    batch_size: int = 256  # stage-1 minibatch
+    buffer_size: int = 1_000_000  # stage-1 replay buffer
+    learning_starts: int = 0  # env steps of uniform random actions before the accelerator learns
+    utd: float = 1.0  # gradient steps per env step
+    policy_noise: float = 0.2  # std of the target policy smoothing noise
+    noise_clip: float = 0.2  # clip of the target policy smoothing noise
+    exploration_noise: float = 0.1  # std of the Gaussian exploration noise
+    policy_frequency: int = 2  # TD3's delay d: actor and target updates every d critic updates
+    hidden_dim: int = 256  # units of each LSTM layer (actor and each critic) and width of the critics' two MLP layers
+    lstm_layers: int = 2  # stacked LSTM layers of the accelerator's actor and of each critic
+    lstm_dropout: float = 0.05  # dropout between the LSTM layers, only inside updates
+    max_grad_norm: float = 1e5  # gradient-norm clip of every TD3 critic and actor step, both stages (the paper's 1e5: off)
 
     # the transformer actor
-    context_len: int = 5
-    """context length C: observations per window, of the LSTM accelerator and of the transformer"""
-    d_model: int = 256
-    """transformer embedding width"""
-    n_layers: int = 1
-    """transformer encoder layers"""
-    n_heads: int = 2
-    """attention heads"""
-    d_ff: int = 512
-    """feed-forward width"""
-    dropout: float = 0.05
-    """dropout inside the transformer (off when acting and evaluating)"""
+    context_len: int = 5  # context length C: observations per window, of the LSTM accelerator and of the transformer
+    d_model: int = 256  # transformer embedding width
+    n_layers: int = 1  # transformer encoder layers
+    n_heads: int = 2  # attention heads
+    d_ff: int = 512  # feed-forward width
+    dropout: float = 0.05  # dropout inside the transformer (off when acting and evaluating)
 
     # stage 1: behaviour cloning
-    bc_frequency: int = 1_000
-    """env steps between BC rounds; T holds the windows of one round"""
-    bc_epochs: int = 20
-    """passes over T per BC round (0: no BC)"""
-    bc_batch_size: int = 256
-    """BC minibatch"""
-    bc_learning_rate: float = 3e-4
-    """Adam learning rate of the transformer during BC"""
-    bc_state_noise: float = 0.0
-    """std of Gaussian noise added to pushed windows, labelled on the noised window"""
-    ascent: bool = False
-    """after each BC step, also ascend the accelerator's critic Q1 (Alg. 4)"""
+    bc_frequency: int = 1_000  # env steps between BC rounds; T holds the windows of one round
+    bc_epochs: int = 20  # passes over T per BC round (0: no BC)
+    bc_batch_size: int = 256  # BC minibatch
+    bc_learning_rate: float = 3e-4  # Adam learning rate of the transformer during BC
+    bc_state_noise: float = 0.0  # std of Gaussian noise added to pushed windows, labelled on the noised window
+    ascent: bool = False  # after each BC step, also ascend the accelerator's critic Q1 (Alg. 4)
 
     # the switch: stage 1 ends at the first evaluation where a rule holds, or when its budget is spent
-    switch_threshold: Optional[float] = None
-    """switch once the transformer's eval return reaches this"""
-    switch_patience: Optional[int] = None
-    """switch once the best of the last switch_patience evals does not beat the best before them"""
-    switch_min_delta: float = 0.0
-    """the gain over the earlier best that counts as an improvement for switch_patience (must be exceeded)"""
+    switch_threshold: Optional[float] = None  # switch once the transformer's eval return reaches this
+    switch_patience: Optional[int] = None  # switch once the last switch_patience evals bring no gain over the best before them
+    switch_min_delta: float = 0.0  # gain over the earlier best that switch_patience counts as improvement (must be exceeded)
 
     # stage 2: online fine-tuning
-    stage2_buffer_size: int = 30_000
-    """stage-2 replay buffer"""
-    stage2_batch_size: int = 256
-    """stage-2 minibatch"""
+    stage2_buffer_size: int = 30_000  # stage-2 replay buffer
+    stage2_batch_size: int = 256  # stage-2 minibatch
     stage2_actor_lr: float = 3e-5
     """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; the from-scratch baseline uses
     learning_rate); measured on fully observed HalfCheetah-v4 with td3_accel_mlp.py (docs/results.md)"""
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
     were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2)"""
-    stage2_learning_starts: int = 0
-    """stage-2 env steps during which the pretrained transformer acts before any update"""
+    stage2_learning_starts: int = 0  # stage-2 env steps during which the pretrained transformer acts before any update
 
     # evaluation and logging
-    eval_frequency: int = 5_000
-    """env steps between evaluations of both policies"""
-    eval_episodes: int = 10
-    """deterministic episodes per evaluation of each policy"""
-    num_eval_envs: int = 10
-    """parallel evaluation envs, each runs its share of eval_episodes"""
-    dense_eval_steps: int = 10_000
-    """for this many env steps after the switch, evaluate every dense_eval_frequency steps (the hand-over dip)"""
-    dense_eval_frequency: int = 1_000
-    """env steps between evaluations right after the switch"""
-    log_frequency: int = 1_000
-    """env steps between TensorBoard scalars of losses and SPS"""
+    eval_frequency: int = 5_000  # env steps between evaluations of both policies
+    eval_episodes: int = 10  # deterministic episodes per evaluation of each policy
+    num_eval_envs: int = 10  # parallel evaluation envs, each runs its share of eval_episodes
+    dense_eval_steps: int = 10_000  # env steps after the switch evaluated every dense_eval_frequency steps (the hand-over dip)
+    dense_eval_frequency: int = 1_000  # env steps between evaluations right after the switch
+    log_frequency: int = 1_000  # env steps between TensorBoard scalars of losses and SPS
 
     # this machine
-    num_envs: int = 1
-    """parallel training envs"""
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """training device; auto takes CUDA when torch sees it"""
-    torch_deterministic: bool = True
-    """cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way"""
-    compile: bool = False
-    """torch.compile the networks (for GPUs; it made CPU updates slower)"""
+    num_envs: int = 1  # parallel training envs
+    device: Literal["auto", "cpu", "cuda"] = "auto"  # training device; auto takes CUDA when torch sees it
+    torch_deterministic: bool = True  # cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way
+    compile: bool = False  # torch.compile the networks (for GPUs; it made CPU updates slower)
 
     # checkpoints and watching (after the divider)
-    checkpoint: Optional[str] = None
-    """checkpoint to resume from, or a stage-1 checkpoint to start stage 2 from"""
-    checkpoint_frequency: int = 50_000
-    """env steps between checkpoints (also written at the switch and the end)"""
-    save_buffers: bool = False
-    """also save the replay buffer in checkpoints (large; without it a resume refills it)"""
-    capture_video: bool = False
-    """record one evaluation episode of each policy every video_frequency evaluations to runs/RUN/videos/"""
-    video_frequency: int = 1
-    """evaluations between recorded videos"""
-    evaluate: bool = False
-    """with --checkpoint: evaluate its policies on eval_episodes deterministic episodes; trains nothing"""
+    checkpoint: Optional[str] = None  # checkpoint to resume from, or a stage-1 checkpoint to start stage 2 from
+    checkpoint_frequency: int = 50_000  # env steps between checkpoints (also written at the switch and the end)
+    save_buffers: bool = False  # also save the replay buffer in checkpoints (large; without it a resume refills it)
+    capture_video: bool = False  # record one eval episode of each policy every video_frequency evaluations (runs/RUN/videos/)
+    video_frequency: int = 1  # evaluations between recorded videos
+    evaluate: bool = False  # with --checkpoint: evaluate its policies on eval_episodes deterministic episodes; trains nothing
 
 
 FAMILY_DEFAULTS = {"gymnasium": {}}  # the Args values are the paper's TD3 + LSTM table; ManiSkill ids are refused
