@@ -17,12 +17,14 @@ and a total. The exit code is 0 only if every mutation was caught. Before the mu
 of all their tests on the unmutated copy must pass (a test that fails anyway "catches" every mutation);
 --no-baseline skips it.
 
-    python tools/mutations.py --jobs 2        # everything (time: not yet measured on the restructured scripts)
+    python tools/mutations.py --jobs 2        # everything (about 1 h on 2 cores, most of it the RGB script's runs)
     python tools/mutations.py --only M3 M12   # some mutations
     python tools/mutations.py --list          # the mutations, and whether each one's text still matches
     python tools/mutations.py --scripts sac_accel_rgb   # one script's runs
 
-Measured: not yet measured on the restructured scripts (runs, times and how many are caught). Each
+Measured (2026-12-22, the 2-core CI machine, --jobs 2, nothing else running): td3_accel_mlp 80/80 caught in
+537 s, td3_accel_lstm_pomdp 86/86 in 557 s, sac_accel_state 82/82 in 552 s; sac_accel_rgb's 58 (about 95 s each
+on one core) not yet run in full since the restructure. Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
