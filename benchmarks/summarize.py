@@ -11,6 +11,9 @@ policy's: the transformer's curve where a stage 2 ran (its stage-1 evals count).
 
     python benchmarks/summarize.py runs/*/ --reference mlp_only --share 0.9
     python benchmarks/summarize.py runs/*/ --threshold -400    # a fixed level, for returns that can be negative
+    python benchmarks/summarize.py runs/*/ --metric success --threshold 0.8   # ManiSkill: success_once (or success_at_end)
+
+Returns print as whole numbers, success rates with two decimals.
 """
 
 import argparse
@@ -24,7 +27,8 @@ from plot import SWITCH_TAG, load, trained_points  # noqa: E402
 
 
 def final_policy(scalars: dict) -> str:
-    return "transformer" if SWITCH_TAG in scalars or "eval/accelerator_return" not in scalars else "accelerator"
+    accelerator = any(tag.startswith("eval/accelerator_") for tag in scalars)
+    return "transformer" if SWITCH_TAG in scalars or not accelerator else "accelerator"
 
 
 def curve(scalars: dict, policy: str, metric: str):
@@ -39,12 +43,13 @@ def first_reach(steps, elapsed, values, threshold):
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+")
-    parser.add_argument("--metric", default="return", choices=["return", "success"])
+    parser.add_argument("--metric", default="return", choices=["return", "success", "success_at_end"])
     parser.add_argument("--reference", help="configuration whose final mean sets the threshold (e.g. mlp_only)")
     parser.add_argument("--share", type=float, default=0.9, help="threshold as a share of the reference's final mean")
     parser.add_argument("--threshold", type=float, help="a fixed threshold instead of --reference and --share")
     parser.add_argument("--dip-window", type=int, default=10_000)
     options = parser.parse_args()
+    f = ".0f" if options.metric == "return" else ".2f"
     for env, configs in load(options.runs).items():
         print(f"== {env}")
         finals = {}
@@ -53,9 +58,9 @@ def main() -> int:
             values = {seed: curve(s, policy, options.metric) for seed, s in seeds.items()}
             last = {seed: (int(v[0][-1]), float(v[2][-1]), float(v[1][-1])) for seed, v in values.items()}
             finals[config] = np.array([x[1] for x in last.values()])
-            per_seed = ", ".join(f"seed {seed}: {v:.0f} at {step} ({t / 3600:.2f} h)" for seed, (step, v, t) in last.items())
+            per_seed = ", ".join(f"seed {seed}: {v:{f}} at {step} ({t / 3600:.2f} h)" for seed, (step, v, t) in last.items())
             mean, std = finals[config].mean(), finals[config].std()
-            print(f"{config} ({policy}, {len(seeds)} seeds): final {mean:.0f} +- {std:.0f} (std over seeds); {per_seed}")
+            print(f"{config} ({policy}, {len(seeds)} seeds): final {mean:{f}} +- {std:{f}} (std over seeds); {per_seed}")
             for seed, s in seeds.items():
                 if SWITCH_TAG not in s or s[SWITCH_TAG][2][-1] <= 0:
                     continue
@@ -66,17 +71,17 @@ def main() -> int:
                 if len(before) and len(after):
                     low = after.min()
                     at = int(steps[(steps > switch) & (steps <= switch + options.dip_window)][after.argmin()])
-                    dip = f"{low / before[-1]:.0%} of" if before[-1] > 0 else f"{low - before[-1]:+.0f} from"
-                    print(f"  seed {seed}: switch at {switch}, eval {before[-1]:.0f}; lowest in the next "
-                          f"{options.dip_window} steps {low:.0f} at {at} ({dip} the switch eval)")  # fmt: skip
+                    dip = f"{low / before[-1]:.0%} of" if before[-1] > 0 else f"{low - before[-1]:+{f}} from"
+                    print(f"  seed {seed}: switch at {switch}, eval {before[-1]:{f}}; lowest in the next "
+                          f"{options.dip_window} steps {low:{f}} at {at} ({dip} the switch eval)")  # fmt: skip
         reference = next((c for c in finals if c.split("__")[-1] == options.reference), None)
         if reference is not None or options.threshold is not None:
             if options.threshold is not None:
                 threshold = options.threshold
-                print(f"threshold: {threshold:.0f} (--threshold)")
+                print(f"threshold: {threshold:{f}} (--threshold)")
             else:
                 threshold = options.share * finals[reference].mean()
-                print(f"threshold: {options.share:.0%} of {reference}'s final mean = {threshold:.0f}")
+                print(f"threshold: {options.share:.0%} of {reference}'s final mean = {threshold:{f}}")
             for config, seeds in configs.items():
                 for seed, s in seeds.items():
                     policy = final_policy(s)  # the policy the run delivers: the transformer where a stage 2 ran

@@ -292,3 +292,19 @@ def test_summarize_reports_finals_dips_and_first_reach(pendulum, monkeypatch, ca
         "switch at 300, eval 400; lowest in the next 10000 steps 200 at 400 (50% of the switch eval)"
         in capsys.readouterr().out
     )
+
+
+def test_summarize_prints_success_rates_with_two_decimals(tmp_path, monkeypatch, capsys):
+    from benchmarks import summarize
+
+    for seed, (once, at_end) in {1: ([0.0, 0.5, 0.9], [0.0, 0.2, 0.7]), 2: ([0.1, 0.6, 0.8], [0.0, 0.4, 0.5])}.items():
+        write_run(tmp_path, f"PullCube-v1__sac_only__{seed}__1700000000",
+                  {"eval/accelerator_success": evals(once), "eval/accelerator_success_at_end": evals(at_end)})  # fmt: skip
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(tmp_path), "--metric", "success", "--threshold", "0.8"])
+    assert summarize.main() == 0
+    out = capsys.readouterr().out
+    assert "sac_only (accelerator, 2 seeds): final 0.85 +- 0.05 (std over seeds); seed 1: 0.90 at 300" in out
+    assert "threshold: 0.80 (--threshold)" in out and "sac_only seed 1: first accelerator eval at or above it: step 300" in out
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(tmp_path), "--metric", "success_at_end"])
+    assert summarize.main() == 0
+    assert "final 0.60 +- 0.10" in capsys.readouterr().out
