@@ -104,6 +104,21 @@ def experiments() -> dict[str, list[Run]]:
                   ("memoryless_lstm_30k", ["--stage1-steps", "30000", "--stage2-steps", "0", "--bc-epochs", "0", "--context-len", "1"]),
               ) for s in seeds(3)],
         ],
+        # The paper's full protocols of experiments 1 and 4 (the scripts' defaults), for GPU machines; the baselines get the
+        # same total steps. PullCube on CUDA takes the ManiSkill defaults of 50 GPU envs.
+        "halfcheetah_td3_paper": [
+            *[Run(td3, hc, "accel", s, []) for s in seeds(3)],
+            *[Run(td3, hc, "mlp_only", s, ["--stage1-steps", "500000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
+            *[Run(td3, hc, "scratch", s, ["--stage1-steps", "0", "--stage2-steps", "500000"]) for s in seeds(3)],
+        ],
+        "halfcheetah_sac_paper": [
+            *[Run(sac, hc, "accel", s, []) for s in seeds(3)],
+            *[Run(sac, hc, "sac_only", s, ["--stage1-steps", "150000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
+        ],
+        "pullcube_sac_paper": [
+            *[Run(sac, "PullCube-v1", "accel", s, []) for s in seeds(3)],
+            *[Run(sac, "PullCube-v1", "sac_only", s, ["--stage1-steps", "200000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
+        ],
         # The paper's own LSTM setting (TD3 + LSTM table: 2 layers of 256, C 5), for a GPU machine.
         "halfcheetah_pomdp_paper": [
             *[Run(lstm, hc, "accel", s, ["--stage1-steps", "300000", "--stage2-steps", "200000"]) for s in seeds(3)],
