@@ -80,8 +80,8 @@ def experiments() -> dict[str, list[Run]]:
             *[Run(td3, hc, "scratch_buffer20k", s, ["--stage1-steps", "0", "--stage2-steps", "150000", "--stage2-buffer-size", "20000", *HALFCHEETAH_TD3]) for s in seeds(2)],
         ],
         # 4. RQ4, SAC on ManiSkill PullCube-v1 state, one physx_cpu env: the MLP SAC alone and the accelerated run. Stage 2
-        # is 10k steps (the dense evaluations of the hand-over): the transformer's SAC step runs at about 6.5 env steps
-        # per second on one core here, so the paper's 100k would take some 4.3 h per seed.
+        # is 10k steps (the dense evaluations of the hand-over), what fitted one session beside the other runs; with
+        # updates it ran at about 14 env steps per second on one core, so the paper's 100k would add some 2 h per seed.
         "pullcube_sac_cpu": [
             *[Run(sac, "PullCube-v1", "sac_only", s, ["--stage1-steps", "200000", "--stage2-steps", "0", "--bc-epochs", "0", "--eval-frequency", "10000", "--save-buffers", "--checkpoint-frequency", "10000"]) for s in seeds(2)],
             *[Run(sac, "PullCube-v1", "accel", s, ["--stage1-steps", "100000", "--stage2-steps", "10000", "--eval-frequency", "10000", "--save-buffers", "--checkpoint-frequency", "10000"]) for s in seeds(2)],
