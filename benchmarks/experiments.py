@@ -105,24 +105,25 @@ def experiments() -> dict[str, list[Run]]:
               ) for s in seeds(3)],
         ],
         # The paper's full protocols of experiments 1 and 4 (the scripts' defaults), for GPU machines; the baselines get the
-        # same total steps. PullCube on CUDA takes the ManiSkill defaults of 50 GPU envs.
+        # same total steps. PullCube on CUDA takes the ManiSkill defaults of 50 GPU envs. Names of their own: a run is
+        # found by env id, name and seed, so a shared name would resume or skip another experiment's run.
         "halfcheetah_td3_paper": [
-            *[Run(td3, hc, "accel", s, []) for s in seeds(3)],
-            *[Run(td3, hc, "mlp_only", s, ["--stage1-steps", "500000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
-            *[Run(td3, hc, "scratch", s, ["--stage1-steps", "0", "--stage2-steps", "500000"]) for s in seeds(3)],
+            *[Run(td3, hc, "td3_accel_paper", s, []) for s in seeds(3)],
+            *[Run(td3, hc, "td3_mlp_only_paper", s, ["--stage1-steps", "500000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
+            *[Run(td3, hc, "td3_scratch_paper", s, ["--stage1-steps", "0", "--stage2-steps", "500000"]) for s in seeds(3)],
         ],
         "halfcheetah_sac_paper": [
-            *[Run(sac, hc, "accel", s, []) for s in seeds(3)],
-            *[Run(sac, hc, "sac_only", s, ["--stage1-steps", "150000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
+            *[Run(sac, hc, "sac_accel_paper", s, []) for s in seeds(3)],
+            *[Run(sac, hc, "sac_only_paper", s, ["--stage1-steps", "150000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
         ],
         "pullcube_sac_paper": [
-            *[Run(sac, "PullCube-v1", "accel", s, []) for s in seeds(3)],
-            *[Run(sac, "PullCube-v1", "sac_only", s, ["--stage1-steps", "200000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
+            *[Run(sac, "PullCube-v1", "accel_paper", s, []) for s in seeds(3)],
+            *[Run(sac, "PullCube-v1", "sac_only_paper", s, ["--stage1-steps", "200000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
         ],
         # The paper's own LSTM setting (TD3 + LSTM table: 2 layers of 256, C 5), for a GPU machine.
         "halfcheetah_pomdp_paper": [
-            *[Run(lstm, hc, "accel", s, ["--stage1-steps", "300000", "--stage2-steps", "200000"]) for s in seeds(3)],
-            *[Run(lstm, hc, "lstm_only", s, ["--stage1-steps", "500000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
+            *[Run(lstm, hc, "lstm_accel_paper", s, ["--stage1-steps", "300000", "--stage2-steps", "200000"]) for s in seeds(3)],
+            *[Run(lstm, hc, "lstm_only_paper", s, ["--stage1-steps", "500000", "--stage2-steps", "0", "--bc-epochs", "0"]) for s in seeds(3)],
         ],
         # 6. RQ4/RQ5 on camera images, the paper's protocol (50 GPU envs); its headline comparison used context 3.
         "rgb_pullcube_paper": [

@@ -18,6 +18,12 @@ def test_every_run_parses_with_its_script(script):
             assert (args.env_id, args.exp_name, args.seed) == (run.env_id, run.exp_name, run.seed), name
 
 
+def test_no_two_runs_share_a_run_directory_pattern():
+    # A run is found by env id, exp name and seed: two experiments sharing them would resume or skip each other's runs.
+    patterns = [run.pattern for _, run in RUNS]
+    assert len(patterns) == len(set(patterns)), sorted(p for p in patterns if patterns.count(p) > 1)
+
+
 def test_a_run_starts_resumes_waits_and_ends(tmp_path):
     runs = experiments.experiments()["halfcheetah_td3_paper_stage2"]
     accel = next(r for r in experiments.experiments()["halfcheetah_td3"] if r.exp_name == "accel" and r.seed == 1)
