@@ -49,7 +49,7 @@ def main() -> int:
     parser.add_argument("--threshold", type=float, help="a fixed threshold instead of --reference and --share")
     parser.add_argument("--dip-window", type=int, default=10_000)
     options = parser.parse_args()
-    f = ".0f" if options.metric == "return" else ".2f"
+    fmt = ".0f" if options.metric == "return" else ".2f"
     for env, configs in load(options.runs).items():
         print(f"== {env}")
         finals = {}
@@ -58,9 +58,9 @@ def main() -> int:
             values = {seed: curve(s, policy, options.metric) for seed, s in seeds.items()}
             last = {seed: (int(v[0][-1]), float(v[2][-1]), float(v[1][-1])) for seed, v in values.items()}
             finals[config] = np.array([x[1] for x in last.values()])
-            per_seed = ", ".join(f"seed {seed}: {v:{f}} at {step} ({t / 3600:.2f} h)" for seed, (step, v, t) in last.items())
+            per_seed = ", ".join(f"seed {seed}: {v:{fmt}} at {step} ({t / 3600:.2f} h)" for seed, (step, v, t) in last.items())
             mean, std = finals[config].mean(), finals[config].std()
-            print(f"{config} ({policy}, {len(seeds)} seeds): final {mean:{f}} +- {std:{f}} (std over seeds); {per_seed}")
+            print(f"{config} ({policy}, {len(seeds)} seeds): final {mean:{fmt}} +- {std:{fmt}} (std over seeds); {per_seed}")
             for seed, s in seeds.items():
                 if SWITCH_TAG not in s or s[SWITCH_TAG][2][-1] <= 0:
                     continue
@@ -71,17 +71,17 @@ def main() -> int:
                 if len(before) and len(after):
                     low = after.min()
                     at = int(steps[(steps > switch) & (steps <= switch + options.dip_window)][after.argmin()])
-                    dip = f"{low / before[-1]:.0%} of" if before[-1] > 0 else f"{low - before[-1]:+{f}} from"
-                    print(f"  seed {seed}: switch at {switch}, eval {before[-1]:{f}}; lowest in the next "
-                          f"{options.dip_window} steps {low:{f}} at {at} ({dip} the switch eval)")  # fmt: skip
+                    dip = f"{low / before[-1]:.0%} of" if before[-1] > 0 else f"{low - before[-1]:+{fmt}} from"
+                    print(f"  seed {seed}: switch at {switch}, eval {before[-1]:{fmt}}; lowest in the next "
+                          f"{options.dip_window} steps {low:{fmt}} at {at} ({dip} the switch eval)")  # fmt: skip
         reference = next((c for c in finals if c.split("__")[-1] == options.reference), None)
         if reference is not None or options.threshold is not None:
             if options.threshold is not None:
                 threshold = options.threshold
-                print(f"threshold: {threshold:{f}} (--threshold)")
+                print(f"threshold: {threshold:{fmt}} (--threshold)")
             else:
                 threshold = options.share * finals[reference].mean()
-                print(f"threshold: {options.share:.0%} of {reference}'s final mean = {threshold:{f}}")
+                print(f"threshold: {options.share:.0%} of {reference}'s final mean = {threshold:{fmt}}")
             for config, seeds in configs.items():
                 for seed, s in seeds.items():
                     policy = final_policy(s)  # the policy the run delivers: the transformer where a stage 2 ran
