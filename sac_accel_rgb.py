@@ -1090,7 +1090,7 @@ def validate(a: Args) -> None:  # shared
     """Nonsense values get one clear line (a UsageError) instead of a failure deep inside the run."""
     for f in fields(a):
         value, flag = getattr(a, f.name), "--" + f.name.replace("_", "-")
-        if f.name in POSITIVE_FIELDS and not value > 0:
+        if f.name in POSITIVE_FIELDS and value is not None and not value > 0:
             raise UsageError(f"{flag} must be > 0 (got {value})")
         if type(value) in (int, float) and f.name != "switch_threshold" and not value >= 0:
             raise UsageError(f"{flag} must be >= 0 (got {value})")
@@ -1099,7 +1099,6 @@ def validate(a: Args) -> None:  # shared
         (a.tau <= 1, f"--tau must be in (0, 1] (got {a.tau})"),
         (a.dropout < 1, f"--dropout must be in [0, 1) (got {a.dropout})"),
         (a.d_model % a.n_heads == 0, f"--d-model {a.d_model} must be divisible by --n-heads {a.n_heads}"),
-        (a.switch_patience is None or a.switch_patience > 0, f"--switch-patience must be > 0 (got {a.switch_patience})"),
         (a.stage1_steps + a.stage2_steps > 0, "--stage1-steps 0 and --stage2-steps 0 leave nothing to run"),
         (a.batch_size <= a.buffer_size, f"--batch-size {a.batch_size} is larger than --buffer-size {a.buffer_size} can ever hold"),
         (a.stage2_batch_size <= a.stage2_buffer_size,
@@ -1142,10 +1141,9 @@ def start(argv: list[str]):  # shared
     args, family, derived = resolve_args(cli_args, given, saved_args, cuda, derived_before)
     device = torch.device("cuda" if cuda else "cpu")
     run = RunState(**checkpoint["run"]) if checkpoint else RunState(stage1_done=args.stage1_steps == 0)
-    base, stamp = os.path.join("runs", f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__"), int(time.time())
-    while os.path.exists(f"{base}{stamp}"):  # a run started in the same second as an earlier one gets its own directory
-        stamp += 1
-    run_dir = f"{base}{stamp}"
+    base = os.path.join("runs", f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__")
+    # A run started in the same second as an earlier one gets the next free second.
+    run_dir = next(d for s in itertools.count(int(time.time())) if not os.path.exists(d := f"{base}{s}"))
     if args.capture_video and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo videos without a display: Mesa's EGL renders on the CPU
     show_mujoco_warnings_once()
@@ -1166,12 +1164,10 @@ def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
     stage1 = f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
-    if args.stage2_steps == 0:
-        return f"stage 1: {stage1}; stage 2: none (the accelerator alone)"
-    carry = args.stage1_steps and args.stage2_carry_transitions
-    return (f"stage 1: {stage1}; stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr "
-            f"{stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, learning starts {args.stage2_learning_starts}"
-            + (f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if carry else ""))  # fmt: skip
+    carry = f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if args.stage1_steps and args.stage2_carry_transitions else ""  # fmt: skip
+    stage2 = (f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {stage2_actor_lr(args, not args.stage1_steps)}, "
+              f"learning starts {args.stage2_learning_starts}{carry}" if args.stage2_steps else "none (the accelerator alone)")  # fmt: skip
+    return f"stage 1: {stage1}; stage 2: {stage2}"
 
 
 def show_mujoco_warnings_once() -> None:  # shared
@@ -1469,8 +1465,7 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
             yield
         except Interrupted as e:
             path = save("latest")
-            code = 130 if str(e) == "SIGINT" else 143
-            stop(f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", code)
+            stop(f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", 130 if str(e) == "SIGINT" else 143)  # fmt: skip
     except KeyboardInterrupt:
         stop(f"stopped at step {run.global_step} without saving {kept}", 130)
     except NonFiniteLoss as e:

@@ -44,9 +44,7 @@ class Args:
     """TD3 Accelerator: an MLP accelerator trains a transformer actor by behaviour cloning (stage 1), then the
     transformer is fine-tuned online with the accelerator's critics (stage 2).
 
-    Examples: `python td3_accel_mlp.py --env-id HalfCheetah-v4`; resume: `--checkpoint runs/RUN/checkpoints/latest.pt`.
-    The values below are gymnasium's (MuJoCo); FAMILY_DEFAULTS lists what ManiSkill ids get instead (default depends
-    on the env family: shown as 'ManiSkill: ...').
+    The values below are gymnasium's (MuJoCo); FAMILY_DEFAULTS, right below, lists what ManiSkill ids get instead.
     """
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
@@ -94,12 +92,10 @@ class Args:
     stage2_buffer_size: int = 100_000  # stage-2 replay buffer (ManiSkill: 10_000)
     stage2_batch_size: int = 256  # stage-2 minibatch
     stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; from scratch: learning_rate); 3e-5
-    shrank the hand-over dip, but the paper's 3e-4 with an empty buffer ended higher on HalfCheetah-v4 (docs/results.md)"""
+    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; from scratch: learning_rate)"""
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
-    were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2); it removed the
-    hand-over dip on HalfCheetah-v4 (docs/results.md)"""
+    were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2; docs/results.md)"""
     stage2_learning_starts: int = 0  # stage-2 env steps during which the pretrained transformer acts before any update
 
     # evaluation and logging
@@ -126,16 +122,14 @@ class Args:
     evaluate: bool = False  # with --checkpoint: evaluate its policies on eval_episodes deterministic episodes; trains nothing
 
 
-# What an env family changes in Args where no flag is given (the paper's ManiSkill tables); ManiSkill on a CPU
-# simulates one env per instance.
-# fmt: off
+# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; on a CPU ManiSkill
+# simulates one env per instance).
 FAMILY_DEFAULTS = {
     "maniskill": dict(gamma=0.8, tau=0.01, batch_size=600, buffer_size=50_000, learning_starts=600, utd=0.5,
                       stage1_steps=100_000, stage2_steps=100_000, stage2_buffer_size=10_000,
                       num_envs=50, num_eval_envs=16, eval_episodes=16),
     "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
-}
-# fmt: on
+}  # fmt: skip
 LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
 
 
@@ -271,11 +265,9 @@ class TransformerActor(nn.Module):  # shared
         self.head = nn.Linear(d_model, out_dim)
         self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(context_len), persistent=False)
 
-    def features(self, windows: torch.Tensor) -> torch.Tensor:
-        return self.norm(encode_last_token(self.encoder, self.embed(windows) + self.pos_embed, self.causal_mask))
-
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.head(self.features(windows)))
+        x = self.embed(windows) + self.pos_embed
+        return torch.tanh(self.head(self.norm(encode_last_token(self.encoder, x, self.causal_mask))))
 
 
 @torch.no_grad()
@@ -325,11 +317,8 @@ class Learner:
         """Deterministic policies on windows [N, C, obs_dim]: the transformer (once BC has trained it, or in stage 2)
         and, in stage 1, the accelerator on the window's last observation."""
         self.transformer.eval()
-        policies = {"transformer": self.transformer} if bc_steps > 0 or not stage1 else {}
-        if stage1:
-            actor = self.actor
-            policies["accelerator"] = lambda windows: actor(windows[:, -1])
-        return policies
+        actor, policies = self.actor, {"transformer": self.transformer} if bc_steps > 0 or not stage1 else {}
+        return {**policies, "accelerator": lambda windows: actor(windows[:, -1])} if stage1 else policies
 
 
 def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
@@ -410,8 +399,7 @@ class ReplayBuffer:  # shared
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, num_envs: int, device: torch.device):
         self.num_envs, self.device = num_envs, device
         self.capacity = math.ceil(capacity / num_envs) * num_envs
-        self.obs = torch.zeros(self.capacity, obs_dim, device=device)
-        self.next_obs = torch.zeros(self.capacity, obs_dim, device=device)
+        self.obs, self.next_obs = (torch.zeros(self.capacity, obs_dim, device=device) for _ in range(2))
         self.actions = torch.zeros(self.capacity, act_dim, device=device)
         self.rewards, self.terminations = torch.zeros(self.capacity, device=device), torch.zeros(self.capacity, device=device)
         self.episode_ids = torch.full((self.capacity,), -1, dtype=torch.long, device=device)
@@ -886,7 +874,7 @@ COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video"
 POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
     stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate
-    bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features""".split()
+    bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features switch_patience""".split()
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v1"
 
 
@@ -955,7 +943,7 @@ def validate(a: Args) -> None:  # shared
     """Nonsense values get one clear line (a UsageError) instead of a failure deep inside the run."""
     for f in fields(a):
         value, flag = getattr(a, f.name), "--" + f.name.replace("_", "-")
-        if f.name in POSITIVE_FIELDS and not value > 0:
+        if f.name in POSITIVE_FIELDS and value is not None and not value > 0:
             raise UsageError(f"{flag} must be > 0 (got {value})")
         if type(value) in (int, float) and f.name != "switch_threshold" and not value >= 0:
             raise UsageError(f"{flag} must be >= 0 (got {value})")
@@ -964,7 +952,6 @@ def validate(a: Args) -> None:  # shared
         (a.tau <= 1, f"--tau must be in (0, 1] (got {a.tau})"),
         (a.dropout < 1, f"--dropout must be in [0, 1) (got {a.dropout})"),
         (a.d_model % a.n_heads == 0, f"--d-model {a.d_model} must be divisible by --n-heads {a.n_heads}"),
-        (a.switch_patience is None or a.switch_patience > 0, f"--switch-patience must be > 0 (got {a.switch_patience})"),
         (a.stage1_steps + a.stage2_steps > 0, "--stage1-steps 0 and --stage2-steps 0 leave nothing to run"),
         (a.batch_size <= a.buffer_size, f"--batch-size {a.batch_size} is larger than --buffer-size {a.buffer_size} can ever hold"),
         (a.stage2_batch_size <= a.stage2_buffer_size,
@@ -998,10 +985,9 @@ def start(argv: list[str]):  # shared
     args, family, derived = resolve_args(cli_args, given, saved_args, cuda, derived_before)
     device = torch.device("cuda" if cuda else "cpu")
     run = RunState(**checkpoint["run"]) if checkpoint else RunState(stage1_done=args.stage1_steps == 0)
-    base, stamp = os.path.join("runs", f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__"), int(time.time())
-    while os.path.exists(f"{base}{stamp}"):  # a run started in the same second as an earlier one gets its own directory
-        stamp += 1
-    run_dir = f"{base}{stamp}"
+    base = os.path.join("runs", f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__")
+    # A run started in the same second as an earlier one gets the next free second.
+    run_dir = next(d for s in itertools.count(int(time.time())) if not os.path.exists(d := f"{base}{s}"))
     if args.capture_video and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo videos without a display: Mesa's EGL renders on the CPU
     show_mujoco_warnings_once()
@@ -1022,12 +1008,10 @@ def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
     stage1 = f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
-    if args.stage2_steps == 0:
-        return f"stage 1: {stage1}; stage 2: none (the accelerator alone)"
-    carry = args.stage1_steps and args.stage2_carry_transitions
-    return (f"stage 1: {stage1}; stage 2: {args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr "
-            f"{stage2_actor_lr(args, from_scratch=args.stage1_steps == 0)}, learning starts {args.stage2_learning_starts}"
-            + (f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if carry else ""))  # fmt: skip
+    carry = f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if args.stage1_steps and args.stage2_carry_transitions else ""  # fmt: skip
+    stage2 = (f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {stage2_actor_lr(args, not args.stage1_steps)}, "
+              f"learning starts {args.stage2_learning_starts}{carry}" if args.stage2_steps else "none (the accelerator alone)")  # fmt: skip
+    return f"stage 1: {stage1}; stage 2: {stage2}"
 
 
 def show_mujoco_warnings_once() -> None:  # shared
@@ -1217,8 +1201,7 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
             yield
         except Interrupted as e:
             path = save("latest")
-            code = 130 if str(e) == "SIGINT" else 143
-            stop(f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", code)
+            stop(f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", 130 if str(e) == "SIGINT" else 143)  # fmt: skip
     except KeyboardInterrupt:
         stop(f"stopped at step {run.global_step} without saving {kept}", 130)
     except NonFiniteLoss as e:
