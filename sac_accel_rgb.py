@@ -649,12 +649,8 @@ def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int
     frames = [render_first(envs)] if video else None
     while len(episodes) < num_episodes:
         next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
-        if frames is not None:
-            if done[0]:  # the env has already reset: its final frame is gone, the episode is complete
-                write_video(video, frames, envs)
-                frames = None
-            else:
-                frames.append(render_first(envs))
+        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
+            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
         for i, stats in finished:
             if counts[i] < quotas[i]:
                 counts[i] += 1
@@ -960,9 +956,8 @@ class Logger:  # shared
         from torch.utils.tensorboard import SummaryWriter
 
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
-        self.writer.add_text(
-            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-        )
+        table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+        self.writer.add_text("hyperparameters", table)
         self.time, self.step, self.excluded, self.sps = time.time(), step, 0.0, float("nan")
 
     def scalars(self, values: dict, step: int, prefix: str = "") -> None:
@@ -1053,22 +1048,16 @@ def env_family(env_id: str) -> str:  # shared
         warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
         import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
     registered = getattr(sys.modules.get("mani_skill.utils.registration"), "REGISTERED_ENVS", {})
-    if env_id in registered:
-        return "maniskill"
-    if env_id in gym.registry:
-        return "gymnasium"
+    if env_id in registered or env_id in gym.registry:
+        return "maniskill" if env_id in registered else "gymnasium"
     raise UsageError(f"unknown env id '{env_id}'" + ("" if registered else " (ManiSkill is not installed)"))
-
-
-def family_defaults(family: str, cuda: bool) -> dict:  # shared
-    return {**FAMILY_DEFAULTS.get(family, {}), **({} if cuda else FAMILY_DEFAULTS.get(f"{family} on a CPU", {}))}
 
 
 def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before=()):  # shared
     """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. The carry's default
     (half the stage-2 buffer) is computed again at a resume unless it was given, now or when the run began
-    (derived_before), so `--stage2-buffer-size` at a resume also resizes it. Returns the args, the env family and the
-    fields derived this time."""
+    (derived_before), so `--stage2-buffer-size` at a resume also resizes it. Returns the args, the env family, the
+    fields derived this time and the env-family defaults filled in."""
     values = asdict(args)
     for name in LOCKED_FIELDS if checkpoint_args is not None else ():
         if name in values and name in given and values[name] != checkpoint_args[name]:
@@ -1076,14 +1065,14 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
                              f"{checkpoint_args[name]}; drop the flag to use the checkpoint's value")  # fmt: skip
     values.update({k: v for k, v in (checkpoint_args or {}).items() if k in values and k not in given | set(COMMAND_FIELDS)})
     family = env_family(values["env_id"])
-    if checkpoint_args is None:
-        values.update({k: v for k, v in family_defaults(family, cuda).items() if k not in given})
+    defaults = {**FAMILY_DEFAULTS.get(family, {}), **({} if cuda else FAMILY_DEFAULTS.get(f"{family} on a CPU", {}))}
+    values.update(filled := {k: v for k, v in defaults.items() if k not in given and checkpoint_args is None})
     carry = "stage2_carry_transitions"
     derived = [carry] if carry not in given and (checkpoint_args is None or carry in derived_before) else []
     if derived or values[carry] is None:
         values[carry] = values["stage2_buffer_size"] // 2
     validate(args := Args(**values))
-    return args, family, derived
+    return args, family, derived, filled
 
 
 def validate(a: Args) -> None:  # shared
@@ -1138,7 +1127,7 @@ def start(argv: list[str]):  # shared
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
     saved_args, derived_before = (checkpoint["args"], tuple(checkpoint.get("derived", ()))) if checkpoint else (None, ())
-    args, family, derived = resolve_args(cli_args, given, saved_args, cuda, derived_before)
+    args, family, derived, filled = resolve_args(cli_args, given, saved_args, cuda, derived_before)
     device = torch.device("cuda" if cuda else "cpu")
     run = RunState(**checkpoint["run"]) if checkpoint else RunState(stage1_done=args.stage1_steps == 0)
     base = os.path.join("runs", f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__")
@@ -1149,8 +1138,7 @@ def start(argv: list[str]):  # shared
     show_mujoco_warnings_once()
     if not args.evaluate:
         print(f"{SCRIPT_NAME}: {args.env_id} ({family}) on {device}; run dir {run_dir}", flush=True)
-        filled = {k: v for k, v in family_defaults(family, cuda).items() if k not in given}
-        if filled and checkpoint is None:
+        if filled:
             print("  env-family defaults: " + ", ".join(f"{k}={v}" for k, v in filled.items()))
         if checkpoint is not None:
             stream = f"--seed {args.seed}: a new RNG stream from here" if "seed" in given else "the saved RNG stream continues"
@@ -1164,10 +1152,10 @@ def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
     stage1 = f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
-    carry = f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if args.stage1_steps and args.stage2_carry_transitions else ""  # fmt: skip
-    stage2 = (f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {stage2_actor_lr(args, not args.stage1_steps)}, "
-              f"learning starts {args.stage2_learning_starts}{carry}" if args.stage2_steps else "none (the accelerator alone)")  # fmt: skip
-    return f"stage 1: {stage1}; stage 2: {stage2}"
+    lr, carry = stage2_actor_lr(args, from_scratch=not args.stage1_steps), args.stage1_steps and args.stage2_carry_transitions
+    stage2 = f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {lr}, learning starts {args.stage2_learning_starts}"
+    stage2 += f", carries up to {carry} stage-1 transitions" if carry else ""
+    return f"stage 1: {stage1}; stage 2: {stage2 if args.stage2_steps else 'none (the accelerator alone)'}"
 
 
 def show_mujoco_warnings_once() -> None:  # shared
@@ -1261,11 +1249,8 @@ def render_first(envs: VecEnv) -> np.ndarray:  # shared
     return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
 
 
-def render_fps(envs: VecEnv) -> float:  # shared
-    return float((envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30)
-
-
 def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # shared
+    """Writes the frames as an mp4; returns None, the frames of no video."""
     import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
     fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30

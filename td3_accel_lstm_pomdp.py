@@ -295,10 +295,9 @@ class Learner:
         for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
             getattr(self, f"{name}_target").load_state_dict(getattr(self, name).state_dict())
             getattr(self, f"{name}_target").requires_grad_(False).eval()
-        self.critic_params = [*self.qf1.parameters(), *self.qf2.parameters()]  # one clipped critic step
         self.max_grad_norm = args.max_grad_norm  # of every TD3 critic and actor step
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
-        self.q_optimizer = adam(self.critic_params, args.learning_rate)
+        self.q_optimizer = adam([*self.qf1.parameters(), *self.qf2.parameters()], args.learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         self.monitor = LossMonitor(LOSS_NAMES, device)
@@ -408,9 +407,8 @@ class ReplayBuffer:  # shared
 
     def add(self, obs, next_obs, actions, rewards, terminations, episode_ids, episode_steps) -> None:
         s = slice(self.pos, self.pos + self.num_envs)
-        self.obs[s], self.next_obs[s], self.actions[s] = obs, next_obs, actions
-        self.rewards[s], self.terminations[s] = rewards, terminations
-        self.episode_ids[s], self.episode_steps[s] = episode_ids, episode_steps
+        for key, value in zip(self.KEYS, (obs, next_obs, actions, rewards, terminations, episode_ids, episode_steps)):
+            getattr(self, key)[s] = value
         self.pos = (self.pos + self.num_envs) % self.capacity
         self.size = min(self.size + self.num_envs, self.capacity)
 
@@ -446,11 +444,15 @@ class ReplayBuffer:  # shared
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
-def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:  # shared
-    """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
+# own version: the TD3 steps clip the gradient norm (--max-grad-norm)
+def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer, max_norm=math.inf):
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor), its gradient norm clipped to max_norm;
+    returns the loss detached."""
     learner.monitor.watch(name, loss)
     optimizer.zero_grad()
     loss.backward()
+    if max_norm < math.inf:
+        nn.utils.clip_grad_norm_(optimizer.param_groups[0]["params"], max_norm, foreach=True)
     optimizer.step()
     return loss.detach()
 
@@ -466,12 +468,8 @@ def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, n
         target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
     qf1_values = learner.qf1(batch.windows, batch.actions)
     qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(batch.windows, batch.actions), target_q)
-    learner.monitor.watch("qf_loss", qf_loss)
-    learner.q_optimizer.zero_grad()
-    qf_loss.backward()
-    nn.utils.clip_grad_norm_(learner.critic_params, learner.max_grad_norm, foreach=True)
-    learner.q_optimizer.step()
-    return {"qf_loss": qf_loss.detach(), "qf1_values": qf1_values.detach()}  # reduced only when logged
+    qf_loss = gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer, learner.max_grad_norm)
+    return {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}  # reduced only when logged
 
 
 def td3_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch, actor_input: torch.Tensor) -> dict:
@@ -481,12 +479,7 @@ def td3_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch
     with torch.no_grad():
         critic_features = learner.qf1.features(batch.windows)
     actor_loss = -learner.qf1.value(critic_features, actions).mean()
-    learner.monitor.watch("actor_loss", actor_loss)
-    optimizer.zero_grad()
-    actor_loss.backward()
-    nn.utils.clip_grad_norm_(optimizer.param_groups[0]["params"], learner.max_grad_norm, foreach=True)
-    optimizer.step()
-    return {"actor_loss": actor_loss.detach()}
+    return {"actor_loss": gradient_step(learner, "actor_loss", actor_loss, optimizer, learner.max_grad_norm)}
 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
@@ -531,12 +524,8 @@ def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int
     frames = [render_first(envs)] if video else None
     while len(episodes) < num_episodes:
         next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
-        if frames is not None:
-            if done[0]:  # the env has already reset: its final frame is gone, the episode is complete
-                write_video(video, frames, envs)
-                frames = None
-            else:
-                frames.append(render_first(envs))
+        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
+            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
         for i, stats in finished:
             if counts[i] < quotas[i]:
                 counts[i] += 1
@@ -826,9 +815,8 @@ class Logger:  # shared
         from torch.utils.tensorboard import SummaryWriter
 
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
-        self.writer.add_text(
-            "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-        )
+        table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+        self.writer.add_text("hyperparameters", table)
         self.time, self.step, self.excluded, self.sps = time.time(), step, 0.0, float("nan")
 
     def scalars(self, values: dict, step: int, prefix: str = "") -> None:
@@ -919,22 +907,16 @@ def env_family(env_id: str) -> str:  # shared
         warnings.filterwarnings("ignore", message="Failed to find system libvulkan")
         import mani_skill.envs  # noqa: F401  (registers the ManiSkill ids)
     registered = getattr(sys.modules.get("mani_skill.utils.registration"), "REGISTERED_ENVS", {})
-    if env_id in registered:
-        return "maniskill"
-    if env_id in gym.registry:
-        return "gymnasium"
+    if env_id in registered or env_id in gym.registry:
+        return "maniskill" if env_id in registered else "gymnasium"
     raise UsageError(f"unknown env id '{env_id}'" + ("" if registered else " (ManiSkill is not installed)"))
-
-
-def family_defaults(family: str, cuda: bool) -> dict:  # shared
-    return {**FAMILY_DEFAULTS.get(family, {}), **({} if cuda else FAMILY_DEFAULTS.get(f"{family} on a CPU", {}))}
 
 
 def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before=()):  # shared
     """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. The carry's default
     (half the stage-2 buffer) is computed again at a resume unless it was given, now or when the run began
-    (derived_before), so `--stage2-buffer-size` at a resume also resizes it. Returns the args, the env family and the
-    fields derived this time."""
+    (derived_before), so `--stage2-buffer-size` at a resume also resizes it. Returns the args, the env family, the
+    fields derived this time and the env-family defaults filled in."""
     values = asdict(args)
     for name in LOCKED_FIELDS if checkpoint_args is not None else ():
         if name in values and name in given and values[name] != checkpoint_args[name]:
@@ -942,14 +924,14 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
                              f"{checkpoint_args[name]}; drop the flag to use the checkpoint's value")  # fmt: skip
     values.update({k: v for k, v in (checkpoint_args or {}).items() if k in values and k not in given | set(COMMAND_FIELDS)})
     family = env_family(values["env_id"])
-    if checkpoint_args is None:
-        values.update({k: v for k, v in family_defaults(family, cuda).items() if k not in given})
+    defaults = {**FAMILY_DEFAULTS.get(family, {}), **({} if cuda else FAMILY_DEFAULTS.get(f"{family} on a CPU", {}))}
+    values.update(filled := {k: v for k, v in defaults.items() if k not in given and checkpoint_args is None})
     carry = "stage2_carry_transitions"
     derived = [carry] if carry not in given and (checkpoint_args is None or carry in derived_before) else []
     if derived or values[carry] is None:
         values[carry] = values["stage2_buffer_size"] // 2
     validate(args := Args(**values))
-    return args, family, derived
+    return args, family, derived, filled
 
 
 def validate(a: Args) -> None:  # shared
@@ -1031,12 +1013,6 @@ def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tu
     return kept
 
 
-def index_ranges(indices) -> str:
-    """(8, 9, 10, 12) -> '8-10,12': a run of consecutive entries keeps index minus position constant."""
-    runs = [[i for _, i in run] for _, run in itertools.groupby(enumerate(indices), lambda p: p[1] - p[0])]
-    return ",".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in runs)
-
-
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
     """Each env masked as it is made; the note is the start line that says what the mask keeps."""
 
@@ -1049,7 +1025,7 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
     envs = VecEnv(args.env_id, num_envs, device, render, mask)
     kept, n = envs.envs.envs[0].indices, envs.envs.envs[0].env.observation_space.shape[0]
     source = "--obs-indices" if args.obs_indices is not None else f"--pomdp-keep {args.pomdp_keep}"
-    envs.note = f"  observation ({source}): entries {index_ranges(kept)} of {n}, size {n} -> {len(kept)}"
+    envs.note = f"  observation ({source}): entries {','.join(map(str, kept))} of {n}, size {n} -> {len(kept)}"
     return envs
 
 
@@ -1059,7 +1035,7 @@ def start(argv: list[str]):  # shared
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
     saved_args, derived_before = (checkpoint["args"], tuple(checkpoint.get("derived", ()))) if checkpoint else (None, ())
-    args, family, derived = resolve_args(cli_args, given, saved_args, cuda, derived_before)
+    args, family, derived, filled = resolve_args(cli_args, given, saved_args, cuda, derived_before)
     device = torch.device("cuda" if cuda else "cpu")
     run = RunState(**checkpoint["run"]) if checkpoint else RunState(stage1_done=args.stage1_steps == 0)
     base = os.path.join("runs", f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__")
@@ -1070,8 +1046,7 @@ def start(argv: list[str]):  # shared
     show_mujoco_warnings_once()
     if not args.evaluate:
         print(f"{SCRIPT_NAME}: {args.env_id} ({family}) on {device}; run dir {run_dir}", flush=True)
-        filled = {k: v for k, v in family_defaults(family, cuda).items() if k not in given}
-        if filled and checkpoint is None:
+        if filled:
             print("  env-family defaults: " + ", ".join(f"{k}={v}" for k, v in filled.items()))
         if checkpoint is not None:
             stream = f"--seed {args.seed}: a new RNG stream from here" if "seed" in given else "the saved RNG stream continues"
@@ -1085,10 +1060,10 @@ def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
     stage1 = f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
-    carry = f", carries up to {args.stage2_carry_transitions} stage-1 transitions" if args.stage1_steps and args.stage2_carry_transitions else ""  # fmt: skip
-    stage2 = (f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {stage2_actor_lr(args, not args.stage1_steps)}, "
-              f"learning starts {args.stage2_learning_starts}{carry}" if args.stage2_steps else "none (the accelerator alone)")  # fmt: skip
-    return f"stage 1: {stage1}; stage 2: {stage2}"
+    lr, carry = stage2_actor_lr(args, from_scratch=not args.stage1_steps), args.stage1_steps and args.stage2_carry_transitions
+    stage2 = f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {lr}, learning starts {args.stage2_learning_starts}"
+    stage2 += f", carries up to {carry} stage-1 transitions" if carry else ""
+    return f"stage 1: {stage1}; stage 2: {stage2 if args.stage2_steps else 'none (the accelerator alone)'}"
 
 
 def show_mujoco_warnings_once() -> None:  # shared
@@ -1117,11 +1092,8 @@ def render_first(envs: VecEnv) -> np.ndarray:  # shared
     return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
 
 
-def render_fps(envs: VecEnv) -> float:  # shared
-    return float((envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30)
-
-
 def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # shared
+    """Writes the frames as an mp4; returns None, the frames of no video."""
     import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
     fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30

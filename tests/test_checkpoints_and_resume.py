@@ -339,11 +339,11 @@ def test_resolve_args_derives_again_only_what_the_run_derived(script):
     derived = ("stage2_carry_transitions",)
     if script.SCRIPT_NAME == "sac_accel_rgb":
         pytest.skip("ManiSkill ids only: tests/test_rgb.py")
-    args, _, now = script.resolve_args(
+    args, _, now, _ = script.resolve_args(
         script.Args(eval_episodes=4, stage2_buffer_size=600), {"eval_episodes", "stage2_buffer_size"}, saved, False, derived
     )
     assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (3, 300, list(derived))  # no field but the carry
-    args, _, now = script.resolve_args(script.Args(stage2_buffer_size=600), {"stage2_buffer_size"}, saved, False, ())
+    args, _, now, _ = script.resolve_args(script.Args(stage2_buffer_size=600), {"stage2_buffer_size"}, saved, False, ())
     assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (3, 500, [])  # given when the run began
 
 

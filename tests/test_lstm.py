@@ -291,7 +291,7 @@ def test_pomdp_halfcheetah_run_prints_the_mask_and_evaluates_masked(tmp_path, mo
     code, run_dir = run_script(lstm, argv, tmp_path / "train", monkeypatch)
     assert code == 0
     out = capsys.readouterr().out
-    assert "  observation (--pomdp-keep velocities): entries 8-16 of 17, size 17 -> 9\n" in out
+    assert "  observation (--pomdp-keep velocities): entries 8,9,10,11,12,13,14,15,16 of 17, size 17 -> 9\n" in out
     final = load_checkpoint_file(run_dir, "final")
     assert final["args"]["pomdp_keep"] == "velocities" and final["args"]["obs_indices"] is None
     assert final["learner"]["qf1"]["lstm.weight_ih_l0"].shape == (4 * 16, 9)
