@@ -122,6 +122,11 @@ class Args:
     video_frequency: int = 1  # evaluations between recorded videos
     evaluate: bool = False  # with --checkpoint: evaluate its policies on eval_episodes deterministic episodes; trains nothing
 
+    @property
+    def carry(self) -> int:
+        """stage2_carry_transitions, where None is half of stage2_buffer_size (also after a resume that resizes it)."""
+        return self.stage2_buffer_size // 2 if self.stage2_carry_transitions is None else self.stage2_carry_transitions
+
 
 # What an env family changes in Args where no flag is given (the paper's ManiSkill tables); ManiSkill on a CPU
 # simulates one env per instance.
@@ -711,7 +716,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
     learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))
     rb = stage2_buffer()
-    carried = rb.copy_newest(stage1_rb, args.stage2_carry_transitions) if stage1_rb is not None else 0
+    carried = rb.copy_newest(stage1_rb, args.carry) if stage1_rb is not None else 0
     print(f"== stage 2 at step {run.global_step}: {reason}")
     if carried:
         print(f"  stage-2 buffer starts with the newest {carried} stage-1 transitions (--stage2-carry-transitions)")
@@ -783,7 +788,7 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
 
 
 def train(argv: list[str]) -> None:  # shared
-    args, family, device, checkpoint, run, run_dir, derived, reseed = start(argv)  # flags, checkpoint (after the divider)
+    args, family, device, checkpoint, run, run_dir, reseed = start(argv)  # flags, checkpoint (after the divider)
     if args.evaluate:
         return evaluate_checkpoint(args, family, device, checkpoint, run_dir)
     torch.manual_seed(args.seed)  # one torch RNG drives every random number of the run (init, noise, sampling)
@@ -802,7 +807,7 @@ def train(argv: list[str]) -> None:  # shared
     log = Logger(run_dir, args, run.global_step)
 
     def save(name: str) -> str:
-        return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, derived)
+        return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout)
 
     with stopping_safely(save, run, run_dir, [log.writer, envs, eval_envs]):
         at_switch = run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps)  # --stage1-steps 0, stage1.pt
@@ -813,7 +818,7 @@ def train(argv: list[str]) -> None:  # shared
         elif at_switch:
             reason = "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
         if run.stage == 1 and args.stage2_steps > 0:
-            stage1_rb, rb = (rb if args.stage2_carry_transitions else None), None  # no carry: freed before stage 2's
+            stage1_rb, rb = (rb if args.carry else None), None  # no carry: freed before stage 2's
             rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
             del stage1_rb  # stage 2 holds one buffer
             if at_switch and run.global_step > 0:
@@ -959,11 +964,9 @@ def env_family(env_id: str) -> str:  # shared
     raise UsageError(f"unknown env id '{env_id}'" + ("" if registered else " (ManiSkill is not installed)"))
 
 
-def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool, derived_before=()):  # shared
-    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. The carry's default
-    (half the stage-2 buffer) is computed again at a resume unless it was given, now or when the run began
-    (derived_before), so `--stage2-buffer-size` at a resume also resizes it. Returns the args, the env family, the
-    fields derived this time and the env-family defaults filled in."""
+def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool):  # shared
+    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. Returns the args,
+    the env family and the env-family defaults filled in."""
     values = asdict(args)
     for name in LOCKED_FIELDS if checkpoint_args is not None else ():
         if name in values and name in given and values[name] != checkpoint_args[name]:
@@ -973,12 +976,8 @@ def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], c
     family = env_family(values["env_id"])
     defaults = {**FAMILY_DEFAULTS.get(family, {}), **({} if cuda else FAMILY_DEFAULTS.get(f"{family} on a CPU", {}))}
     values.update(filled := {k: v for k, v in defaults.items() if k not in given and checkpoint_args is None})
-    carry = "stage2_carry_transitions"
-    derived = [carry] if carry not in given and (checkpoint_args is None or carry in derived_before) else []
-    if derived or values[carry] is None:
-        values[carry] = values["stage2_buffer_size"] // 2
     validate(args := Args(**values))
-    return args, family, derived, filled
+    return args, family, filled
 
 
 def validate(a: Args) -> None:  # shared
@@ -998,8 +997,8 @@ def validate(a: Args) -> None:  # shared
         (a.batch_size <= a.buffer_size, f"--batch-size {a.batch_size} is larger than --buffer-size {a.buffer_size} can ever hold"),
         (a.stage2_batch_size <= a.stage2_buffer_size,
          f"--stage2-batch-size {a.stage2_batch_size} is larger than --stage2-buffer-size {a.stage2_buffer_size} can ever hold"),
-        (a.stage2_carry_transitions <= a.stage2_buffer_size,
-         f"--stage2-carry-transitions {a.stage2_carry_transitions} is more than --stage2-buffer-size {a.stage2_buffer_size} holds"),
+        (a.carry <= a.stage2_buffer_size,
+         f"--stage2-carry-transitions {a.carry} is more than --stage2-buffer-size {a.stage2_buffer_size} holds"),
         (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency,
          f"--bc-batch-size {a.bc_batch_size} is larger than the {a.bc_frequency} windows a BC round collects (--bc-frequency)"),
         (not a.evaluate or a.checkpoint is not None, "--evaluate needs --checkpoint PATH (the policies to evaluate)"),
@@ -1023,8 +1022,7 @@ def start(argv: list[str]):  # shared
     cli_args, given = parse_args(argv), explicit_flags(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
-    saved_args, derived_before = (checkpoint["args"], tuple(checkpoint.get("derived", ()))) if checkpoint else (None, ())
-    args, family, derived, filled = resolve_args(cli_args, given, saved_args, cuda, derived_before)
+    args, family, filled = resolve_args(cli_args, given, checkpoint["args"] if checkpoint else None, cuda)
     device = torch.device("cuda" if cuda else "cpu")
     run = RunState(**checkpoint["run"]) if checkpoint else RunState(stage1_done=args.stage1_steps == 0)
     base = os.path.join("runs", f"{args.env_id.replace(':', '_')}__{args.exp_name}__{args.seed}__")
@@ -1042,14 +1040,14 @@ def start(argv: list[str]):  # shared
             print(f"  resumed from {args.checkpoint} at step {run.global_step} (stage {run.stage}); settings from the "
                   f"checkpoint unless given as flags; {stream}")  # fmt: skip
         print("  " + plan_line(args), flush=True)
-    return args, family, device, checkpoint, run, run_dir, derived, "seed" in given
+    return args, family, device, checkpoint, run, run_dir, "seed" in given
 
 
 def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
     stage1 = f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
-    lr, carry = stage2_actor_lr(args, from_scratch=not args.stage1_steps), args.stage1_steps and args.stage2_carry_transitions
+    lr, carry = stage2_actor_lr(args, from_scratch=not args.stage1_steps), args.stage1_steps and args.carry
     stage2 = f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {lr}, learning starts {args.stage2_learning_starts}"
     stage2 += f", carries up to {carry} stage-1 transitions" if carry else ""
     return f"stage 1: {stage1}; stage 2: {stage2 if args.stage2_steps else 'none (the accelerator alone)'}"
@@ -1118,7 +1116,7 @@ def load_checkpoint(path: str) -> dict:  # shared
     return state
 
 
-def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout, derived: list):  # shared
+def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout):  # shared
     """Networks, optimizers, counters and RNG, written atomically; the replay buffer with --save-buffers, and always
     where stage 2 carried stage-1 transitions (refilling it empty would bring back the hand-over dip). A stage-1
     checkpoint without the buffer keeps the newest transitions the carry needs, so stage 2 can start from it."""
@@ -1129,13 +1127,13 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
         rng["cuda"] = torch.cuda.get_rng_state()
     learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
-                 rng=rng, derived=derived)  # fmt: skip
-    note, carried_stage2 = "", run.stage == 2 and bool(run.switch_step) and args.stage2_carry_transitions > 0
+                 rng=rng)  # fmt: skip
+    note, carried_stage2 = "", run.stage == 2 and bool(run.switch_step) and args.carry > 0
     if rb is not None and (args.save_buffers or carried_stage2):
         state["buffers"] = {"replay": buffer_state(rb), "stage": run.stage}
         note = f" (with replay buffer, {sum(t.nbytes for t in state['buffers']['replay'].values() if torch.is_tensor(t)) / 2**20:.1f} MiB)"
-    elif rb is not None and run.stage == 1 and args.stage2_carry_transitions > 0 and rb.size > 0:
-        state["carry"] = newest_transitions(rb, args.stage2_carry_transitions)
+    elif rb is not None and run.stage == 1 and args.carry > 0 and rb.size > 0:
+        state["carry"] = newest_transitions(rb, args.carry)
         note = f" (with the newest {len(state['carry']['actions'])} stage-1 transitions for the carry)"
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(state, f"{path}.tmp")
@@ -1160,10 +1158,10 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
     if run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps):  # straight to the hand-over
         # Only read by the carry: the buffer takes the size of what the checkpoint holds (its stage-1 buffer or carry).
         source = saved["replay"] if saved is not None and saved["stage"] == 1 else checkpoint.get("carry")
-        if args.stage2_carry_transitions and source is None:
-            raise UsageError(f"--stage2-carry-transitions {args.stage2_carry_transitions}: {args.checkpoint} holds no stage-1 "
+        if args.carry and source is None:
+            raise UsageError(f"--stage2-carry-transitions {args.carry}: {args.checkpoint} holds no stage-1 "
                              "transitions; pass --stage2-carry-transitions 0 to start stage 2 with an empty buffer")  # fmt: skip
-        return load_buffer(stage1_buffer(len(source["actions"])), source) if args.stage2_carry_transitions else None
+        return load_buffer(stage1_buffer(len(source["actions"])), source) if args.carry else None
     rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
     if saved is not None and saved["stage"] == run.stage:
         if (slots := len(saved["replay"]["actions"])) == rb.capacity:

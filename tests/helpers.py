@@ -20,7 +20,7 @@ def tiny_args(script, **overrides):
         bc_batch_size=4,
         bc_frequency=10,
         tau=0.5,
-        stage2_carry_transitions=0,  # resolve_args fills the default; the unit tests of other mechanisms carry nothing
+        stage2_carry_transitions=0,  # None would carry half the stage-2 buffer; the unit tests of other mechanisms carry nothing
     )
     values.update(overrides)
     return script.Args(**values)

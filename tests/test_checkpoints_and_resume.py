@@ -32,12 +32,12 @@ from tests.helpers import checkpoint_parts, fill_buffer, read_lines, stage1_with
 def test_write_checkpoint_is_atomic_loads_weights_only_and_refuses_a_non_finite_state(script, tmp_path):
     args = tiny_args(script)
     run, learner, rb, rollout = checkpoint_parts(script, args)
-    path = script.write_checkpoint(str(tmp_path / "checkpoints" / "ok.pt"), args, run, learner, rb, rollout, [])
+    path = script.write_checkpoint(str(tmp_path / "checkpoints" / "ok.pt"), args, run, learner, rb, rollout)
     assert os.listdir(tmp_path / "checkpoints") == ["ok.pt"]  # no temp file left behind
     assert script.load_checkpoint(path)["run"]["next_episode_id"] == 1
     learner.monitor.watch("qf_loss", torch.tensor(float("nan")))
     with pytest.raises(script.NonFiniteLoss):
-        script.write_checkpoint(str(tmp_path / "checkpoints" / "poisoned.pt"), args, run, learner, rb, rollout, [])
+        script.write_checkpoint(str(tmp_path / "checkpoints" / "poisoned.pt"), args, run, learner, rb, rollout)
     assert sorted(os.listdir(tmp_path / "checkpoints")) == ["ok.pt"]
     state = {"format": script.CHECKPOINT_FORMAT, "script": script.SCRIPT_NAME}
     torch.save({**state, "evil": types.SimpleNamespace()}, tmp_path / "pickled.pt")
@@ -315,36 +315,36 @@ def test_a_seed_given_at_resume_starts_a_new_rng_stream_and_none_continues_the_s
 
 
 @pytest.mark.slow
-def test_a_derived_default_is_derived_again_at_resume_unless_it_was_given(script, gym_spec, tmp_path, monkeypatch):
+def test_a_derived_default_is_derived_again_at_resume_unless_it_was_given(script, gym_spec, tmp_path, monkeypatch, capsys):
     """The paper's buffer-size study from one stage-1 checkpoint: --stage2-buffer-size at the resume resizes the
     carry it derives (half the buffer); a carry the first run gave explicitly stays."""
     ck = stage1_checkpoint(script, gym_spec, tmp_path, monkeypatch)
-    assert torch.load(ck, weights_only=True)["derived"] == ["stage2_carry_transitions"]
+    assert torch.load(ck, weights_only=True)["args"]["stage2_carry_transitions"] is None  # derived, so saved as None
     (tmp_path / "small").mkdir()
+    capsys.readouterr()
     code, run_dir = run_script(script, ["--checkpoint", ck, "--stage2-buffer-size", "64"], tmp_path / "small", monkeypatch)
-    assert code == 0
-    final = load_checkpoint_file(run_dir, "final")
-    assert final["args"]["stage2_buffer_size"] == 64 and final["args"]["stage2_carry_transitions"] == 32
+    assert code == 0 and "starts with the newest 32 stage-1 transitions" in capsys.readouterr().out
+    final = script.Args(**load_checkpoint_file(run_dir, "final")["args"])
+    assert (final.stage2_buffer_size, final.carry) == (64, 32)
     (tmp_path / "given").mkdir()
     given = stage1_checkpoint(script, gym_spec, tmp_path / "given", monkeypatch, "--stage2-carry-transitions", "40")
-    assert torch.load(given, weights_only=True)["derived"] == []
+    assert torch.load(given, weights_only=True)["args"]["stage2_carry_transitions"] == 40
     (tmp_path / "given" / "resume").mkdir()
+    capsys.readouterr()
     code, run_dir = run_script(script, ["--checkpoint", given, "--stage2-buffer-size", "64"], tmp_path / "given" / "resume", monkeypatch)  # fmt: skip
-    assert code == 0 and load_checkpoint_file(run_dir, "final")["args"]["stage2_carry_transitions"] == 40
+    assert code == 0 and "starts with the newest 40 stage-1 transitions" in capsys.readouterr().out
 
 
-def test_resolve_args_derives_again_only_what_the_run_derived(script):
+def test_the_carry_default_follows_the_resolved_stage2_buffer(script):
     saved = {**vars(script.Args(env_id="Pendulum-v1", stage2_buffer_size=1000)), "num_eval_envs": 3}
-    saved["stage2_carry_transitions"] = 500
-    derived = ("stage2_carry_transitions",)
     if script.SCRIPT_NAME == "sac_accel_rgb":
         pytest.skip("ManiSkill ids only: tests/test_rgb.py")
-    args, _, now, _ = script.resolve_args(
-        script.Args(eval_episodes=4, stage2_buffer_size=600), {"eval_episodes", "stage2_buffer_size"}, saved, False, derived
+    args, _, _ = script.resolve_args(
+        script.Args(eval_episodes=4, stage2_buffer_size=600), {"eval_episodes", "stage2_buffer_size"}, saved, False
     )
-    assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (3, 300, list(derived))  # no field but the carry
-    args, _, now, _ = script.resolve_args(script.Args(stage2_buffer_size=600), {"stage2_buffer_size"}, saved, False, ())
-    assert (args.num_eval_envs, args.stage2_carry_transitions, now) == (3, 500, [])  # given when the run began
+    assert (args.num_eval_envs, args.stage2_carry_transitions, args.carry) == (3, None, 300)  # no field but the carry
+    args, _, _ = script.resolve_args(script.Args(stage2_buffer_size=600), {"stage2_buffer_size"}, {**saved, "stage2_carry_transitions": 500}, False)  # fmt: skip
+    assert (args.num_eval_envs, args.carry) == (3, 500)  # given when the run began
 
 
 @pytest.mark.slow

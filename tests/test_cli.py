@@ -32,14 +32,14 @@ def test_resolve_args_takes_checkpoint_settings_and_refuses_conflicts(script):
     from dataclasses import asdict
 
     saved = asdict(script.Args(context_len=5, d_model=64, learning_rate=1e-3, stage1_steps=10))
-    args, _, _, _ = script.resolve_args(script.Args(), set(), saved, cuda=False)
+    args, _, _ = script.resolve_args(script.Args(), set(), saved, cuda=False)
     assert args.context_len == 5 and args.d_model == 64 and args.learning_rate == 1e-3
     assert args.stage1_steps == 10  # run length from the checkpoint too, unless given
-    args, _, _, _ = script.resolve_args(script.Args(stage1_steps=99), {"stage1_steps"}, saved, cuda=False)
+    args, _, _ = script.resolve_args(script.Args(stage1_steps=99), {"stage1_steps"}, saved, cuda=False)
     assert args.stage1_steps == 99
-    args, _, _, _ = script.resolve_args(script.Args(device="cpu"), {"device"}, {**saved, "device": "cuda"}, cuda=False)
+    args, _, _ = script.resolve_args(script.Args(device="cpu"), {"device"}, {**saved, "device": "cuda"}, cuda=False)
     assert args.device == "cpu"  # machine settings always from the command line
-    args, _, _, _ = script.resolve_args(script.Args(stage2_actor_lr=1e-5), {"stage2_actor_lr"}, saved, cuda=False)
+    args, _, _ = script.resolve_args(script.Args(stage2_actor_lr=1e-5), {"stage2_actor_lr"}, saved, cuda=False)
     assert args.stage2_actor_lr == 1e-5
     with pytest.raises(script.UsageError, match="context-len 3 conflicts"):
         script.resolve_args(script.Args(context_len=3), {"context_len"}, saved, cuda=False)
