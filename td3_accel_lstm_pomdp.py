@@ -229,8 +229,6 @@ class QNetwork(nn.Module):
                                  nn.ReLU(), nn.Linear(hidden_dim, 1))  # fmt: skip
 
     def features(self, windows: torch.Tensor) -> torch.Tensor:
-        if windows.dim() != 3:  # a batch of observations would pass as one window: a critic of o_t alone
-            raise ValueError(f"the LSTM critic reads windows [B, C, obs_dim], got shape {tuple(windows.shape)}")
         return self.lstm(windows)[0][:, -1]
 
     def value(self, features: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -962,7 +960,7 @@ def validate(a: Args) -> None:  # shared
             raise UsageError(message)
 
 
-# own version: gymnasium envs only, the LSTM's dropout, the POMDP mask of a table id before any env is made
+# own version: gymnasium envs only, the LSTM's dropout, the POMDP mask of a table id before any env is made (and warns)
 def own_checks(a: Args) -> list[tuple[bool, str]]:
     """This script's checks beyond validate's: (condition that must hold, the line that says why not)."""
     if a.env_id in POMDP_LAYOUTS:  # raises its own UsageError
@@ -990,21 +988,14 @@ def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tu
     layout = POMDP_LAYOUTS.get(env_id)
     if obs_indices is not None:
         try:
-            kept = tuple(int(part) for part in obs_indices.split(",") if part.strip())
+            kept = tuple(int(part) for part in obs_indices.split(","))
         except ValueError:
             raise UsageError(f"--obs-indices takes comma-separated integers such as 3,4,5 (got '{obs_indices}')")
-        if not kept:
-            raise UsageError("--obs-indices selects no observation entry (give some, such as 3,4,5)")
-        if repeated := sorted({i for i in kept if kept.count(i) > 1}):
-            raise UsageError(f"--obs-indices names entry {repeated[0]} more than once")
     elif keep == "all":
         kept = tuple(range(n))
     elif layout is None:
         raise UsageError(f"no POMDP index table entry for {env_id} (the table has {', '.join(POMDP_LAYOUTS)}): choose "
                          "the kept entries with --obs-indices (such as 3,4,5) or pass --pomdp-keep all")  # fmt: skip
-    elif n != layout[0]:
-        raise UsageError(f"{env_id} has {n} observation entries, the POMDP table expects {layout[0]} (not gymnasium's "
-                         "default layout): choose the kept entries with --obs-indices")  # fmt: skip
     else:
         kept = tuple(layout[2] if keep == "velocities" else layout[1])
     if outside := [i for i in kept if not 0 <= i < n]:

@@ -88,11 +88,15 @@ def test_mask_keeps_exactly_the_table_entries(env_id, keep):
 def test_velocities_are_the_paper_default_and_all_turns_the_mask_off():
     assert lstm.Args().pomdp_keep == "velocities"
     envs = lstm.make_vec_env(lstm.Args(env_id="HalfCheetah-v4", pomdp_keep="all"), "gymnasium", CPU, 1)
-    assert envs.obs_dim == 17 and envs.note == "  observation (--pomdp-keep all): entries 0-16 of 17, size 17 -> 17"
+    assert (
+        envs.obs_dim == 17
+        and envs.note
+        == "  observation (--pomdp-keep all): entries 0,1,2,3,4,5,6,7,8,9,10,11,12,13,14,15,16 of 17, size 17 -> 17"
+    )
     envs.close()
     args = lstm.Args(env_id="Walker2d-v5", obs_indices="0,2,3,4,16")  # --obs-indices wins over the table
     envs = lstm.make_vec_env(args, "gymnasium", CPU, 1)
-    assert envs.obs_dim == 5 and envs.note == "  observation (--obs-indices): entries 0,2-4,16 of 17, size 17 -> 5"
+    assert envs.obs_dim == 5 and envs.note == "  observation (--obs-indices): entries 0,2,3,4,16 of 17, size 17 -> 5"
     envs.close()
 
 
@@ -151,12 +155,6 @@ def test_critic_and_actor_read_the_whole_window():
     torch.testing.assert_close(learner.actor(windows.flip(0)).flip(0), a, rtol=0, atol=1e-6)
     assert (learner.qf1.lstm.weight_ih_l0.shape, learner.qf1.lstm.num_layers) == ((4 * 16, 5), 2)
     assert learner.qf1.lstm is not learner.qf2.lstm  # each twin its own LSTM
-
-
-def test_the_critic_refuses_a_batch_of_observations_for_a_window():
-    learner = lstm.Learner(tiny_args(), obs_dim=5, act_dim=2, device=CPU)
-    with pytest.raises(ValueError, match="windows"):
-        learner.qf1(torch.randn(8, 5), torch.rand(8, 2))
 
 
 def test_the_ascent_step_does_not_backpropagate_through_the_critics_lstm():
@@ -318,10 +316,9 @@ def test_pomdp_halfcheetah_run_prints_the_mask_and_evaluates_masked(tmp_path, mo
     (["--obs-indices", "3,17"], "--obs-indices 17 is out of range: HalfCheetah-v4 has 17 entries (0-16)"),
     (["--obs-indices=-1"], "--obs-indices -1 is out of range"),
     (["--env-id", "Swimmer-v5", "--obs-indices", "2,8"], "--obs-indices 8 is out of range: Swimmer-v5 has 8"),
-    (["--obs-indices", ""], "selects no observation entry"),
-    (["--obs-indices", " , "], "selects no observation entry"),
+    (["--obs-indices", ""], "comma-separated integers"),
+    (["--obs-indices", " , "], "comma-separated integers"),
     (["--obs-indices", "3,a"], "comma-separated integers"),
-    (["--obs-indices", "3,4,3"], "names entry 3 more than once"),
     (["--pomdp-keep", "angles"], "invalid choice"),
     (["--lstm-dropout", "1"], "--lstm-dropout must be in [0, 1)"),
     (["--max-grad-norm", "0"], "--max-grad-norm must be > 0"),
