@@ -64,7 +64,6 @@ class Args:
     buffer_size: int = 1_000_000  # stage-1 replay buffer (ManiSkill: 50_000)
     learning_starts: int = 1_000  # env steps of uniform random actions before the accelerator learns (ManiSkill: 5_000)
     utd: float = 1.0  # gradient steps per env step (ManiSkill: 0.5)
-    policy_frequency: int = 1  # actor and temperature steps: d of them every d-th critic step (CleanRL's delay)
     hidden_dim: int = 256  # width of the two hidden layers of the accelerator's actor and of the critics
 
     # the transformer actor
@@ -128,16 +127,14 @@ class Args:
         return self.stage2_buffer_size // 2 if self.stage2_carry_transitions is None else self.stage2_carry_transitions
 
 
-# What an env family changes in Args where no flag is given (the paper's ManiSkill tables); ManiSkill on a CPU
-# simulates one env per instance.
-# fmt: off
+# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; on a CPU ManiSkill
+# simulates one env per instance).
 FAMILY_DEFAULTS = {
     "maniskill": dict(gamma=0.99, tau=0.005, batch_size=256, buffer_size=50_000, learning_starts=5_000, utd=0.5,
                       stage1_steps=100_000, stage2_steps=100_000, stage2_buffer_size=30_000, stage2_learning_starts=5_000,
                       num_envs=50, num_eval_envs=16, eval_episodes=16),
     "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
-}
-# fmt: on
+}  # fmt: skip
 LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
 
 
@@ -292,11 +289,9 @@ class TransformerActor(nn.Module):
         self.head = nn.Linear(d_model, out_dim)
         self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(context_len), persistent=False)
 
-    def features(self, windows: torch.Tensor) -> torch.Tensor:
-        return self.norm(encode_last_token(self.encoder, self.embed(windows) + self.pos_embed, self.causal_mask))
-
     def forward(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return gaussian_head(self.head(self.features(windows)))
+        x = self.embed(windows) + self.pos_embed
+        return gaussian_head(self.head(self.norm(encode_last_token(self.encoder, x, self.causal_mask))))
 
 
 class Temperature(nn.Module):  # shared
@@ -684,9 +679,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.batch_size, 1)
                 latest.update(sac_critic_update(learner, batch, learner.actor, batch.next_obs, args))
-                if run.update_count % args.policy_frequency == 0:
-                    for _ in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
-                        latest.update(sac_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs))
+                latest.update(sac_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs))
                 soft_update(learner, ("qf1", "qf2"), args.tau)
 
         # Alg. 1, lines 14-16: a behaviour-cloning round on T (Alg. 3), then T is cleared.
@@ -756,11 +749,9 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
                 batch = rb.sample(args.stage2_batch_size, C)
                 transformer, optimizer = learner.transformer, learner.transformer_optimizer
                 latest.update(sac_critic_update(learner, batch, transformer, batch.next_windows, args))
-                if run.update_count % args.policy_frequency == 0:
-                    transformer.train()  # dropout in updates only
-                    for _ in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
-                        latest.update(sac_actor_update(learner, transformer, optimizer, batch, batch.windows))
-                    transformer.eval()
+                transformer.train()  # dropout in updates only
+                latest.update(sac_actor_update(learner, transformer, optimizer, batch, batch.windows))
+                transformer.eval()
                 soft_update(learner, ("qf1", "qf2"), args.tau)
         log.losses(latest, step, run.stage)
 
