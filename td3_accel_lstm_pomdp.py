@@ -185,18 +185,11 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: C
 
 
 # ---- Partial observability: the policies see only some entries of each observation ----------------------------------
-class PomdpObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
-    """Keeps the observation entries `indices`, in that order, with the reduced Box space. Records its arguments, as
-    gymnasium's own wrappers do, so env.spec rebuilds the masked env."""
-
-    def __init__(self, env: gym.Env, indices: tuple[int, ...]):
-        gym.utils.RecordConstructorArgs.__init__(self, indices=tuple(int(i) for i in indices))
-        gym.ObservationWrapper.__init__(self, env)
-        self.indices, space = np.asarray(indices, dtype=np.int64), env.observation_space
-        self.observation_space = gym.spaces.Box(space.low[self.indices], space.high[self.indices], dtype=space.dtype)
-
-    def observation(self, observation: np.ndarray) -> np.ndarray:
-        return observation[self.indices]
+def mask_observations(env: gym.Env, indices: tuple[int, ...]) -> gym.Env:
+    """The env with only the observation entries `indices`, in that order, and the reduced Box space."""
+    space, kept = env.observation_space, np.asarray(indices, dtype=np.int64)
+    box = gym.spaces.Box(space.low[kept], space.high[kept], dtype=space.dtype)
+    return gym.wrappers.TransformObservation(env, lambda observation: observation[kept], box)
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
@@ -1006,14 +999,16 @@ def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tu
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
     """Each env masked as it is made; the note is the start line that says what the mask keeps."""
 
+    kept = []
+
     def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for VecEnv's usual refusal
         if not all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
             return env
-        n = env.observation_space.shape[0]
-        return PomdpObservation(env, pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, n))
+        kept[:] = pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0])
+        return mask_observations(env, kept)
 
     envs = VecEnv(args.env_id, num_envs, device, render, mask)
-    kept, n = envs.envs.envs[0].indices, envs.envs.envs[0].env.observation_space.shape[0]
+    n = envs.envs.envs[0].env.observation_space.shape[0]
     source = "--obs-indices" if args.obs_indices is not None else f"--pomdp-keep {args.pomdp_keep}"
     envs.note = f"  observation ({source}): entries {','.join(map(str, kept))} of {n}, size {n} -> {len(kept)}"
     return envs

@@ -49,7 +49,7 @@ def masked_env(env_id, keep, obs_indices=None):
     """An env wrapped as the script wraps each of its envs, and the entries it keeps."""
     env = gym.make(env_id)
     kept = lstm.pomdp_indices(env_id, keep, obs_indices, env.observation_space.shape[0])
-    return lstm.PomdpObservation(env, kept), kept
+    return lstm.mask_observations(env, kept), kept
 
 
 @pytest.mark.parametrize("keep", ["velocities", "positions"])
