@@ -116,7 +116,6 @@ class Args:
     # checkpoints and watching (after the divider)
     checkpoint: Optional[str] = None  # checkpoint to resume from, or a stage-1 checkpoint to start stage 2 from
     checkpoint_frequency: int = 50_000  # env steps between checkpoints (also written at the switch and the end)
-    save_buffers: bool = False  # also save the replay buffer in checkpoints (large; without it a resume refills it)
     capture_video: bool = False  # record one eval episode of each policy every video_frequency evaluations (runs/RUN/videos/)
     video_frequency: int = 1  # evaluations between recorded videos
     evaluate: bool = False  # with --checkpoint: evaluate its policies on eval_episodes deterministic episodes; trains nothing
@@ -443,7 +442,6 @@ class ReplayBuffer:  # shared
         self.episode_ids = torch.full((self.capacity,), -1, dtype=torch.long, device=device)
         self.episode_steps = torch.zeros(self.capacity, dtype=torch.long, device=device)
         self.pos, self.size = 0, 0
-        self.min_fill = 0  # a resume without the saved buffer waits for this many fresh transitions
 
     def add(self, obs, next_obs, actions, rewards, terminations, episode_ids, episode_steps) -> None:
         s = slice(self.pos, self.pos + self.num_envs)
@@ -675,7 +673,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         log.episodes(finished, step)
 
         # Alg. 1, lines 10-13 and 17-20: the accelerator's SAC update.
-        if step > args.learning_starts and rb.size >= max(args.batch_size, rb.min_fill):
+        if step > args.learning_starts and rb.size >= args.batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.batch_size, 1)
                 latest.update(sac_critic_update(learner, batch, learner.actor, batch.next_obs, args))
@@ -744,7 +742,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
         # Alg. 2, lines 5-15: SAC with the transformer actor on windows.
         ready = stage2_step >= args.stage2_learning_starts and (not from_scratch or step > args.learning_starts)
-        if ready and rb.size >= max(args.stage2_batch_size, rb.min_fill):
+        if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
                 transformer, optimizer = learner.transformer, learner.transformer_optimizer
@@ -1108,28 +1106,22 @@ def load_checkpoint(path: str) -> dict:  # shared
 
 
 def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout):  # shared
-    """Networks, optimizers, counters and RNG, written atomically; the replay buffer with --save-buffers, and always
-    where stage 2 carried stage-1 transitions (refilling it empty would bring back the hand-over dip). A stage-1
-    checkpoint without the buffer keeps the newest transitions the carry needs, so stage 2 can start from it."""
+    """Networks, optimizers, counters, RNG and the replay buffer, written atomically: a resume continues the run as if
+    it had never stopped (a refilled buffer would not, and an empty one after the switch brings back the dip)."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
     rng = {"torch": torch.get_rng_state()}
     if rollout.obs.device.type == "cuda":
         rng["cuda"] = torch.cuda.get_rng_state()
     learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
+    buffer = buffer_state(rb) if rb is not None else None
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
-                 rng=rng)  # fmt: skip
-    note, carried_stage2 = "", run.stage == 2 and bool(run.switch_step) and args.carry > 0
-    if rb is not None and (args.save_buffers or carried_stage2):
-        state["buffers"] = {"replay": buffer_state(rb), "stage": run.stage}
-        note = f" (with replay buffer, {sum(t.nbytes for t in state['buffers']['replay'].values() if torch.is_tensor(t)) / 2**20:.1f} MiB)"
-    elif rb is not None and run.stage == 1 and args.carry > 0 and rb.size > 0:
-        state["carry"] = newest_transitions(rb, args.carry)
-        note = f" (with the newest {len(state['carry']['actions'])} stage-1 transitions for the carry)"
+                 rng=rng, buffer=buffer)  # fmt: skip
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(state, f"{path}.tmp")
     os.replace(f"{path}.tmp", path)  # atomic: a crash mid-write never leaves a truncated checkpoint behind
-    print(f"  checkpoint: {path}{note}")
+    mib = sum(t.nbytes for t in (buffer or {}).values() if torch.is_tensor(t)) / 2**20
+    print(f"  checkpoint: {path} (with the replay buffer, {mib:.1f} MiB)")
     return path
 
 
@@ -1145,25 +1137,15 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
         torch.set_rng_state(checkpoint["rng"]["torch"])
         if torch.cuda.is_available() and args.device != "cpu" and "cuda" in checkpoint["rng"]:
             torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
-    saved = checkpoint.get("buffers")
+    saved = checkpoint["buffer"]
     if run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps):  # straight to the hand-over
-        # Only read by the carry: the buffer takes the size of what the checkpoint holds (its stage-1 buffer or carry).
-        source = saved["replay"] if saved is not None and saved["stage"] == 1 else checkpoint.get("carry")
-        if args.carry and source is None:
-            raise UsageError(f"--stage2-carry-transitions {args.carry}: {args.checkpoint} holds no stage-1 "
-                             "transitions; pass --stage2-carry-transitions 0 to start stage 2 with an empty buffer")  # fmt: skip
-        return load_buffer(stage1_buffer(len(source["actions"])), source) if args.carry else None
+        # Only read by the carry: the stage-1 buffer at its saved size, whatever --buffer-size says now.
+        return load_buffer(stage1_buffer(len(saved["actions"])), saved) if args.carry else None
     rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
-    if saved is not None and saved["stage"] == run.stage:
-        if (slots := len(saved["replay"]["actions"])) == rb.capacity:
-            return load_buffer(rb, saved["replay"])
-        print(f"  warning: saved buffer holds {slots} slots, this one {rb.capacity}: starting a fresh buffer")
-    # Without the saved buffer, updates wait for more than a few hundred fresh transitions: they would overfit them.
-    starts = args.learning_starts if run.stage == 1 else args.stage2_learning_starts
-    batch_size = args.batch_size if run.stage == 1 else args.stage2_batch_size
-    rb.min_fill = min(rb.capacity, max(starts, 10 * batch_size))
-    print(f"  warning: no saved replay buffer; updates resume once it holds {rb.min_fill} fresh transitions")
-    return rb
+    if len(saved["actions"]) != rb.capacity:
+        raise UsageError(f"{args.checkpoint} holds a replay buffer of {len(saved['actions'])} slots, this run's has "
+                         f"{rb.capacity}: a resume keeps the buffer size of its stage")  # fmt: skip
+    return load_buffer(rb, saved)
 
 
 def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared
@@ -1189,14 +1171,6 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
         getattr(rb, k).copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
-
-
-def newest_transitions(rb: ReplayBuffer, count: int) -> dict:  # shared
-    """The newest `count` transitions as a buffer's state: what a stage-1 checkpoint keeps for the carry."""
-    size = max(min(count, rb.size) // rb.num_envs * rb.num_envs, rb.num_envs)
-    newest = ReplayBuffer(size, rb.obs.shape[1], rb.actions.shape[1], rb.num_envs, rb.device)
-    newest.copy_newest(rb, count)
-    return buffer_state(newest)
 
 
 SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arrived

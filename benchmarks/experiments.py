@@ -50,7 +50,7 @@ def seeds(n: int) -> range:
     return range(1, n + 1)
 
 
-HALFCHEETAH_TD3 = ["--eval-frequency", "5000", "--save-buffers", "--checkpoint-frequency", "10000"]
+HALFCHEETAH_TD3 = ["--eval-frequency", "5000", "--checkpoint-frequency", "10000"]
 
 
 def experiments() -> dict[str, list[Run]]:
@@ -83,8 +83,8 @@ def experiments() -> dict[str, list[Run]]:
         # is 10k steps (the dense evaluations of the hand-over), what fitted one session beside the other runs; with
         # updates it ran at about 14 env steps per second on one core, so the paper's 100k would add some 2 h per seed.
         "pullcube_sac_cpu": [
-            *[Run(sac, "PullCube-v1", "sac_only", s, ["--stage1-steps", "200000", "--stage2-steps", "0", "--bc-epochs", "0", "--eval-frequency", "10000", "--save-buffers", "--checkpoint-frequency", "10000"]) for s in seeds(2)],
-            *[Run(sac, "PullCube-v1", "accel", s, ["--stage1-steps", "100000", "--stage2-steps", "10000", "--eval-frequency", "10000", "--save-buffers", "--checkpoint-frequency", "10000"]) for s in seeds(2)],
+            *[Run(sac, "PullCube-v1", "sac_only", s, ["--stage1-steps", "200000", "--stage2-steps", "0", "--bc-epochs", "0", "--eval-frequency", "10000", "--checkpoint-frequency", "10000"]) for s in seeds(2)],
+            *[Run(sac, "PullCube-v1", "accel", s, ["--stage1-steps", "100000", "--stage2-steps", "10000", "--eval-frequency", "10000", "--checkpoint-frequency", "10000"]) for s in seeds(2)],
         ],
         # 5. RQ2 at a CPU scale: Pendulum-v1 without its angular velocity (cos, sin of the angle only) needs memory.
         "pendulum_pomdp_cpu": [

@@ -417,8 +417,8 @@ def main():
                    "come every 1000 steps, so lengths less than 1000 apart cannot measure them (the LSTM's)")  # fmt: skip
     p.add_argument("--stage2-from", metavar="CHECKPOINT", help="only: stage 2 from this stage-1 checkpoint with an "
                    "empty buffer")  # fmt: skip
-    p.add_argument("--carry", type=int, default=0, metavar="N", help="with --stage2-from (a checkpoint written with "
-                   "--save-buffers): also stage 2 with --stage2-carry-transitions N")  # fmt: skip
+    p.add_argument("--carry", type=int, default=0, metavar="N", help="with --stage2-from: also stage 2 "
+                   "with --stage2-carry-transitions N")  # fmt: skip
     a = p.parse_args()
     if not (a.bare or a.stage2_from) and min(a.stage1_lengths + a.stage2_lengths) <= WARMUP:
         p.error(f"run lengths count the {WARMUP} warm-up steps: each must be above {WARMUP}")

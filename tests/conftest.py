@@ -83,7 +83,7 @@ RGB_COVERED_ELSEWHERE = {
         test_a_signal_during_a_bc_round_is_handled_after_it test_a_signal_during_the_hand_over_saves_a_complete_stage2_start
         test_accelerator_alone_baseline test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer
         test_acting_labels_modes_and_noise test_capture_video_mujoco test_checkpoint_with_conflicting_architecture_is_refused
-        test_quiet_start_own_lines_first test_resume_flags_win_and_a_refilled_buffer_waits test_stage2_resume_takes_a_new_actor_lr
+        test_quiet_start_own_lines_first test_resume_flags_win_and_a_resized_buffer_is_refused test_stage2_resume_takes_a_new_actor_lr
         """.split(),
         NOT_FOR_IMAGES + " (ManiSkill RGB steps about 15 per second on CPU)",
     ),
@@ -373,8 +373,6 @@ def learner_snapshot(s):
         "run": copy.deepcopy(vars(s.run)),
         "rb_size": s.rb.size,
         "rb_obs": (s.rb.obs if hasattr(s.rb, "obs") else s.rb.state)[: s.rb.size].clone(),  # the RGB buffer: states
-        # what the loop's gate waits for: its batch, or more after a resume that refills the buffer
-        "min_fill": max(s.rb.min_fill, s.args.batch_size if s.run.stage == 1 else s.args.stage2_batch_size),
         "lrs": {
             name: getattr(s.learner, name).param_groups[0]["lr"]
             for name in s.learner.OPTIMIZERS

@@ -93,7 +93,7 @@ def params_differ(a, b):
 def stage1_with_buffers(script, spec, tmp_path, monkeypatch):
     """An accelerator-only run that leaves latest.pt (with its buffer) at step 200, mid stage 1."""
     argv = ["--env-id", "tests.envs:ShortPendulum-v0", "--stage1-steps", "400", "--stage2-steps", "0",
-            "--checkpoint-frequency", "200", "--save-buffers", "--buffer-size", "1000", *spec["tiny"]]  # fmt: skip
+            "--checkpoint-frequency", "200", "--buffer-size", "1000", *spec["tiny"]]  # fmt: skip
     (tmp_path / "first").mkdir()
     code, run_dir = run_script(script, argv, tmp_path / "first", monkeypatch)
     assert code == 0

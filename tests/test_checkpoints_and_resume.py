@@ -132,7 +132,7 @@ def test_checkpoint_with_conflicting_architecture_is_refused(mujoco_run, tmp_pat
 def test_resume_restores_networks_optimizers_rng_buffer_and_run_length(script, spec, tmp_path, monkeypatch):
     ck = stage1_with_buffers(script, spec, tmp_path, monkeypatch)
     saved = torch.load(ck, weights_only=True)
-    assert saved["run"]["global_step"] == 200 and saved["buffers"]["replay"]["size"] == 200
+    assert saved["run"]["global_step"] == 200 and saved["buffer"]["size"] == 200
     for name in script.Learner.OPTIMIZERS:
         if name != "ascent_optimizer":  # exists only with --ascent
             assert len(saved["learner"][name]["state"]) > 0, f"{name} saved without its state"
@@ -151,9 +151,8 @@ def test_resume_restores_networks_optimizers_rng_buffer_and_run_length(script, s
     (state,) = entry.calls
     assert_state_equal(state["learner"], saved["learner"], "learner")  # every network and optimizer
     assert torch.equal(state["rng"], saved["rng"]["torch"])
-    saved_rb = saved["buffers"]["replay"]
+    saved_rb = saved["buffer"]
     assert state["rb_size"] == 200 and torch.equal(state["rb_obs"], saved_rb["obs"][:200])  # the saved buffer
-    assert state["min_fill"] == saved["args"]["batch_size"]  # nothing to refill
     # Episode ids continue: no new episode can be joined to a saved one in a window.
     saved_ids = set(saved_rb["episode_ids"][:200].tolist())
     assert len(saved_ids) > 10 and min(added_ids) > max(saved_ids)
@@ -163,34 +162,24 @@ def test_resume_restores_networks_optimizers_rng_buffer_and_run_length(script, s
 
 
 @pytest.mark.slow
-def test_resume_flags_win_and_a_refilled_buffer_waits(script, spec, tmp_path, monkeypatch, capsys):
+def test_resume_flags_win_and_a_resized_buffer_is_refused(script, spec, tmp_path, monkeypatch, capsys):
     ck = stage1_with_buffers(script, spec, tmp_path, monkeypatch)
-    capsys.readouterr()
     entry = Capture(monkeypatch, script, "run_stage1", learner_snapshot)
-    sample_sizes = []
-    original_sample = script.ReplayBuffer.sample
-
-    def spy_sample(self, batch_size, context_len):
-        sample_sizes.append(self.size)
-        return original_sample(self, batch_size, context_len)
-
-    monkeypatch.setattr(script.ReplayBuffer, "sample", spy_sample)
     lr_flags = spec["resume_lr_flags"]
-    argv = ["--checkpoint", ck, "--stage1-steps", "800", "--buffer-size", "5000",
-            *[token for flag, value, _ in lr_flags for token in (flag, value)]]  # fmt: skip
+    argv = ["--checkpoint", ck, "--stage1-steps", "800", *[token for flag, value, _ in lr_flags for token in (flag, value)]]
     (tmp_path / "resume").mkdir()
     code, _ = run_script(script, argv, tmp_path / "resume", monkeypatch)
     assert code == 0
-    out = capsys.readouterr().out
-    assert "saved buffer holds 1000 slots, this one 5000" in out and "starting a fresh buffer" in out
     (state,) = entry.calls
     assert {name for *_, names in lr_flags for name in names} == set(state["lrs"])  # every optimizer's rate
     for flag, value, names in lr_flags:
         for name in names:
             assert state["lrs"][name] == float(value), f"{flag} {value} did not reach {name}"
-    refill = max(100, 10 * 32)  # max(learning_starts, ten batches) of the tiny settings
-    assert state["min_fill"] == refill and f"updates resume once it holds {refill}" in out
-    assert sample_sizes and min(sample_sizes) >= refill
+    capsys.readouterr()
+    (tmp_path / "resized").mkdir()
+    code, _ = run_script(script, ["--checkpoint", ck, "--buffer-size", "5000"], tmp_path / "resized", monkeypatch)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "holds a replay buffer of 1000 slots, this run's has 5000" in err[0], err
 
 
 @pytest.mark.slow
@@ -349,11 +338,10 @@ def test_the_carry_default_follows_the_resolved_stage2_buffer(script):
 
 @pytest.mark.slow
 def test_a_stage2_resume_keeps_the_carried_transitions(script, gym_spec, tmp_path, monkeypatch, capsys):
-    """Without --save-buffers, a stage-2 checkpoint of a run that carried stage-1 transitions still holds its
-    stage-2 buffer, so the resume keeps them (an empty buffer would bring back the hand-over dip); without a carry
-    it holds none and the buffer refills."""
+    """A stage-2 checkpoint holds the stage-2 buffer, its carried stage-1 transitions included, so the resume keeps
+    them (an empty buffer would bring back the hand-over dip)."""
     entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
-    for carry in ("100", "0"):
+    for carry, size in (("100", 300), ("0", 200)):  # carried + 200 stage-2 transitions
         argv = ["--env-id", gym_spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "400",
                 "--checkpoint-frequency", "400", "--stage2-carry-transitions", carry, *gym_spec["tiny"]]  # fmt: skip
         (tmp_path / carry).mkdir()
@@ -361,14 +349,9 @@ def test_a_stage2_resume_keeps_the_carried_transitions(script, gym_spec, tmp_pat
         assert code == 0
         ck = os.path.join(run_dir, "checkpoints", "latest.pt")
         saved = torch.load(ck, weights_only=True)
-        assert saved["run"]["stage"] == 2 and ("buffers" in saved) == (carry != "0")
+        assert saved["run"]["stage"] == 2 and saved["buffer"]["size"] == size
         (tmp_path / carry / "resume").mkdir()
-        capsys.readouterr()
         code, _ = run_script(script, ["--checkpoint", ck], tmp_path / carry / "resume", monkeypatch)
         assert code == 0
         resumed = entry.calls[-1]
-        if carry != "0":
-            assert resumed["rb_size"] == saved["buffers"]["replay"]["size"] == 300  # 100 carried + 200 of stage 2
-            assert resumed["min_fill"] == 32 and "no saved replay buffer" not in capsys.readouterr().out
-        else:
-            assert resumed["rb_size"] == 0 and "no saved replay buffer" in capsys.readouterr().out
+        assert resumed["rb_size"] == size and torch.equal(resumed["rb_obs"], saved["buffer"]["obs"][:size])

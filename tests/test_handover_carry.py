@@ -54,13 +54,13 @@ def test_carried_windows_never_cross_episodes_and_continue_into_stage2(script):
 def test_a_real_hand_over_carries_the_newest_stage1_transitions(script, spec, tmp_path, monkeypatch, capsys):
     if spec["gym_env"] is None:
         pytest.skip("needs a gymnasium env (the RGB script's runs are in tests/test_rgb.py)")
-    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "100", "--save-buffers",
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "100",
             "--buffer-size", "1000", "--stage2-buffer-size", "1000", "--stage2-carry-transitions", "120", *spec["tiny"]]  # fmt: skip
     code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
     out = capsys.readouterr().out
     assert code == 0 and "stage-2 buffer starts with the newest 120 stage-1 transitions" in out, out
-    stage1 = load_checkpoint_file(run_dir, "stage1")["buffers"]["replay"]
-    final = load_checkpoint_file(run_dir, "final")["buffers"]["replay"]
+    stage1 = load_checkpoint_file(run_dir, "stage1")["buffer"]
+    final = load_checkpoint_file(run_dir, "final")["buffer"]
     assert stage1["size"] == 300 and final["size"] == 120 + 100
     newest = torch.arange(180, 300)
     for k in FIELDS:
@@ -69,43 +69,13 @@ def test_a_real_hand_over_carries_the_newest_stage1_transitions(script, spec, tm
     ids, steps = final["episode_ids"], final["episode_steps"]
     assert (ids[120] == ids[119] and steps[120] == steps[119] + 1) or steps[120] == 0
 
-    # Stage 2 from the stage-1 checkpoint carries the same transitions from its saved buffer ...
+    # Stage 2 from the stage-1 checkpoint carries the same transitions from its saved buffer.
     path = os.path.join(run_dir, "checkpoints", "stage1.pt")
     code, resumed = run_script(script, ["--checkpoint", path, "--stage2-steps", "20"], tmp_path, monkeypatch)
     assert code == 0 and "newest 120 stage-1 transitions" in capsys.readouterr().out
-    carried = load_checkpoint_file(resumed, "final")["buffers"]["replay"]
+    carried = load_checkpoint_file(resumed, "final")["buffer"]
     for k in FIELDS:
         assert torch.equal(carried[k][:120], stage1[k][newest]), k
-    # ... and a checkpoint that holds neither its buffer nor the carry's transitions (an older version's) is refused.
-    state = torch.load(path, weights_only=True)
-    state.pop("buffers")
-    stripped = os.path.join(run_dir, "checkpoints", "no_buffers.pt")
-    torch.save(state, stripped)
-    code, _ = run_script(script, ["--checkpoint", stripped], tmp_path, monkeypatch)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "holds no stage-1 transitions" in err[0], err
-    assert "pass --stage2-carry-transitions 0" in err[0]
-
-
-def test_stage1_checkpoints_hold_the_newest_transitions_for_the_carry(script, spec, tmp_path, monkeypatch, capsys):
-    if spec["gym_env"] is None:
-        pytest.skip("needs a gymnasium env (the RGB script's runs are in tests/test_rgb.py)")
-    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "0", "--stage2-carry-transitions",
-            "120", *spec["tiny"]]  # fmt: skip
-    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
-    out = capsys.readouterr().out
-    assert code == 0 and "with the newest 120 stage-1 transitions for the carry" in out, out
-    saved = load_checkpoint_file(run_dir, "final")
-    assert "buffers" not in saved and saved["carry"]["size"] == 120
-    # One env, 200-step Pendulum episodes: global steps 180-299 are steps 180-199 of episode 0 and 0-99 of 1.
-    ids, steps = saved["carry"]["episode_ids"].tolist(), saved["carry"]["episode_steps"].tolist()
-    assert list(zip(ids, steps)) == [(0, k) for k in range(180, 200)] + [(1, k) for k in range(100)]
-    path = os.path.join(run_dir, "checkpoints", "final.pt")
-    code, resumed = run_script(script, ["--checkpoint", path, "--stage2-steps", "20", "--save-buffers"], tmp_path, monkeypatch)
-    assert code == 0 and "newest 120 stage-1 transitions" in capsys.readouterr().out
-    carried = load_checkpoint_file(resumed, "final")["buffers"]["replay"]
-    for k in FIELDS:
-        assert torch.equal(carried[k][:120], saved["carry"][k][:120]), k
 
 
 def test_the_default_carries_half_the_stage2_buffer_and_zero_turns_it_off(script, spec):
@@ -125,9 +95,9 @@ def test_carrying_more_than_the_stage2_buffer_holds_is_refused(script, spec, tmp
 
 
 def test_a_run_allocates_only_the_buffers_of_the_stages_it_runs(script, spec, tmp_path, monkeypatch):
-    """From scratch: only the stage-2 buffer. Stage 2 from a stage-1 checkpoint: the carry's transitions as the
-    checkpoint holds them, then the stage-2 buffer, never a stage-1-sized one. The hand-over frees the stage-1
-    buffer (nothing else holds it), and with no carry before the stage-2 buffer exists."""
+    """From scratch: only the stage-2 buffer. Stage 2 from a stage-1 checkpoint: the saved stage-1 buffer (the carry's
+    source), then the stage-2 buffer. The hand-over frees the stage-1 buffer (nothing else holds it), and with no carry
+    before the stage-2 buffer exists."""
     if spec["gym_env"] is None:
         pytest.skip(f"{script.SCRIPT_NAME}: no gymnasium env (tests/test_rgb.py checks its buffers)")
     import gc
@@ -167,4 +137,4 @@ def test_a_run_allocates_only_the_buffers_of_the_stages_it_runs(script, spec, tm
     (tmp_path / "from_stage1").mkdir()
     ck = os.path.join(run_dir, "checkpoints", "stage1.pt")
     code, _ = run_script(script, ["--checkpoint", ck], tmp_path / "from_stage1", monkeypatch)
-    assert code == 0 and sizes == [200, 500]  # the 200 stage-1 transitions the checkpoint holds, then stage 2's
+    assert code == 0 and sizes == [3000, 500]  # the stage-1 buffer the checkpoint holds (for the carry), then stage 2's

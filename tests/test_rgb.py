@@ -685,16 +685,17 @@ def test_stage2_from_the_rgb_stage1_checkpoint_and_evaluate(maniskill_ok, rgb_ru
     assert "stage-2 buffer starts with the newest 250 stage-1 transitions" in rgb_run["out"]  # the in-run carry
     capsys.readouterr()
     capacities = record_buffer_capacities(monkeypatch)
-    code, run_dir = run_script(rgb, ["--checkpoint", stage1, "--stage2-steps", "50", "--save-buffers"], tmp_path, monkeypatch)
+    code, run_dir = run_script(rgb, ["--checkpoint", stage1, "--stage2-steps", "50"], tmp_path, monkeypatch)
     assert code == 0 and "stage-2 buffer starts with the newest 250 stage-1 transitions" in capsys.readouterr().out
-    # The carry's own 250 slots to read it, then the 500-slot stage-2 buffer: never the 1000-slot stage-1 one.
-    assert capacities == [250, 500]
+    # The saved stage-1 buffer at its size to read the carry from, then the 500-slot stage-2 buffer.
+    assert capacities == [1000, 500]
     final = load_checkpoint_file(run_dir, "final")
     assert final["run"]["global_step"] == 300 and final["run"]["switch_step"] == 250
-    # The default carry (half of the 500-slot stage-2 buffer) came from the checkpoint's own share of stage 1.
-    carry = load_checkpoint_file(rgb_run["run_dir"], "stage1")["carry"]
+    # The default carry (half of the 500-slot stage-2 buffer): the newest 250 transitions of the saved stage 1.
+    saved_stage1 = load_checkpoint_file(rgb_run["run_dir"], "stage1")["buffer"]
+    assert saved_stage1["stored"] == 250
     for k in ("rgb", "state", "rewards", "episode_ids", "episode_steps", "dones"):
-        assert torch.equal(final["buffers"]["replay"][k][:250], carry[k][:250]), k
+        assert torch.equal(final["buffer"][k][:250], saved_stage1[k][:250]), k
     saved = load_checkpoint_file(rgb_run["run_dir"], "stage1")["learner"]
     assert any(not torch.equal(saved["encoder"][k], final["learner"]["encoder"][k]) for k in saved["encoder"])
     capsys.readouterr()
@@ -721,7 +722,7 @@ def test_every_critic_target_moves_by_tau_per_update_in_the_rgb_run(maniskill_ok
 def test_maniskill_episode_ends_are_time_limits_stored_as_not_terminated(maniskill_ok, rgb_run):
     """ignore_terminations: every PullCube episode ends at its 50-step limit, stored with terminated 0 (the
     critics bootstrap through it; test_critic_target_bootstraps_from_o_t1_and_stops_only_at_terminal_states)."""
-    saved = load_checkpoint_file(rgb_run["run_dir"], "final")["buffers"]["replay"]
+    saved = load_checkpoint_file(rgb_run["run_dir"], "final")["buffer"]
     ends = saved["dones"].nonzero().squeeze(1)
     assert len(ends) >= 6 and torch.equal(saved["episode_steps"][ends], torch.full_like(ends, 49))
     assert not saved["terminations"].any()
@@ -754,10 +755,10 @@ def read_lines(stream, lines):
 def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length(
     maniskill_ok, tmp_path, monkeypatch, capsys
 ):
-    """An accelerator-only run with --save-buffers gets SIGTERM after its checkpoint at step 60; the command it
+    """An accelerator-only run gets SIGTERM after its checkpoint at step 60; the command it
     prints (run here in-process, to look inside) goes on from exactly the saved state to the run's own 120 steps."""
     argv = [*SHORT, "--stage1-steps", "120", "--stage2-steps", "0", "--bc-frequency", "50",
-            "--checkpoint-frequency", "60", "--save-buffers"]  # fmt: skip
+            "--checkpoint-frequency", "60"]  # fmt: skip
     proc = subprocess.Popen([sys.executable, os.path.join(REPO, "sac_accel_rgb.py"), *argv], cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
@@ -779,7 +780,7 @@ def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_b
     assert proc.returncode == 143, err
     path = err.split("resume with: python sac_accel_rgb.py --checkpoint ")[1].split()[0]
     saved = torch.load(os.path.join(tmp_path, path), weights_only=True)
-    step, saved_rb = saved["run"]["global_step"], saved["buffers"]["replay"]
+    step, saved_rb = saved["run"]["global_step"], saved["buffer"]
     assert 60 <= step < 120 and saved["run"]["stage"] == 1 and saved_rb["stored"] == step
     assert saved["run"]["update_count"] > 0 and saved["run"]["bc_steps"] > 0
     for name in rgb.Learner.OPTIMIZERS:
@@ -808,7 +809,7 @@ def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_b
     (state,) = entry.calls
     assert_state_equal(state["learner"], saved["learner"], "learner")  # every network and optimizer
     assert torch.equal(state["rng"], saved["rng"]["torch"])
-    assert state["rb_size"] == step - 1 and state["min_fill"] == saved["args"]["batch_size"]  # nothing to refill
+    assert state["rb_size"] == step - 1
     # The saved buffer, slot for slot; its newest step sealed (the envs restart), with the saved o_{t+1}.
     loaded = state["rb"]
     for k in rgb.ReplayBuffer.KEYS:
@@ -908,15 +909,15 @@ def test_stage2_from_a_mid_episode_stage1_checkpoint_pairs_no_frame_with_another
 ):
     """stage1.pt at step 60 ends mid-episode (step 9 of the second); stage 2 from it resets the envs, so the newest
     carried step's next slot holds another episode's first frame. The buffer seals that step with its true
-    o_{t+1}, and reads it with the carry's own size, not the stage-1 buffer's."""
+    o_{t+1}."""
     ck = os.path.join(switch_run["run_dir"], "checkpoints", "stage1.pt")
-    carry = torch.load(ck, weights_only=True)["carry"]
+    carry = torch.load(ck, weights_only=True)["buffer"]
     assert carry["stored"] == 60 and carry["episode_steps"][59] == 9 and not carry["dones"][59]
     capacities = record_buffer_capacities(monkeypatch)
     entry = Capture(monkeypatch, rgb, "run_stage2", lambda s: s)
     code, run_dir = run_script(rgb, ["--checkpoint", ck, "--stage2-steps", "10"], tmp_path, monkeypatch)
     assert code == 0
-    assert capacities == [60, 500]  # the carry's size, then the stage-2 buffer: no 1000-slot stage-1 buffer
+    assert capacities == [len(carry["actions"]), 500]  # the saved stage-1 buffer at its size, then the stage-2 one
     rb = entry.calls[0].rb
     assert len(assert_no_slot_pairs_two_episodes(rb)) == 60 + 10 - 1
     assert rb.episode_ids[60:70].min() > rb.episode_ids[:60].max()  # the resumed envs' new episode
