@@ -1024,24 +1024,20 @@ POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_e
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v1"
 
 
-def parse_args(argv: list[str]) -> Args:  # shared
-    """tyro's parser, its boxed error message folded into one UsageError line."""
-    captured = io.StringIO()
+def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared
+    """tyro's parser, its boxed error message folded into one UsageError line; and the names of the Args fields the
+    user typed (so defaults never override a checkpoint)."""
+    captured, names = io.StringIO(), {f.name for f in fields(Args)}
+    typed = {t[2:].split("=", 1)[0].replace("-", "_") for t in argv if t.startswith("--")}
+    given = {n for n in typed if n in names} | {n[3:] for n in typed if n.startswith("no_") and n[3:] in names}
     try:
         with contextlib.redirect_stderr(captured):
-            return tyro.cli(Args, args=argv)
+            return tyro.cli(Args, args=argv), given
     except SystemExit as e:
         if e.code in (0, None):
             raise
         box = [line.strip("│╭╮╰╯─ ") for line in captured.getvalue().splitlines()[1:]]
         raise UsageError(" ".join(itertools.takewhile(bool, box)) or "invalid command line (see --help)")
-
-
-def explicit_flags(argv: list[str]) -> set[str]:  # shared
-    """Names of the Args fields the user typed (so defaults never override a checkpoint)."""
-    names = {f.name for f in fields(Args)}
-    typed = {t[2:].split("=", 1)[0].replace("-", "_") for t in argv if t.startswith("--")}
-    return {n for n in typed if n in names} | {n[3:] for n in typed if n.startswith("no_") and n[3:] in names}
 
 
 def env_family(env_id: str) -> str:  # shared
@@ -1058,8 +1054,7 @@ def env_family(env_id: str) -> str:  # shared
 
 
 def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool):  # shared
-    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. Returns the args,
-    the env family and the env-family defaults filled in."""
+    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated."""
     values = asdict(args)
     for name in LOCKED_FIELDS if checkpoint_args is not None else ():
         if name in values and name in given and values[name] != checkpoint_args[name]:
@@ -1081,10 +1076,11 @@ def validate(a: Args) -> None:  # shared
             raise UsageError(f"{flag} must be > 0 (got {value})")
         if type(value) in (int, float) and f.name != "switch_threshold" and not value >= 0:
             raise UsageError(f"{flag} must be >= 0 (got {value})")
+        if f.name.endswith("dropout") and not value < 1:
+            raise UsageError(f"{flag} must be in [0, 1) (got {value})")
     for ok, message in [
         (a.gamma <= 1, f"--gamma must be in [0, 1] (got {a.gamma})"),
         (a.tau <= 1, f"--tau must be in (0, 1] (got {a.tau})"),
-        (a.dropout < 1, f"--dropout must be in [0, 1) (got {a.dropout})"),
         (a.d_model % a.n_heads == 0, f"--d-model {a.d_model} must be divisible by --n-heads {a.n_heads}"),
         (a.stage1_steps + a.stage2_steps > 0, "--stage1-steps 0 and --stage2-steps 0 leave nothing to run"),
         (a.batch_size <= a.buffer_size, f"--batch-size {a.batch_size} is larger than --buffer-size {a.buffer_size} can ever hold"),
@@ -1121,7 +1117,7 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
 
 def start(argv: list[str]):  # shared
     """Parse and resolve the flags, read a checkpoint, print the start lines; returns what train needs."""
-    cli_args, given = parse_args(argv), explicit_flags(argv)
+    cli_args, given = parse_args(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
     args, family, filled = resolve_args(cli_args, given, checkpoint["args"] if checkpoint else None, cuda)
@@ -1290,8 +1286,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
 
 
 def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed):  # shared
-    """Restore the learner as the stage it was in, the RNG stream and the replay buffer of the stage that continues;
-    returns that buffer (None where none is needed yet)."""
+    """Restore the learner as the stage it was in, the RNG stream and the buffer of the stage that continues (or None)."""
     if run.stage == 2:
         learner.hand_over(stage2_actor_lr(args, from_scratch=run.switch_step == 0))
     restore_learner(learner, checkpoint, args.checkpoint)
@@ -1392,8 +1387,7 @@ SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arr
 
 
 def safe_point() -> None:  # shared
-    """Where the loops may stop (between env steps, after a BC round), so a checkpoint never holds a half-done hand-over
-    or an uncounted transition."""
+    """Where the loops stop on a signal: a checkpoint never holds a half-done hand-over or an uncounted transition."""
     if SIGNALLED:
         raise Interrupted(SIGNALLED[0])
 
@@ -1434,8 +1428,7 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
 
 
 def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:  # shared
-    """--evaluate: the checkpoint's policies on eval_episodes deterministic episodes, one line each; trains nothing and
-    writes nothing but the videos asked for."""
+    """--evaluate: each policy of the checkpoint on eval_episodes deterministic episodes; writes only videos asked for."""
     run = RunState(**checkpoint["run"])
     print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
     with contextlib.closing(make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)) as eval_envs:

@@ -10,9 +10,7 @@ place of TD3 (`diff td3_accel_mlp.py sac_accel_state.py`); docs/method.md lists 
     python sac_accel_state.py --stage1-steps 0            # the transformer from scratch
     python sac_accel_state.py --stage2-steps 0            # the MLP accelerator alone
 
-Read it top to bottom: Args, environments, networks, windows and buffers, updates, evaluation, stage 1, the
-hand-over, stage 2, `train`. Checkpoints, resume, signals, videos and --evaluate follow the divider
-`# === Beyond the algorithm ===`. Blocks marked `# shared` are the same code in every script (a test checks it).
+Read it top to bottom as td3_accel_mlp.py; machinery follows the divider `# === Beyond the algorithm ===`.
 """
 
 from __future__ import annotations
@@ -41,17 +39,14 @@ SCRIPT_NAME = "sac_accel_state"
 
 @dataclass
 class Args:
-    """SAC Accelerator: an MLP accelerator trains a transformer actor by behaviour cloning (stage 1), then the
-    transformer is fine-tuned online with the accelerator's critics and temperature (stage 2). Examples:
-    `python sac_accel_state.py --env-id HalfCheetah-v4`; resume: `--checkpoint runs/RUN/checkpoints/latest.pt`. The
-    values below are gymnasium's (MuJoCo); where the default depends on the env family, 'ManiSkill: ...' says what
-    ManiSkill ids get (FAMILY_DEFAULTS)."""
+    """SAC Accelerator: an MLP accelerator trains a transformer by behaviour cloning (stage 1), then the transformer is
+    fine-tuned with the accelerator's critics and temperature (stage 2). Examples: `--env-id HalfCheetah-v4`. The values
+    are gymnasium's (MuJoCo); where the default depends on the env family, 'ManiSkill: ...' says what ManiSkill ids get."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
     env_id: str = "HalfCheetah-v4"  # gymnasium id (MuJoCo, 'module:Env-v0', ...) or ManiSkill id (PushCube-v1, PullCube-v1)
-    stage1_steps: int = 100_000
-    """stage-1 budget in env steps (the paper's SAC HalfCheetah run); 0: the transformer from scratch"""
+    stage1_steps: int = 100_000  # stage-1 budget in env steps (the paper's SAC HalfCheetah); 0: the transformer from scratch
     stage2_steps: int = 50_000  # stage-2 env steps after the switch; 0: the accelerator alone (ManiSkill: 100_000)
 
     # SAC (the accelerator in stage 1, the transformer in stage 2)
@@ -920,24 +915,20 @@ POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_e
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v1"
 
 
-def parse_args(argv: list[str]) -> Args:  # shared
-    """tyro's parser, its boxed error message folded into one UsageError line."""
-    captured = io.StringIO()
+def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared
+    """tyro's parser, its boxed error message folded into one UsageError line; and the names of the Args fields the
+    user typed (so defaults never override a checkpoint)."""
+    captured, names = io.StringIO(), {f.name for f in fields(Args)}
+    typed = {t[2:].split("=", 1)[0].replace("-", "_") for t in argv if t.startswith("--")}
+    given = {n for n in typed if n in names} | {n[3:] for n in typed if n.startswith("no_") and n[3:] in names}
     try:
         with contextlib.redirect_stderr(captured):
-            return tyro.cli(Args, args=argv)
+            return tyro.cli(Args, args=argv), given
     except SystemExit as e:
         if e.code in (0, None):
             raise
         box = [line.strip("│╭╮╰╯─ ") for line in captured.getvalue().splitlines()[1:]]
         raise UsageError(" ".join(itertools.takewhile(bool, box)) or "invalid command line (see --help)")
-
-
-def explicit_flags(argv: list[str]) -> set[str]:  # shared
-    """Names of the Args fields the user typed (so defaults never override a checkpoint)."""
-    names = {f.name for f in fields(Args)}
-    typed = {t[2:].split("=", 1)[0].replace("-", "_") for t in argv if t.startswith("--")}
-    return {n for n in typed if n in names} | {n[3:] for n in typed if n.startswith("no_") and n[3:] in names}
 
 
 def env_family(env_id: str) -> str:  # shared
@@ -954,8 +945,7 @@ def env_family(env_id: str) -> str:  # shared
 
 
 def resolve_args(args: Args, given: set[str], checkpoint_args: Optional[dict], cuda: bool):  # shared
-    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated. Returns the args,
-    the env family and the env-family defaults filled in."""
+    """The checkpoint's settings (or the env family's defaults) where no flag was given, validated."""
     values = asdict(args)
     for name in LOCKED_FIELDS if checkpoint_args is not None else ():
         if name in values and name in given and values[name] != checkpoint_args[name]:
@@ -977,10 +967,11 @@ def validate(a: Args) -> None:  # shared
             raise UsageError(f"{flag} must be > 0 (got {value})")
         if type(value) in (int, float) and f.name != "switch_threshold" and not value >= 0:
             raise UsageError(f"{flag} must be >= 0 (got {value})")
+        if f.name.endswith("dropout") and not value < 1:
+            raise UsageError(f"{flag} must be in [0, 1) (got {value})")
     for ok, message in [
         (a.gamma <= 1, f"--gamma must be in [0, 1] (got {a.gamma})"),
         (a.tau <= 1, f"--tau must be in (0, 1] (got {a.tau})"),
-        (a.dropout < 1, f"--dropout must be in [0, 1) (got {a.dropout})"),
         (a.d_model % a.n_heads == 0, f"--d-model {a.d_model} must be divisible by --n-heads {a.n_heads}"),
         (a.stage1_steps + a.stage2_steps > 0, "--stage1-steps 0 and --stage2-steps 0 leave nothing to run"),
         (a.batch_size <= a.buffer_size, f"--batch-size {a.batch_size} is larger than --buffer-size {a.buffer_size} can ever hold"),
@@ -1008,7 +999,7 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:  # shared
 
 def start(argv: list[str]):  # shared
     """Parse and resolve the flags, read a checkpoint, print the start lines; returns what train needs."""
-    cli_args, given = parse_args(argv), explicit_flags(argv)
+    cli_args, given = parse_args(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
     args, family, filled = resolve_args(cli_args, given, checkpoint["args"] if checkpoint else None, cuda)
@@ -1126,8 +1117,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
 
 
 def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed):  # shared
-    """Restore the learner as the stage it was in, the RNG stream and the replay buffer of the stage that continues;
-    returns that buffer (None where none is needed yet)."""
+    """Restore the learner as the stage it was in, the RNG stream and the buffer of the stage that continues (or None)."""
     if run.stage == 2:
         learner.hand_over(stage2_actor_lr(args, from_scratch=run.switch_step == 0))
     restore_learner(learner, checkpoint, args.checkpoint)
@@ -1177,8 +1167,7 @@ SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arr
 
 
 def safe_point() -> None:  # shared
-    """Where the loops may stop (between env steps, after a BC round), so a checkpoint never holds a half-done hand-over
-    or an uncounted transition."""
+    """Where the loops stop on a signal: a checkpoint never holds a half-done hand-over or an uncounted transition."""
     if SIGNALLED:
         raise Interrupted(SIGNALLED[0])
 
@@ -1219,8 +1208,7 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
 
 
 def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:  # shared
-    """--evaluate: the checkpoint's policies on eval_episodes deterministic episodes, one line each; trains nothing and
-    writes nothing but the videos asked for."""
+    """--evaluate: each policy of the checkpoint on eval_episodes deterministic episodes; writes only videos asked for."""
     run = RunState(**checkpoint["run"])
     print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
     with contextlib.closing(make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)) as eval_envs:

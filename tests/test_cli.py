@@ -47,9 +47,9 @@ def test_resolve_args_takes_checkpoint_settings_and_refuses_conflicts(script):
         script.resolve_args(script.Args(env_id="Hopper-v4"), {"env_id"}, saved, cuda=False)
 
 
-def test_explicit_flags_parses_the_command_line(script):
-    given = script.explicit_flags(["--env-id", "X", "--context_len=4", "--no-ascent", "--seed", "3", "pos"])
-    assert given == {"env_id", "context_len", "ascent", "seed"}
+def test_parse_args_names_the_fields_the_command_line_gives(script):
+    args, given = script.parse_args(["--env-id", "X", "--context_len=4", "--no-ascent", "--seed", "3"])
+    assert given == {"env_id", "context_len", "ascent", "seed"} and (args.context_len, args.ascent) == (4, False)
 
 
 def test_parse_args_folds_tyro_errors_into_one_line(script):
@@ -59,7 +59,7 @@ def test_parse_args_folds_tyro_errors_into_one_line(script):
         script.parse_args(["--device", "gpu"])
     with pytest.raises(script.UsageError, match="Unrecognized options: --no-such-flag"):
         script.parse_args(["--no-such-flag", "1"])
-    assert script.parse_args(["--seed", "3"]).seed == 3
+    assert script.parse_args(["--seed", "3"])[0].seed == 3
 
 
 @pytest.mark.slow

@@ -14,7 +14,9 @@ def test_every_run_parses_with_its_script(script):
     module = importlib.import_module(script.removesuffix(".py"))
     for name, run in RUNS:
         if run.script == script:
-            args = module.parse_args(["--env-id", run.env_id, "--exp-name", run.exp_name, "--seed", str(run.seed), *run.flags])
+            args, _ = module.parse_args(
+                ["--env-id", run.env_id, "--exp-name", run.exp_name, "--seed", str(run.seed), *run.flags]
+            )
             assert (args.env_id, args.exp_name, args.seed) == (run.env_id, run.exp_name, run.seed), name
 
 

@@ -82,7 +82,7 @@ def test_the_default_carries_half_the_stage2_buffer_and_zero_turns_it_off(script
     env = spec["gym_env"] or spec["maniskill_env"]
     for argv, carried in [([], 50), (["--stage2-carry-transitions", "0"], 0), (["--stage2-carry-transitions", "7"], 7)]:
         argv = ["--env-id", env, "--stage2-buffer-size", "100", "--stage2-batch-size", "32", *argv]
-        args, _, _ = script.resolve_args(script.parse_args(argv), script.explicit_flags(argv), None, False)
+        args, _, _ = script.resolve_args(*script.parse_args(argv), None, False)
         assert args.carry == carried
 
 
