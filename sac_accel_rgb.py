@@ -168,14 +168,11 @@ def where(done: torch.Tensor, a: Obs, b: Obs) -> Obs:
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-
-
-def gaussian_head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
+def gaussian_head(out: torch.Tensor, log_std_min: float = -5.0, log_std_max: float = 2.0):  # shared
     """A head's output [..., 2 * act_dim] -> (pre-tanh mean, log-std), the log-std soft-clamped into
-    [LOG_STD_MIN, LOG_STD_MAX] by tanh rescaling (CleanRL's, from SpinUp / Denis Yarats)."""
+    [log_std_min, log_std_max] by tanh rescaling (CleanRL's, from SpinUp / Denis Yarats)."""
     mean, log_std = out.chunk(2, -1)
-    return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+    return mean, log_std_min + 0.5 * (log_std_max - log_std_min) * (torch.tanh(log_std) + 1)
 
 
 def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
@@ -920,16 +917,13 @@ def train(argv: list[str]) -> None:  # shared
         print(f"done: {run.global_step} steps; final checkpoint {save('final')}")
 
 
-# ======================================================================================================================
 # === Beyond the algorithm ===
 # The machinery: envs, non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
-# ======================================================================================================================
 LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
 
 
 class LossMonitor:  # shared
-    """Running sum of each loss on the device: one NaN or inf makes its sum non-finite for good. One in-place add per
-    loss and no host sync; the sums travel to the host with the actions, once per env step (env_step)."""
+    """Running sums of the losses on the device: one NaN or inf makes its sum non-finite for good, with no host sync."""
 
     def __init__(self, names: tuple[str, ...], device: torch.device):
         self.names, self.sums = names, torch.zeros(len(names), device=device)
@@ -944,8 +938,7 @@ class LossMonitor:  # shared
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
-    """Step the training envs. The step's one device-to-host transfer carries the actions and the loss sums together,
-    so the non-finite check costs no extra sync and no update ever runs on a NaN."""
+    """Step the training envs: one transfer carries the actions and the loss sums, so no update ever runs on a NaN."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
     monitor.check(host[actions.numel() :])
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
@@ -1308,8 +1301,7 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
 
 
 def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared
-    """Load the saved networks and optimizers, keeping each optimizer's learning rate as the learner was built: the
-    resolved args win over the rates Adam saved (they equal them unless a flag was given)."""
+    """Load the saved networks and optimizers; the learning rates stay the resolved args' (a flag at resume wins)."""
     try:
         for name in learner.MODULES + learner.OPTIMIZERS:
             if (part := getattr(learner, name)) is not None and name in checkpoint["learner"]:

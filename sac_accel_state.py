@@ -134,9 +134,8 @@ LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
 
 # ---- Environments: one adapter gives torch tensors on the training device for both families --------------------------
 class VecEnv:  # shared
-    """Vector env with actions in [-1, 1], returning tensors on `device`. step() returns (next_obs, final_obs, reward,
-    terminated, done, finished): next_obs is the reset observation where an episode ended, final_obs the true o_{t+1},
-    finished a host-side list of (env index, episode stats)."""
+    """Vector env with actions in [-1, 1] and tensors on `device`; step() returns (next_obs, final_obs, reward, terminated,
+    done, finished): next_obs resets where an episode ended, final_obs is the true o_{t+1}, finished (env, stats)."""
 
     note = ""  # a start line about these envs, if any
 
@@ -172,8 +171,7 @@ class VecEnv:  # shared
         self.returns, self.lengths = self.returns + reward, self.lengths + 1
         finished = [(int(i), {"return": float(self.returns[i]), "length": int(self.lengths[i])}) for i in np.flatnonzero(done)]
         self.returns[done], self.lengths[done] = 0, 0
-        t = self.tensor
-        return t(obs), t(final_obs), t(reward), t(terminated), torch.as_tensor(done, device=self.device), finished
+        return (*map(self.tensor, (obs, final_obs, reward, terminated)), torch.as_tensor(done, device=self.device), finished)
 
     def _step_maniskill(self, env_actions: torch.Tensor):
         obs, reward, terminated, truncated, info = self.envs.step(env_actions)
@@ -213,14 +211,11 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: to
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
-LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-
-
-def gaussian_head(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
+def gaussian_head(out: torch.Tensor, log_std_min: float = -5.0, log_std_max: float = 2.0):  # shared
     """A head's output [..., 2 * act_dim] -> (pre-tanh mean, log-std), the log-std soft-clamped into
-    [LOG_STD_MIN, LOG_STD_MAX] by tanh rescaling (CleanRL's, from SpinUp / Denis Yarats)."""
+    [log_std_min, log_std_max] by tanh rescaling (CleanRL's, from SpinUp / Denis Yarats)."""
     mean, log_std = out.chunk(2, -1)
-    return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+    return mean, log_std_min + 0.5 * (log_std_max - log_std_min) * (torch.tanh(log_std) + 1)
 
 
 def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
@@ -345,8 +340,7 @@ class Learner:
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     def policies(self, stage1: bool, bc_steps: int) -> dict[str, Callable]:
-        """Deterministic policies on windows [N, C, obs_dim], tanh of the Gaussian's mean: the transformer (once BC
-        has trained it, or in stage 2) and, in stage 1, the accelerator on the window's last observation."""
+        """Deterministic policies on windows (tanh of the mean): the transformer once BC has trained it, in stage 1 pi_phi."""
         self.transformer.eval()
         transformer, actor = self.transformer, self.actor
         policies = {"transformer": lambda w: torch.tanh(transformer(w)[0])} if bc_steps > 0 or not stage1 else {}
@@ -418,10 +412,8 @@ class Batch:  # shared
 
 
 class ReplayBuffer:  # shared
-    """Ring buffer of transitions, preallocated on the device; windows gathered by index.
-
-    Each slot holds one transition (o_t, a_t, r_t, o_{t+1}, terminated, episode id, step in episode), never a C-fold
-    window. The N envs write N consecutive slots per step, so env j's previous step sits N slots back; a slot k steps
+    """Ring buffer of transitions preallocated on the device, one per slot (o_t, a_t, r_t, o_{t+1}, terminated, episode
+    id, step in episode), never a C-fold window: windows are gathered by index. The N envs write N consecutive slots per step, so env j's previous step sits N slots back; a slot k steps
     back belongs to the window only if it holds the same episode and step s-k, else the window is padded with the
     earliest slot that does (o_0, or the earliest observation the ring still holds).
     """
@@ -501,8 +493,7 @@ def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, next_ac
 
 
 def sac_actor_loss(learner: Learner, actor: nn.Module, obs: torch.Tensor, actor_input: torch.Tensor):
-    """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)], a sampled (reparameterised), alpha fixed; and
-    log pi, for the temperature step."""
+    """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)] (a reparameterised, alpha fixed), and log pi."""
     actions, log_pi = sample_action(*actor(actor_input))
     q = torch.min(learner.qf1(obs, actions), learner.qf2(obs, actions))
     return (learner.temperature().detach() * log_pi - q).mean(), log_pi
@@ -519,15 +510,13 @@ def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch
 
 
 def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:  # shared
-    """Alg. 3's MSE for a Gaussian policy: the pre-tanh mean and the log-std to the accelerator's (labels
-    [B, 2 * act_dim]: mean, then log-std)."""
+    """Alg. 3's MSE for a Gaussian policy: pre-tanh mean and log-std to the accelerator's (labels: mean, then log-std)."""
     label_mean, label_log_std = labels.chunk(2, 1)
     return F.mse_loss(output[0], label_mean) + F.mse_loss(output[1], label_log_std)
 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
-    """Alg. 3 (and with --ascent Alg. 4): bc_epochs shuffled passes over T, then clear T. SAC has no target actor, so
-    Alg. 3, line 5 has no target transformer to update."""
+    """Alg. 3 (and with --ascent Alg. 4): bc_epochs shuffled passes over T, then clear T (SAC: no target transformer)."""
     transformer = learner.transformer
     windows, labels = trajectories.windows[: trajectories.size], trajectories.labels[: trajectories.size]
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
@@ -642,8 +631,7 @@ def crossed(previous: int, now: int, every: int) -> bool:  # shared
 
 # ---- Stage 1: acceleration (Alg. 1) ----------------------------------------------------------------------------------
 def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save) -> str:
-    """The accelerator learns by SAC and trains the transformer by BC, until an evaluation ends stage 1 (one is forced
-    once the budget is spent); returns the switch reason."""
+    """The accelerator learns by SAC and trains the transformer by BC until an evaluation ends stage 1; returns why."""
     N, latest = args.num_envs, {}
     while True:
         safe_point()  # SIGINT/SIGTERM stop the run here, between env steps (after the divider)
@@ -714,8 +702,8 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
 # ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
 # own version: SAC: the transformer samples; no target transformer
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
-    """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for stage2_steps.
-    The from-scratch baseline (switch at step 0) is this loop alone, with random actions for learning_starts."""
+    """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for stage2_steps;
+    the from-scratch baseline (switch at step 0) is this loop alone, random actions for learning_starts."""
     N, C, latest = args.num_envs, args.context_len, {}
     from_scratch, end = run.switch_step == 0, run.switch_step + args.stage2_steps
     while run.global_step < end:
@@ -814,13 +802,10 @@ def train(argv: list[str]) -> None:  # shared
         print(f"done: {run.global_step} steps; final checkpoint {save('final')}")
 
 
-# ======================================================================================================================
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
-# ======================================================================================================================
 class LossMonitor:  # shared
-    """Running sum of each loss on the device: one NaN or inf makes its sum non-finite for good. One in-place add per
-    loss and no host sync; the sums travel to the host with the actions, once per env step (env_step)."""
+    """Running sums of the losses on the device: one NaN or inf makes its sum non-finite for good, with no host sync."""
 
     def __init__(self, names: tuple[str, ...], device: torch.device):
         self.names, self.sums = names, torch.zeros(len(names), device=device)
@@ -835,8 +820,7 @@ class LossMonitor:  # shared
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
-    """Step the training envs. The step's one device-to-host transfer carries the actions and the loss sums together,
-    so the non-finite check costs no extra sync and no update ever runs on a NaN."""
+    """Step the training envs: one transfer carries the actions and the loss sums, so no update ever runs on a NaN."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
     monitor.check(host[actions.numel() :])
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
@@ -1139,8 +1123,7 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
 
 
 def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared
-    """Load the saved networks and optimizers, keeping each optimizer's learning rate as the learner was built: the
-    resolved args win over the rates Adam saved (they equal them unless a flag was given)."""
+    """Load the saved networks and optimizers; the learning rates stay the resolved args' (a flag at resume wins)."""
     try:
         for name in learner.MODULES + learner.OPTIMIZERS:
             if (part := getattr(learner, name)) is not None and name in checkpoint["learner"]:

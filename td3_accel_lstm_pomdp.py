@@ -135,8 +135,7 @@ LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
 # ---- Environments: gymnasium vector envs, each env masked before it is vectorized, as torch tensors on the device ----
 # own version: gymnasium envs only, each wrapped by the POMDP mask
 class VecEnv:
-    """td3_accel_mlp.py's vector env for gymnasium envs, actions in [-1, 1], tensors on `device`, each env wrapped by
-    `wrap` (the POMDP mask). step() returns (next_obs, final_obs, reward, terminated, done, finished)."""
+    """td3_accel_mlp.py's vector env for gymnasium envs only, each env wrapped by `wrap` (the POMDP mask)."""
 
     def __init__(self, env_id: str, num_envs: int, device: torch.device, render=False, wrap: Callable = lambda env: env):
         self.family, self.num_envs, self.device = "gymnasium", num_envs, device
@@ -163,8 +162,7 @@ class VecEnv:
         self.returns, self.lengths = self.returns + reward, self.lengths + 1
         finished = [(int(i), {"return": float(self.returns[i]), "length": int(self.lengths[i])}) for i in np.flatnonzero(done)]
         self.returns[done], self.lengths[done] = 0, 0
-        t = self.tensor
-        return t(obs), t(final_obs), t(reward), t(terminated), torch.as_tensor(done, device=self.device), finished
+        return (*map(self.tensor, (obs, final_obs, reward, terminated)), torch.as_tensor(done, device=self.device), finished)
 
     def close(self):
         self.envs.close()
@@ -190,8 +188,7 @@ def mask_observations(env: gym.Env, indices: tuple[int, ...]) -> gym.Env:
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
 def window_lstm(obs_dim: int, hidden_dim: int, num_layers: int, dropout: float) -> nn.LSTM:
-    """nn.LSTM (cuDNN's fused kernel on a GPU) over a window [B, C, obs_dim], from zero state at every call (no hidden
-    state is carried between env steps); dropout acts between layers, so one layer has none."""
+    """nn.LSTM over a window [B, C, obs_dim] from zero state at every call; its dropout acts between layers only."""
     return nn.LSTM(obs_dim, hidden_dim, num_layers, batch_first=True, dropout=dropout if num_layers > 1 else 0.0)
 
 
@@ -376,10 +373,8 @@ class Batch:  # shared
 
 
 class ReplayBuffer:  # shared
-    """Ring buffer of transitions, preallocated on the device; windows gathered by index.
-
-    Each slot holds one transition (o_t, a_t, r_t, o_{t+1}, terminated, episode id, step in episode), never a C-fold
-    window. The N envs write N consecutive slots per step, so env j's previous step sits N slots back; a slot k steps
+    """Ring buffer of transitions preallocated on the device, one per slot (o_t, a_t, r_t, o_{t+1}, terminated, episode
+    id, step in episode), never a C-fold window: windows are gathered by index. The N envs write N consecutive slots per step, so env j's previous step sits N slots back; a slot k steps
     back belongs to the window only if it holds the same episode and step s-k, else the window is padded with the
     earliest slot that does (o_0, or the earliest observation the ring still holds).
     """
@@ -769,13 +764,10 @@ def train(argv: list[str]) -> None:  # shared
         print(f"done: {run.global_step} steps; final checkpoint {save('final')}")
 
 
-# ======================================================================================================================
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
-# ======================================================================================================================
 class LossMonitor:  # shared
-    """Running sum of each loss on the device: one NaN or inf makes its sum non-finite for good. One in-place add per
-    loss and no host sync; the sums travel to the host with the actions, once per env step (env_step)."""
+    """Running sums of the losses on the device: one NaN or inf makes its sum non-finite for good, with no host sync."""
 
     def __init__(self, names: tuple[str, ...], device: torch.device):
         self.names, self.sums = names, torch.zeros(len(names), device=device)
@@ -790,8 +782,7 @@ class LossMonitor:  # shared
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
-    """Step the training envs. The step's one device-to-host transfer carries the actions and the loss sums together,
-    so the non-finite check costs no extra sync and no update ever runs on a NaN."""
+    """Step the training envs: one transfer carries the actions and the loss sums, so no update ever runs on a NaN."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
     monitor.check(host[actions.numel() :])
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
@@ -954,9 +945,8 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
 
 
 # ---- The POMDP mask: which entries of the observation the policies see ------------------------------------------------
-# env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs with their default
-# arguments, read off their sources (tests/test_lstm.py checks each against qpos and qvel): qpos without the root's x
-# (Ant: x and y), then qvel. Ant-v5 appends 78 contact forces (27-104): neither, so both masks drop them.
+# env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs, default arguments (checked
+# against qpos and qvel in tests/test_lstm.py). Ant-v5 appends 78 contact forces (27-104): both masks drop them.
 POMDP_LAYOUTS = {
     "HalfCheetah-v4": (17, range(8), range(8, 17)), "HalfCheetah-v5": (17, range(8), range(8, 17)),
     "Hopper-v4": (11, range(5), range(5, 11)), "Hopper-v5": (11, range(5), range(5, 11)),
@@ -966,8 +956,7 @@ POMDP_LAYOUTS = {
 
 
 def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tuple[int, ...]:
-    """The entries of an n-entry observation the policies see: --obs-indices, else POMDP_LAYOUTS' velocities or
-    positions, else (--pomdp-keep all) every entry."""
+    """The entries of an n-entry observation the policies see: --obs-indices, else POMDP_LAYOUTS' (or all) entries."""
     layout = POMDP_LAYOUTS.get(env_id)
     if obs_indices is not None:
         try:
@@ -992,10 +981,10 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
     kept = []
 
     def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for VecEnv's usual refusal
-        if not all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
-            return env
-        kept[:] = pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0])
-        return mask_observations(env, kept)
+        if all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
+            kept[:] = pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0])
+            env = mask_observations(env, kept)
+        return env
 
     envs = VecEnv(args.env_id, num_envs, device, render, mask)
     n = envs.envs.envs[0].env.observation_space.shape[0]
@@ -1132,8 +1121,7 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
 
 
 def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared
-    """Load the saved networks and optimizers, keeping each optimizer's learning rate as the learner was built: the
-    resolved args win over the rates Adam saved (they equal them unless a flag was given)."""
+    """Load the saved networks and optimizers; the learning rates stay the resolved args' (a flag at resume wins)."""
     try:
         for name in learner.MODULES + learner.OPTIMIZERS:
             if (part := getattr(learner, name)) is not None and name in checkpoint["learner"]:

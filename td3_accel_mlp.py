@@ -140,9 +140,8 @@ LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
 
 # ---- Environments: one adapter gives torch tensors on the training device for both families --------------------------
 class VecEnv:  # shared
-    """Vector env with actions in [-1, 1], returning tensors on `device`. step() returns (next_obs, final_obs, reward,
-    terminated, done, finished): next_obs is the reset observation where an episode ended, final_obs the true o_{t+1},
-    finished a host-side list of (env index, episode stats)."""
+    """Vector env with actions in [-1, 1] and tensors on `device`; step() returns (next_obs, final_obs, reward, terminated,
+    done, finished): next_obs resets where an episode ended, final_obs is the true o_{t+1}, finished (env, stats)."""
 
     note = ""  # a start line about these envs, if any
 
@@ -178,8 +177,7 @@ class VecEnv:  # shared
         self.returns, self.lengths = self.returns + reward, self.lengths + 1
         finished = [(int(i), {"return": float(self.returns[i]), "length": int(self.lengths[i])}) for i in np.flatnonzero(done)]
         self.returns[done], self.lengths[done] = 0, 0
-        t = self.tensor
-        return t(obs), t(final_obs), t(reward), t(terminated), torch.as_tensor(done, device=self.device), finished
+        return (*map(self.tensor, (obs, final_obs, reward, terminated)), torch.as_tensor(done, device=self.device), finished)
 
     def _step_maniskill(self, env_actions: torch.Tensor):
         obs, reward, terminated, truncated, info = self.envs.step(env_actions)
@@ -390,10 +388,8 @@ class Batch:  # shared
 
 
 class ReplayBuffer:  # shared
-    """Ring buffer of transitions, preallocated on the device; windows gathered by index.
-
-    Each slot holds one transition (o_t, a_t, r_t, o_{t+1}, terminated, episode id, step in episode), never a C-fold
-    window. The N envs write N consecutive slots per step, so env j's previous step sits N slots back; a slot k steps
+    """Ring buffer of transitions preallocated on the device, one per slot (o_t, a_t, r_t, o_{t+1}, terminated, episode
+    id, step in episode), never a C-fold window: windows are gathered by index. The N envs write N consecutive slots per step, so env j's previous step sits N slots back; a slot k steps
     back belongs to the window only if it holds the same episode and step s-k, else the window is padded with the
     earliest slot that does (o_0, or the earliest observation the ring still holds).
     """
@@ -774,13 +770,10 @@ def train(argv: list[str]) -> None:  # shared
         print(f"done: {run.global_step} steps; final checkpoint {save('final')}")
 
 
-# ======================================================================================================================
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
-# ======================================================================================================================
 class LossMonitor:  # shared
-    """Running sum of each loss on the device: one NaN or inf makes its sum non-finite for good. One in-place add per
-    loss and no host sync; the sums travel to the host with the actions, once per env step (env_step)."""
+    """Running sums of the losses on the device: one NaN or inf makes its sum non-finite for good, with no host sync."""
 
     def __init__(self, names: tuple[str, ...], device: torch.device):
         self.names, self.sums = names, torch.zeros(len(names), device=device)
@@ -795,8 +788,7 @@ class LossMonitor:  # shared
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
-    """Step the training envs. The step's one device-to-host transfer carries the actions and the loss sums together,
-    so the non-finite check costs no extra sync and no update ever runs on a NaN."""
+    """Step the training envs: one transfer carries the actions and the loss sums, so no update ever runs on a NaN."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
     monitor.check(host[actions.numel() :])
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
@@ -1099,8 +1091,7 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
 
 
 def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared
-    """Load the saved networks and optimizers, keeping each optimizer's learning rate as the learner was built: the
-    resolved args win over the rates Adam saved (they equal them unless a flag was given)."""
+    """Load the saved networks and optimizers; the learning rates stay the resolved args' (a flag at resume wins)."""
     try:
         for name in learner.MODULES + learner.OPTIMIZERS:
             if (part := getattr(learner, name)) is not None and name in checkpoint["learner"]:

@@ -14,6 +14,7 @@ run (state script, Pendulum) keeps the default dropout and replays the generator
 
 import copy
 import importlib
+import inspect
 
 import pytest
 import torch
@@ -247,7 +248,8 @@ def test_sample_action_is_tanh_of_a_reparameterised_normal_with_the_tanh_correct
 @pytest.mark.parametrize("name", SAC_SCRIPTS)
 def test_gaussian_head_soft_clamps_the_log_std_into_its_bounds(name):
     m = importlib.import_module(name)
-    assert (m.LOG_STD_MIN, m.LOG_STD_MAX) == (-5.0, 2.0)  # CleanRL's, as the docstring says
+    defaults = inspect.signature(m.gaussian_head).parameters
+    assert (defaults["log_std_min"].default, defaults["log_std_max"].default) == (-5.0, 2.0)  # CleanRL's bounds
     raw = torch.cat([torch.randn(32, 2 * A) * 3, torch.tensor([[0.0, 0.0, -1e4, 1e4], [5.0, -5.0, 1e4, -1e4]])])
     mean, log_std = m.gaussian_head(raw)
     assert torch.equal(mean, raw[:, :A])

@@ -155,8 +155,8 @@ MUTATIONS = [
     Mutation(
         "M6",
         "truncation stored as termination",
-        old="t(reward), t(terminated), torch.as_tensor(done, device=self.device)",
-        new="t(reward), t(done), torch.as_tensor(done, device=self.device)",
+        old="(obs, final_obs, reward, terminated)), torch.as_tensor(done, device=self.device)",
+        new="(obs, final_obs, reward, done)), torch.as_tensor(done, device=self.device)",
         tests=(
             BUFFERS + "test_episode_end_stores_true_final_obs_not_reset_obs",
             BUFFERS + "test_windows_and_episode_ends_in_a_real_run",
@@ -1140,8 +1140,8 @@ MUTATIONS = [
     Mutation(
         "M117",
         "log-std hard-clamped instead of tanh rescaling",
-        old="    return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)\n",
-        new="    return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)\n",
+        old="    return mean, log_std_min + 0.5 * (log_std_max - log_std_min) * (torch.tanh(log_std) + 1)\n",
+        new="    return mean, log_std.clamp(log_std_min, log_std_max)\n",
         tests=(SAC_UPDATES + "test_gaussian_head_soft_clamps_the_log_std_into_its_bounds",),
         scripts=("sac_accel_state", "sac_accel_rgb"),
     ),
@@ -1559,8 +1559,8 @@ MUTATIONS = [
     Mutation(
         "M169",
         "a block marked shared in the two SAC scripts drifts in one of them",
-        old="    return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)\n",
-        new="    return mean, LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1.0)\n",
+        old="    return mean, log_std_min + 0.5 * (log_std_max - log_std_min) * (torch.tanh(log_std) + 1)\n",
+        new="    return mean, log_std_min + 0.5 * (log_std_max - log_std_min) * (torch.tanh(log_std) + 1.0)\n",
         tests=(SHARED + "test_shared_blocks_are_identical_in_every_script",),
         scripts=("sac_accel_state",),
     ),
