@@ -597,8 +597,7 @@ def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, encoded: tor
 
 
 def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:  # shared
-    """Alg. 3's MSE for a Gaussian policy: the pre-tanh mean and the log-std to the accelerator's (labels
-    [B, 2 * act_dim]: mean, then log-std)."""
+    """Alg. 3's MSE for a Gaussian policy: pre-tanh mean and log-std to the accelerator's (labels: mean, then log-std)."""
     label_mean, label_log_std = labels.chunk(2, 1)
     return F.mse_loss(output[0], label_mean) + F.mse_loss(output[1], label_log_std)
 
