@@ -2,8 +2,7 @@
 
 A small MLP actor-critic learns the task by SAC and, while it learns, trains a transformer actor by behaviour cloning
 on windows of its own trajectories (stage 1). Then the transformer takes over, keeps the accelerator's critics and
-temperature, and is fine-tuned online by SAC with a small replay buffer (stage 2). It is td3_accel_mlp.py with SAC in
-place of TD3 (`diff td3_accel_mlp.py sac_accel_state.py`); docs/method.md lists what SAC changes and why.
+temperature, and is fine-tuned online by SAC (stage 2). It is td3_accel_mlp.py with SAC in place of TD3 (`diff`).
 
     python sac_accel_state.py --env-id HalfCheetah-v4     # both stages (MuJoCo, any gymnasium Box env)
     python sac_accel_state.py --env-id PullCube-v1        # ManiSkill, state observations
@@ -86,8 +85,7 @@ class Args:
     stage2_buffer_size: int = 1_000_000  # stage-2 replay buffer (ManiSkill: 30_000)
     stage2_batch_size: int = 256  # stage-2 minibatch
     stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2, a fresh optimizer (from scratch: learning_rate);
-    measured with TD3, re-checked with SAC on HalfCheetah-v4 (docs/results.md)"""
+    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; from scratch: learning_rate)"""
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep their data (it
     removed the hand-over dip, docs/results.md); default: half of stage2_buffer_size; 0: empty, the paper's stage 2"""
@@ -121,8 +119,7 @@ class Args:
         return self.stage2_buffer_size // 2 if self.stage2_carry_transitions is None else self.stage2_carry_transitions
 
 
-# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; on a CPU ManiSkill
-# simulates one env per instance).
+# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; a CPU: one env each).
 FAMILY_DEFAULTS = {
     "maniskill": dict(gamma=0.99, tau=0.005, batch_size=256, buffer_size=50_000, learning_starts=5_000, utd=0.5,
                       stage1_steps=100_000, stage2_steps=100_000, stage2_buffer_size=30_000, stage2_learning_starts=5_000,
@@ -212,8 +209,7 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: to
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
 def gaussian_head(out: torch.Tensor, log_std_min: float = -5.0, log_std_max: float = 2.0):  # shared
-    """A head's output [..., 2 * act_dim] -> (pre-tanh mean, log-std), the log-std soft-clamped into
-    [log_std_min, log_std_max] by tanh rescaling (CleanRL's, from SpinUp / Denis Yarats)."""
+    """A head's output -> (pre-tanh mean, log-std), the log-std soft-clamped by tanh rescaling (CleanRL's bounds)."""
     mean, log_std = out.chunk(2, -1)
     return mean, log_std_min + 0.5 * (log_std_max - log_std_min) * (torch.tanh(log_std) + 1)
 
@@ -252,9 +248,8 @@ class QNetwork(nn.Module):  # shared
 
 
 def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d], for less: the actor reads only the
-    last token, which under the causal mask sees every key, so the top layer computes attention and feed-forward for
-    that one query (0.55-0.66 of the time, benchmarks/last_token_cost.py)."""
+    """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d]: the last token sees every key, so the top
+    layer computes attention and feed-forward for that one query (0.55-0.66 of the time, benchmarks/last_token_cost.py)."""
     *lower, top = encoder.layers
     for layer in lower:
         x = layer(x, src_mask=causal_mask, is_causal=True)
@@ -334,8 +329,8 @@ class Learner:
             getattr(self, name).compile()
 
     def hand_over(self, actor_lr: float) -> None:
-        """Alg. 2, line 1: keep the critics, their targets and Adam state, and the temperature with its Adam state
-        (never reset); drop pi_phi. The transformer gets a fresh Adam: BC and policy gradients differ in scale."""
+        """Alg. 2, line 1: keep the critics (targets, Adam state) and the temperature (never reset); drop pi_phi. The
+        transformer gets a fresh Adam: BC and policy gradients differ in scale."""
         self.actor = self.actor_optimizer = self.ascent_optimizer = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
@@ -367,9 +362,8 @@ class ContextWindow:  # shared
 
 
 class Rollout:  # shared
-    """The training envs at step t: o_t, the windows w_t, and each env's episode id and step in episode. Env j's k-th
-    episode after a start at id b has id b + j + kN: unique over the run, resumes included, so a replay buffer never
-    joins an old and a new episode into one window."""
+    """The training envs at step t: o_t, w_t, each env's episode id and step. Env j's k-th episode after a start at id b
+    has id b + j + kN: unique over the run, resumes included, so no window joins an old and a new episode."""
 
     def __init__(self, envs: VecEnv, context_len: int, seed: int, first_episode_id: int):
         self.obs = envs.reset(seed=seed)
@@ -413,10 +407,9 @@ class Batch:  # shared
 
 class ReplayBuffer:  # shared
     """Ring buffer of transitions preallocated on the device, one per slot (o_t, a_t, r_t, o_{t+1}, terminated, episode
-    id, step in episode), never a C-fold window: windows are gathered by index. The N envs write N consecutive slots per step, so env j's previous step sits N slots back; a slot k steps
-    back belongs to the window only if it holds the same episode and step s-k, else the window is padded with the
-    earliest slot that does (o_0, or the earliest observation the ring still holds).
-    """
+    id, step in episode), never a C-fold window: windows are gathered by index. The N envs write N consecutive slots
+    per step, so env j's previous step sits N slots back; a slot k steps back belongs to the window only if it holds
+    the same episode and step s-k, else the earliest slot that does (o_0, or the ring's earliest) pads the window."""
 
     KEYS = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")
 
@@ -457,9 +450,8 @@ class ReplayBuffer:  # shared
         return Batch(obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how many
-        (whole env steps). Episode ids and steps come along and each env's slots stay N apart, so windows are gathered
-        as in `source` and continue into the transitions the same episodes add next."""
+        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how many. Episode
+        ids and steps come along, each env's slots stay N apart: windows continue into what the same episodes add next."""
         count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
         for k in self.KEYS:
@@ -544,9 +536,8 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
 @torch.no_grad()
 def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
-    """Deterministic actions on windows padded and reset as in training; each eval env runs a share of the episodes
-    fixed in advance (the first num_episodes % N one more), so short episodes are not favoured. Returns each episode's
-    stats. With `video`, the first env's first episode is recorded there (rendering never changes the simulation)."""
+    """Deterministic actions on windows padded and reset as in training; each eval env runs a share of the episodes fixed
+    in advance, so short episodes are not favoured; returns their stats. `video`: the first env's first episode."""
     window = ContextWindow(envs.reset(seed=seed), context_len)
     quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
     counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
@@ -685,8 +676,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
 
 # ---- The hand-over (Alg. 2, line 1) ----------------------------------------------------------------------------------
 def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared
-    """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new replay buffer
-    that starts with the newest stage-1 transitions; the accelerator's actor is dropped. Returns the new buffer."""
+    """The transformer takes over the critics (targets, Adam state); returns a new buffer with the newest stage-1 data."""
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
     learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))
     rb = stage2_buffer()
@@ -702,8 +692,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
 # ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
 # own version: SAC: the transformer samples; no target transformer
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
-    """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for stage2_steps;
-    the from-scratch baseline (switch at step 0) is this loop alone, random actions for learning_starts."""
+    """The transformer acts and is fine-tuned by SAC with the critics and temperature; from scratch, this loop alone."""
     N, C, latest = args.num_envs, args.context_len, {}
     from_scratch, end = run.switch_step == 0, run.switch_step + args.stage2_steps
     while run.global_step < end:
@@ -1081,8 +1070,7 @@ def load_checkpoint(path: str) -> dict:  # shared
 
 
 def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout):  # shared
-    """Networks, optimizers, counters, RNG and the replay buffer, written atomically: a resume continues the run as if
-    it had never stopped (a refilled buffer would not, and an empty one after the switch brings back the dip)."""
+    """Networks, optimizers, counters, RNG and the replay buffer, written atomically: a resume continues the run exactly."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
     rng = {"torch": torch.get_rng_state()}

@@ -242,9 +242,8 @@ class QNetwork(nn.Module):  # shared
 
 
 def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d], for less: the actor reads only the
-    last token, which under the causal mask sees every key, so the top layer computes attention and feed-forward for
-    that one query (0.55-0.66 of the time, benchmarks/last_token_cost.py)."""
+    """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d]: the last token sees every key, so the top
+    layer computes attention and feed-forward for that one query (0.55-0.66 of the time, benchmarks/last_token_cost.py)."""
     *lower, top = encoder.layers
     for layer in lower:
         x = layer(x, src_mask=causal_mask, is_causal=True)
@@ -343,9 +342,8 @@ class ContextWindow:  # shared
 
 
 class Rollout:  # shared
-    """The training envs at step t: o_t, the windows w_t, and each env's episode id and step in episode. Env j's k-th
-    episode after a start at id b has id b + j + kN: unique over the run, resumes included, so a replay buffer never
-    joins an old and a new episode into one window."""
+    """The training envs at step t: o_t, w_t, each env's episode id and step. Env j's k-th episode after a start at id b
+    has id b + j + kN: unique over the run, resumes included, so no window joins an old and a new episode."""
 
     def __init__(self, envs: VecEnv, context_len: int, seed: int, first_episode_id: int):
         self.obs = envs.reset(seed=seed)
@@ -389,10 +387,9 @@ class Batch:  # shared
 
 class ReplayBuffer:  # shared
     """Ring buffer of transitions preallocated on the device, one per slot (o_t, a_t, r_t, o_{t+1}, terminated, episode
-    id, step in episode), never a C-fold window: windows are gathered by index. The N envs write N consecutive slots per step, so env j's previous step sits N slots back; a slot k steps
-    back belongs to the window only if it holds the same episode and step s-k, else the window is padded with the
-    earliest slot that does (o_0, or the earliest observation the ring still holds).
-    """
+    id, step in episode), never a C-fold window: windows are gathered by index. The N envs write N consecutive slots
+    per step, so env j's previous step sits N slots back; a slot k steps back belongs to the window only if it holds
+    the same episode and step s-k, else the earliest slot that does (o_0, or the ring's earliest) pads the window."""
 
     KEYS = ("obs", "next_obs", "actions", "rewards", "terminations", "episode_ids", "episode_steps")
 
@@ -433,9 +430,8 @@ class ReplayBuffer:  # shared
         return Batch(obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how many
-        (whole env steps). Episode ids and steps come along and each env's slots stay N apart, so windows are gathered
-        as in `source` and continue into the transitions the same episodes add next."""
+        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how many. Episode
+        ids and steps come along, each env's slots stay N apart: windows continue into what the same episodes add next."""
         count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
         for k in self.KEYS:
@@ -505,9 +501,8 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
 @torch.no_grad()
 def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
-    """Deterministic actions on windows padded and reset as in training; each eval env runs a share of the episodes
-    fixed in advance (the first num_episodes % N one more), so short episodes are not favoured. Returns each episode's
-    stats. With `video`, the first env's first episode is recorded there (rendering never changes the simulation)."""
+    """Deterministic actions on windows padded and reset as in training; each eval env runs a share of the episodes fixed
+    in advance, so short episodes are not favoured; returns their stats. `video`: the first env's first episode."""
     window = ContextWindow(envs.reset(seed=seed), context_len)
     quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
     counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
@@ -652,8 +647,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
 
 # ---- The hand-over (Alg. 2, line 1) ----------------------------------------------------------------------------------
 def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared
-    """The transformer takes over with the accelerator's critics (their targets and Adam state) and a new replay buffer
-    that starts with the newest stage-1 transitions; the accelerator's actor is dropped. Returns the new buffer."""
+    """The transformer takes over the critics (targets, Adam state); returns a new buffer with the newest stage-1 data."""
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
     learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))
     rb = stage2_buffer()
@@ -1049,8 +1043,7 @@ def load_checkpoint(path: str) -> dict:  # shared
 
 
 def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout):  # shared
-    """Networks, optimizers, counters, RNG and the replay buffer, written atomically: a resume continues the run as if
-    it had never stopped (a refilled buffer would not, and an empty one after the switch brings back the dip)."""
+    """Networks, optimizers, counters, RNG and the replay buffer, written atomically: a resume continues the run exactly."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
     rng = {"torch": torch.get_rng_state()}
