@@ -66,7 +66,6 @@ class Args:
     buffer_size: int = 50_000  # stage-1 replay buffer
     learning_starts: int = 5_000  # env steps of uniform random actions before the accelerator learns
     utd: float = 0.25  # gradient steps per env step (ManiSkill's SAC-RGBD baseline)
-    policy_frequency: int = 1  # actor and temperature steps: d of them every d-th critic step (CleanRL's delay)
     hidden_dim: int = 256  # width of the two hidden layers of the accelerator's actor and of the critics
     cnn_features: int = 256  # output width of each CNN (the accelerator's encoder, the transformer's frame encoder)
 
@@ -757,9 +756,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.batch_size, 1)
                 latest["qf_loss"], latest["qf1_values"], encoded = sac_critic_update(learner, batch, learner.actor, args)
-                if run.update_count % args.policy_frequency == 0:
-                    for _ in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
-                        latest.update(sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded))
+                latest.update(sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded))
                 soft_update(learner, ("qf1", "qf2"), args.tau)
 
         # Alg. 1, lines 14-16: a behaviour-cloning round on T (Alg. 3), then T is cleared.
@@ -798,23 +795,21 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
 
 
 # ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
-def stage2_update(learner: Learner, batch: Batch, args: Args, actor_step: bool) -> dict:
-    """Alg. 2, lines 5-15: a SAC step of the critics and, every policy_frequency-th update, of the transformer. w_t and
-    w_{t+1} share C-1 frames: each frame goes through the transformer's CNN once, with gradients for the actor step,
-    and o_{t+1} without (the target's only). The CNN has no dropout: the target (eval mode) and the actor step (train
-    mode) read the same embeddings."""
+def stage2_update(learner: Learner, batch: Batch, args: Args) -> dict:
+    """Alg. 2, lines 5-15: a SAC step of the critics, then of the transformer. w_t and w_{t+1} share C-1 frames: each
+    frame goes through the transformer's CNN once, with gradients for the actor step, and o_{t+1} without (the
+    target's only). The CNN has no dropout: the target (eval mode) and the actor step (train mode) read the same
+    embeddings."""
     transformer, latest = learner.transformer, {}
-    with torch.set_grad_enabled(actor_step), learner.autocast():
+    with learner.autocast():
         frames = transformer.embed_frames(batch.windows.rgb)
     with torch.no_grad(), learner.autocast():
         next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
     latest["qf_loss"], latest["qf1_values"], encoded = sac_critic_update(learner, batch, transformer, args, next_frames)
-    if actor_step:
-        transformer.train()  # dropout in updates only
-        for i in range(args.policy_frequency):  # CleanRL's delay: d steps every d-th update
-            actor = partial(transformer, frames=frames) if i == 0 else transformer  # later: the CNN moved
-            latest.update(sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows))
-        transformer.eval()
+    transformer.train()  # dropout in updates only
+    actor = partial(transformer, frames=frames)
+    latest.update(sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows))
+    transformer.eval()
     soft_update(learner, ("qf1", "qf2"), args.tau)
     return latest
 
@@ -848,7 +843,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                latest.update(stage2_update(learner, batch, args, actor_step=run.update_count % args.policy_frequency == 0))
+                latest.update(stage2_update(learner, batch, args))
         log.losses(latest, step, run.stage)
 
         # Evaluation: dense right after the switch, where the hand-over dip happens.
@@ -1351,21 +1346,13 @@ def make_replay_buffer(envs: VecEnv, device: torch.device, args: Args, stage: in
     on_host = device.type == "cuda" and nbytes > torch.cuda.mem_get_info(device)[0] // 2
     rb = ReplayBuffer(capacity, *shape, device, storage=torch.device("cpu") if on_host else device)
     if size is None:  # not a carry read from a checkpoint
-        windows = window_buffer_bytes(args.context_len, envs.frame_shape, envs.obs_dim, envs.act_dim)
         print(f"  {'replay buffer' if stage == 1 else 'stage-2 replay buffer'}: {nbytes // rb.capacity} bytes per transition, "
-              f"{nbytes / 2**20:.1f} MiB for {rb.capacity} transitions on {rb.storage.type}; C-frame float32 windows would "
-              f"take {windows} bytes per transition", flush=True)  # fmt: skip
+              f"{nbytes / 2**20:.1f} MiB for {rb.capacity} transitions on {rb.storage.type}", flush=True)  # fmt: skip
     return rb
 
 
 def buffer_bytes(rb: ReplayBuffer) -> int:
     return sum(t.numel() * t.element_size() for t in buffer_state(rb).values() if isinstance(t, torch.Tensor))
-
-
-def window_buffer_bytes(context_len: int, frame_shape: tuple, state_dim: int, act_dim: int) -> int:
-    """Bytes per transition of the layout this buffer avoids (the method's authors' code): w_t and w_{t+1} as C-frame
-    float32 windows, with the action, reward and done."""
-    return 2 * context_len * (math.prod(frame_shape) + state_dim) * 4 + (act_dim + 2) * 4
 
 
 SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arrived

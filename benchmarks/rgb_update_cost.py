@@ -86,7 +86,7 @@ def main():
         rgb.soft_update(learner, ("qf1", "qf2"), args.tau)  # as stage2_update does
 
     def stage2_now():  # the script's own stage-2 update, as run_stage2 calls it
-        rgb.stage2_update(learner, batch, args, actor_step=True)
+        rgb.stage2_update(learner, batch, args)
 
     def bc_step(frames_of):
         def step():

@@ -257,8 +257,7 @@ def test_bytes_per_transition_is_one_frame_plus_the_state():
     per_transition = rgb.buffer_bytes(rb) / rb.capacity
     # o_t's frame and state, the small fields (action, reward, flags, ids: < 64 bytes), one final frame per 50.
     assert frame + state < per_transition < frame + state + 64 + (frame + state) / 50 * 1.1
-    windows = rgb.window_buffer_bytes(5, (H, H, 3), STATE_DIM, ACT_DIM)
-    assert windows == 2 * 5 * 4 * (H * H * 3 + STATE_DIM) + 4 * (ACT_DIM + 2)  # float32 pixels, w_t and w_{t+1}
+    windows = 2 * 5 * 4 * (H * H * 3 + STATE_DIM) + 4 * (ACT_DIM + 2)  # w_t and w_{t+1} as float32 C-5 windows
     assert windows > 35 * per_transition
 
 
@@ -648,8 +647,6 @@ def test_start_line_reports_about_one_frame_plus_the_state_per_transition(manisk
     per_transition, capacity = int(match.group(1)), int(match.group(3))
     frame, state = 32 * 32 * 3, 4 * 28  # PullCube-v1: 28 state entries
     assert capacity == 1000 and frame + state < per_transition < 1.05 * (frame + state) + 64
-    windows = int(re.search(r"would take (\d+) bytes", out).group(1))
-    assert windows == rgb.window_buffer_bytes(3, (32, 32, 3), 28, 4)  # PullCube-v1, pd_ee_delta_pos: 4 actions
 
 
 def test_same_seed_same_rgb_run(maniskill_ok, tmp_path, monkeypatch):
