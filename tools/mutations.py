@@ -17,14 +17,14 @@ and a total. The exit code is 0 only if every mutation was caught. Before the mu
 of all their tests on the unmutated copy must pass (a test that fails anyway "catches" every mutation);
 --no-baseline skips it.
 
-    python tools/mutations.py --jobs 2        # everything (about 28 min for the state scripts on 2 cores, 13 for RGB's on one)
+    python tools/mutations.py --jobs 2        # everything (about 41 min on 2 cores, the baseline's 9 included)
     python tools/mutations.py --only M3 M12   # some mutations
     python tools/mutations.py --list          # the mutations, and whether each one's text still matches
     python tools/mutations.py --scripts sac_accel_rgb   # one script's runs
 
-Measured on the 2-core CI machine: td3_accel_mlp 80/80 caught in 537 s, td3_accel_lstm_pomdp 86/86 in 557 s,
-sac_accel_state 82/82 in 552 s (2026-12-22, --jobs 2, nothing else running); sac_accel_rgb 58/58 in 775 s
-(2026-12-23, --jobs 1 on one core while the other ran experiments, in two --only parts of 15 and 43). Each
+Measured on the 2-core CI machine (2026-12-23, --jobs 2, all scripts in one run): caught 305/305, survived 0,
+errors 0 in 1918 s after a 513 s baseline (td3_accel_mlp 80, sac_accel_state 82, td3_accel_lstm_pomdp 85,
+sac_accel_rgb 58). Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
