@@ -1001,9 +1001,9 @@ LOCKED_FIELDS = """env_id num_envs control_mode pomdp_keep obs_indices camera_si
 COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video", "video_frequency")
 POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
-    stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate
+    stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate switch_patience
     bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features""".split()
-CHECKPOINT_FORMAT = "accelerator-checkpoint-v1"
+CHECKPOINT_FORMAT = "accelerator-checkpoint-v2"  # v2: every checkpoint holds its stage's replay buffer
 
 
 def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared
@@ -1241,7 +1241,7 @@ def load_checkpoint(path: str) -> dict:  # shared
     except Exception as e:
         raise UsageError(f"cannot read checkpoint {path}: {str(e).splitlines()[0]}")
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise UsageError(f"{path} is not a checkpoint of these scripts")
+        raise UsageError(f"{path} is not a checkpoint of these scripts in their format {CHECKPOINT_FORMAT}")
     if state.get("script") != SCRIPT_NAME:
         raise UsageError(f"{path} was written by {state.get('script')}.py, not {SCRIPT_NAME}.py")
     return state

@@ -89,6 +89,9 @@ def test_load_checkpoint_rejects_missing_and_foreign_files(script, tmp_path):
     (tmp_path / "garbage.pt").write_text("not a checkpoint")
     with pytest.raises(script.UsageError, match="cannot read"):
         script.load_checkpoint(str(tmp_path / "garbage.pt"))
+    torch.save({"format": "accelerator-checkpoint-v1", "script": script.SCRIPT_NAME}, tmp_path / "v1.pt")  # no buffer
+    with pytest.raises(script.UsageError, match="not a checkpoint of these scripts in their format"):
+        script.load_checkpoint(str(tmp_path / "v1.pt"))
     torch.save({"format": script.CHECKPOINT_FORMAT, "script": "some_other_script"}, tmp_path / "x.pt")
     with pytest.raises(script.UsageError, match="written by"):
         script.load_checkpoint(str(tmp_path / "x.pt"))
