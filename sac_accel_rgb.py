@@ -116,7 +116,6 @@ class Args:
     device: Literal["auto", "cpu", "cuda"] = "auto"  # training device; auto takes CUDA when torch sees it
     torch_deterministic: bool = True  # cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way
     compile: bool = False  # torch.compile the networks (for GPUs; it made CPU updates slower)
-    bf16: bool = False  # bf16 autocast in the gradient steps' forward passes (GPUs; losses, optimizers, acting stay fp32)
 
     # checkpoints and watching (after the divider)
     checkpoint: Optional[str] = None  # checkpoint to resume from, or a stage-1 checkpoint to start stage 2 from
@@ -329,7 +328,6 @@ class Learner:
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         self.monitor = LossMonitor(LOSS_NAMES, device)
-        self.autocast = partial(torch.autocast, device.type, torch.bfloat16, enabled=args.bf16)  # forward passes only
         for name in self.MODULES if args.compile else ():
             getattr(self, name).compile()
 
@@ -445,101 +443,75 @@ class Batch:
     next_windows: Obs  # w_{t+1}                 (the same)
 
 
-# own version: each frame stored once, final frames in a side store
+# own version: each frame stored once, final frames in rows of their own
 class ReplayBuffer:
     """Ring buffer of transitions with each frame stored once, as uint8; windows gathered by index.
 
-    Slot k holds o_t (frame and state), a_t, r_t, terminated, whether the episode ended there, its episode id and
-    step in episode; not o_{t+1}: that is the same env's next slot (the N envs write N consecutive slots per step),
-    unless the episode ended at t, when the true final observation is in a side store, one entry per episode end,
-    that slot k points to. ManiSkill episodes all last episode_len steps, so capacity / episode_len + 2N entries
-    suffice: written in order of episode ends, an entry is overwritten only after the slot pointing to it is gone. A
-    step's slots are sampled once their o_{t+1} is stored (from the next step on). A resume resets the envs, so the
-    buffer keeps the newest step's o_{t+1} (`pending_*`) and `seal` ends its episodes there: no transition pairs
-    frames of two episodes. Windows follow the state scripts' rule (a slot k steps back joins only with the same
-    episode id and step s-k, else the earliest slot that does pads it). The buffer lives on `storage`
-    (make_replay_buffer) and samples batches onto `device`."""
+    Slot k holds o_t (frame and state), a_t, r_t, terminated, its episode id and step in episode; not o_{t+1}: that is
+    the same env's next slot, N on (the N envs write a row of N consecutive slots per step). At an episode end the next
+    step's row holds the new episodes' first frames, so the true final observations are written before it, in a row of
+    their own that no transition starts from. ManiSkill's envs here end their episodes together (ignore_terminations,
+    one time limit), so 1 row in episode_len + 1 holds final frames. `sampleable` marks the slots whose o_{t+1} is
+    stored: neither final rows nor the newest step, whose o_{t+1} comes with the next row (after a resume it never
+    does: the envs start new episodes). Windows follow the state scripts' rule (a slot k steps back joins only with
+    the same episode id and step s-k, else the earliest slot that does pads it)."""
 
-    KEYS = ("rgb", "state", "actions", "rewards", "terminations", "dones", "episode_ids", "episode_steps")
+    KEYS = ("rgb", "state", "actions", "rewards", "terminations", "episode_ids", "episode_steps", "sampleable")
 
-    def __init__(self, capacity, frame_shape, state_dim, act_dim, num_envs, episode_len, device, storage=None):
-        self.num_envs, self.episode_len, self.device = num_envs, episode_len, device
-        self.capacity = math.ceil(capacity / num_envs) * num_envs
-        on = self.storage = storage or device
-        zeros, n = partial(torch.zeros, device=on), self.capacity
-        self.rgb, self.state = frames_and_states((n,), frame_shape, state_dim, on)
-        self.actions, self.rewards, self.terminations = zeros(n, act_dim), zeros(n), zeros(n)
-        self.dones, self.episode_steps = zeros(n, dtype=torch.bool), zeros(n, dtype=torch.long)
-        self.episode_ids = torch.full((n,), -1, dtype=torch.long, device=on)
-        # The side store's extra last row takes the writes of envs whose episode goes on: an add needs no host sync.
-        self.final_capacity = math.ceil(self.capacity / episode_len) + 2 * num_envs
-        self.final_rgb, self.final_state = frames_and_states((self.final_capacity + 1,), frame_shape, state_dim, on)
-        self.final_entry, self.final_pos = zeros(n, dtype=torch.long), zeros((), dtype=torch.long)
-        self.pending_rgb, self.pending_state = frames_and_states((num_envs,), frame_shape, state_dim, on)  # newest o_{t+1}
-        self.pos, self.stored = 0, 0
-
-    @property
-    def size(self) -> int:
-        """Transitions that can be sampled: all stored ones but the newest step's."""
-        return max(self.stored - self.num_envs, 0)
+    def __init__(self, capacity, frame_shape, state_dim, act_dim, num_envs, device):
+        self.num_envs, self.device = num_envs, device
+        self.capacity = n = math.ceil(capacity / num_envs) * num_envs
+        self.rgb, self.state = frames_and_states((n,), frame_shape, state_dim, device)
+        zeros = partial(torch.zeros, n, device=device)
+        self.actions, self.rewards, self.terminations = zeros(act_dim), zeros(), zeros()
+        self.episode_ids, self.episode_steps = zeros(dtype=torch.long) - 1, zeros(dtype=torch.long)
+        self.sampleable, self.open = zeros(dtype=torch.bool), False  # open: the newest row is a step awaiting o_{t+1}
+        self.pos, self.size = 0, 0
 
     def add(self, obs: Obs, final_obs: Obs, actions, rewards, terminations, done, episode_ids, episode_steps) -> None:
         """obs: o_t; final_obs: o_{t+1} where the episode ended (read only there); done: it ended."""
-        on, s, done = self.storage, slice(self.pos, self.pos + self.num_envs), done.to(self.storage)
-        self.rgb[s], self.state[s] = obs.rgb.to(on), obs.state.to(on)
-        self.actions[s], self.rewards[s], self.terminations[s] = actions.to(on), rewards.to(on), terminations.to(on)
-        self.dones[s], self.episode_ids[s], self.episode_steps[s] = done, episode_ids.to(on), episode_steps.to(on)
-        entry = torch.where(done, (self.final_pos + done.cumsum(0) - 1) % self.final_capacity, self.final_capacity)
-        self.final_rgb[entry], self.final_state[entry] = final_obs.rgb.to(on), final_obs.state.to(on)
-        self.final_entry[s], self.final_pos = entry, self.final_pos + done.sum()
-        self.pending_rgb.copy_(final_obs.rgb), self.pending_state.copy_(final_obs.state)  # o_{t+1} for every env
-        self.pos, self.stored = (self.pos + self.num_envs) % self.capacity, min(self.stored + self.num_envs, self.capacity)
+        self.write(obs, actions, rewards, terminations, episode_ids, episode_steps, step=True)
+        if done.any():  # a host sync, as ManiSkill's own auto-reset makes at every step
+            self.write(final_obs, actions, rewards, terminations, episode_ids, episode_steps + 1, step=False)
+
+    def write(self, obs: Obs, actions, rewards, terminations, episode_ids, episode_steps, step: bool) -> None:
+        N, previous = self.num_envs, (self.pos - self.num_envs) % self.capacity
+        self.sampleable[previous : previous + N] = self.open  # an open step's o_{t+1} is this row
+        values = (obs.rgb, obs.state, actions, rewards, terminations, episode_ids, episode_steps, False)
+        for key, value in zip(self.KEYS, values):
+            getattr(self, key)[self.pos : self.pos + N] = value
+        self.pos, self.size, self.open = (self.pos + N) % self.capacity, min(self.size + N, self.capacity), step
 
     def window_slots(self, idx: torch.Tensor, context_len: int) -> torch.Tensor:
         """Slot indices [B, C] of the windows ending at slots idx (oldest first)."""
-        back = torch.arange(context_len - 1, -1, -1, device=self.storage)  # C-1, ..., 0
+        back = torch.arange(context_len - 1, -1, -1, device=self.device)  # C-1, ..., 0
         candidates = (idx[:, None] - back * self.num_envs) % self.capacity
         same_episode = self.episode_ids[candidates] == self.episode_ids[idx, None]
         valid = same_episode & (self.episode_steps[candidates] == self.episode_steps[idx, None] - back)
         reach = valid.flip(1).long().cumprod(1).sum(1) - 1  # steps back available contiguously from the newest
         return (idx[:, None] - torch.minimum(back[None], reach[:, None]) * self.num_envs) % self.capacity
 
-    def next_obs_of(self, idx: torch.Tensor) -> Obs:
-        """o_{t+1} of the transitions at slots idx: the same env's next slot, or the side store at an episode end."""
-        following, entry = (idx + self.num_envs) % self.capacity, self.final_entry[idx]
-        final = Obs(self.final_rgb[entry], self.final_state[entry])
-        return where(self.dones[idx], final, Obs(self.rgb[following], self.state[following]))
-
     def sample(self, batch_size: int, context_len: int) -> Batch:
-        # Back from the newest slot whose o_{t+1} is stored.
-        idx = (self.pos - self.num_envs - 1 - torch.randint(0, self.size, (batch_size,), device=self.storage)) % self.capacity
-        obs, next_obs = Obs(self.rgb[idx], self.state[idx]), self.next_obs_of(idx)
+        idx = torch.multinomial(self.sampleable.float(), batch_size, replacement=True)  # uniform over the sampleable
+        following = (idx + self.num_envs) % self.capacity
+        obs, next_obs = Obs(self.rgb[idx], self.state[idx]), Obs(self.rgb[following], self.state[following])
         if context_len == 1:  # the CNN accelerator: views, no copies
             windows, next_windows = obs[:, None], next_obs[:, None]
         else:
             slots = self.window_slots(idx, context_len)
             windows = Obs(self.rgb[slots], self.state[slots])
             next_windows = append_step(windows, next_obs)
-        batch = (obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
-        return Batch(*(x.to(self.device) for x in batch))
+        return Batch(obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how many
-        (whole env steps). Episode ids and steps come along and each env's slots stay N apart, so windows are gathered
-        as in `source` and continue into the transitions the same episodes add next. The newest step's slots come
-        too (their o_{t+1} is the first observation this buffer is given); their final frames get entries here."""
-        count = min(count, source.stored, self.capacity) // self.num_envs * self.num_envs
-        slots = (source.pos - count + torch.arange(count, device=source.storage)) % source.capacity
+        """Fill this (empty) buffer with the newest `count` slots of `source` (final rows included), oldest first;
+        returns how many. Episode ids and steps come along, each env's slots stay N apart: windows continue into what
+        the same episodes add next, and an open newest step gets its o_{t+1} from the first row written here."""
+        count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
+        slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
         for k in self.KEYS:
-            getattr(self, k)[:count] = getattr(source, k)[slots].to(self.storage)
-        ended = self.dones[:count].nonzero().squeeze(1)  # one host sync, once per run
-        from_entry = source.final_entry[slots[ended.to(source.storage)]]
-        self.final_rgb[: len(ended)] = source.final_rgb[from_entry].to(self.storage)
-        self.final_state[: len(ended)] = source.final_state[from_entry].to(self.storage)
-        self.final_entry[:count] = torch.where(self.dones[:count], self.dones[:count].cumsum(0) - 1, self.final_capacity)
-        self.final_pos.fill_(len(ended))
-        self.pending_rgb.copy_(source.pending_rgb), self.pending_state.copy_(source.pending_state)
-        self.pos, self.stored = count % self.capacity, count
+            getattr(self, k)[:count] = getattr(source, k)[slots]
+        self.pos, self.size, self.open = count % self.capacity, count, source.open
         return count
 
 
@@ -558,7 +530,7 @@ def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: A
     frames of w_{t+1} already through the transformer's CNN (stage 2)."""
     # Alg. 1 lines 10-13 / Alg. 2 lines 5-8, for SAC: clipped double-Q soft target, a' sampled from the policy: the
     # accelerator on the encoded o_{t+1}, or the transformer on w_{t+1}.
-    with torch.no_grad(), learner.autocast():
+    with torch.no_grad():
         next_encoded = learner.encode(batch.next_obs)
         next_out = policy(batch.next_windows, next_frames) if policy is learner.transformer else policy(next_encoded)
         next_actions, next_log_pi = sample_action(*next_out)
@@ -566,10 +538,9 @@ def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: A
         next_q = next_q - learner.temperature() * next_log_pi
         # Truncation is not termination: only true terminal states stop the bootstrap.
         target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
-    with learner.autocast():
-        encoded = learner.encode(batch.obs)  # with gradients: the critic loss trains the encoder
-        qf1_values = learner.qf1(encoded, batch.actions)
-        qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(encoded, batch.actions), target_q)
+    encoded = learner.encode(batch.obs)  # with gradients: the critic loss trains the encoder
+    qf1_values = learner.qf1(encoded, batch.actions)
+    qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(encoded, batch.actions), target_q)
     return gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer), qf1_values.detach(), encoded.detach()
 
 
@@ -584,8 +555,7 @@ def sac_actor_loss(learner: Learner, actor: nn.Module, encoded: torch.Tensor, ac
 def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, encoded: torch.Tensor, actor_input) -> dict:
     # Alg. 1 lines 17-18 / Alg. 2 lines 10-11, for SAC: the policy step, then the temperature step toward the target
     # entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one).
-    with learner.autocast():
-        actor_loss, log_pi = sac_actor_loss(learner, actor, encoded, actor_input)
+    actor_loss, log_pi = sac_actor_loss(learner, actor, encoded, actor_input)
     actor_loss = gradient_step(learner, "actor_loss", actor_loss, optimizer)
     alpha_loss = (-learner.temperature() * (log_pi.detach() + learner.target_entropy)).mean()
     alpha_loss = gradient_step(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
@@ -605,8 +575,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     windows, labels, keys = trajectories.windows[:n], trajectories.labels[:n], trajectories.frame_keys[:n]
 
     def output(w: Obs, k: torch.Tensor):  # pi_theta(w), each distinct frame of the minibatch through the CNN once
-        with learner.autocast():
-            return transformer(w, embed_distinct_frames(transformer, w.rgb, k))
+        return transformer(w, embed_distinct_frames(transformer, w.rgb, k))
 
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
         transformer.eval()
@@ -801,9 +770,8 @@ def stage2_update(learner: Learner, batch: Batch, args: Args) -> dict:
     target's only). The CNN has no dropout: the target (eval mode) and the actor step (train mode) read the same
     embeddings."""
     transformer, latest = learner.transformer, {}
-    with learner.autocast():
-        frames = transformer.embed_frames(batch.windows.rgb)
-    with torch.no_grad(), learner.autocast():
+    frames = transformer.embed_frames(batch.windows.rgb)
+    with torch.no_grad():
         next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
     latest["qf_loss"], latest["qf1_values"], encoded = sac_critic_update(learner, batch, transformer, args, next_frames)
     transformer.train()  # dropout in updates only
@@ -856,11 +824,18 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
 # ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
-    """T, for one BC round of (window, label) pairs (labels: the accelerator's pre-tanh mean and log-std), and the
-    makers of the replay buffers of stage 1 and stage 2 (make_replay_buffer)."""
-    capacity = args.bc_frequency + args.num_envs  # the windows of one BC round
-    T = TrajectoryBuffer(capacity, args.context_len, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device)
-    return T, partial(make_replay_buffer, envs, device, args, 1), partial(make_replay_buffer, envs, device, args, 2)
+    """T, for one BC round of (window, label) pairs, and the makers of the stage-1 and stage-2 replay buffers."""
+
+    def replay_buffer(size: int) -> ReplayBuffer:
+        rb = ReplayBuffer(size, envs.frame_shape, envs.obs_dim, envs.act_dim, args.num_envs, device)
+        nbytes = sum(t.nbytes for t in buffer_state(rb).values() if torch.is_tensor(t))
+        print(f"  replay buffer: {nbytes / 2**20:.1f} MiB for {rb.capacity} slots ({nbytes // rb.capacity} bytes each)")
+        return rb
+
+    T = TrajectoryBuffer(
+        args.bc_frequency + args.num_envs, args.context_len, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device
+    )
+    return T, lambda size=args.buffer_size: replay_buffer(size), lambda size=args.stage2_buffer_size: replay_buffer(size)
 
 
 def train(argv: list[str]) -> None:  # shared
@@ -1003,7 +978,7 @@ POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_e
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
     stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate switch_patience
     bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features""".split()
-CHECKPOINT_FORMAT = "accelerator-checkpoint-v2"  # v2: every checkpoint holds its stage's replay buffer
+CHECKPOINT_FORMAT = "accelerator-checkpoint-v3"  # v2: every checkpoint holds its buffer; v3: RGB rows of final frames
 
 
 def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared
@@ -1168,7 +1143,6 @@ class VecEnv:
     note = ""  # a start line about these envs, if any
 
     def __init__(self, env_id: str, num_envs: int, control_mode: str, camera_size: int, device: torch.device, render=False):
-        from mani_skill.utils import gym_utils
         from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
         from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
@@ -1189,8 +1163,6 @@ class VecEnv:
             raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")  # fmt: skip
         self.frame_shape = tuple(spaces["rgb"].shape)  # (H, W, 3)
         self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
-        # ignore_terminations: every episode lasts this long (sizes the final-frame store)
-        self.episode_len = int(gym_utils.find_max_episode_steps_value(self.envs) or 1)
         low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
         self.act_low, self.act_half_range = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
 
@@ -1301,58 +1273,15 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # s
         raise UsageError(f"{path} does not match this script's networks ({str(e).splitlines()[0]})")
 
 
-# Saved with the slots' KEYS: the side store of final observations and the newest step's o_{t+1}.
-FINAL_KEYS = ("final_rgb", "final_state", "final_entry", "final_pos", "pending_rgb", "pending_state")
+def buffer_state(rb: ReplayBuffer) -> dict:  # shared
+    return {**{k: getattr(rb, k) for k in rb.KEYS}, "pos": rb.pos, "size": rb.size}
 
 
-# own version: frames, the side store of final observations and the newest step's o_{t+1}
-def buffer_state(rb: ReplayBuffer) -> dict:
-    return {**{k: getattr(rb, k) for k in rb.KEYS + FINAL_KEYS}, "pos": rb.pos, "stored": rb.stored}
-
-
-# own version: a resume's envs start new episodes, so the newest step's are sealed
-def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:
-    for k, v in state.items():
-        if isinstance(v, torch.Tensor):
-            setattr(rb, k, v.to(rb.storage).clone())  # the side store keeps its saved size (seal grows it)
-    rb.final_capacity, rb.pos, rb.stored = rb.final_rgb.shape[0] - 1, state["pos"], state["stored"]
-    seal(rb)
+def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
+    for k in rb.KEYS:
+        getattr(rb, k).copy_(state[k])
+    rb.pos, rb.size = state["pos"], state["size"]
     return rb
-
-
-def seal(rb: ReplayBuffer) -> None:
-    """End the newest step's unfinished episodes with their true o_{t+1}: N side-store entries inserted at the write
-    position, so the ring keeps its order and the N extra episode ends never overwrite a live entry."""
-    if rb.stored == 0:
-        return
-    n, at = rb.num_envs, int(rb.final_pos) % rb.final_capacity
-    newest = torch.arange(rb.pos - n, rb.pos, device=rb.storage) % rb.capacity
-    rb.final_rgb = torch.cat([rb.final_rgb[:at], rb.pending_rgb, rb.final_rgb[at:]])
-    rb.final_state = torch.cat([rb.final_state[:at], rb.pending_state, rb.final_state[at:]])
-    rb.final_entry = torch.where(rb.final_entry >= at, rb.final_entry + n, rb.final_entry)
-    open_ = ~rb.dones[newest]
-    rb.final_entry[newest[open_]] = at + torch.arange(n, device=rb.storage)[open_]
-    rb.dones[newest] = True
-    rb.final_capacity += n
-    rb.final_pos = torch.tensor(at + n, device=rb.storage)
-
-
-def make_replay_buffer(envs: VecEnv, device: torch.device, args: Args, stage: int, size: Optional[int] = None):
-    """The replay buffer of a stage: on the training device if it takes at most half of its free memory, else on the
-    host (sized on the meta device first, which allocates nothing); said in a start line at its stage's size."""
-    capacity = size or (args.buffer_size if stage == 1 else args.stage2_buffer_size)
-    shape = (envs.frame_shape, envs.obs_dim, envs.act_dim, envs.num_envs, envs.episode_len)
-    nbytes = buffer_bytes(ReplayBuffer(capacity, *shape, device, storage=torch.device("meta")))
-    on_host = device.type == "cuda" and nbytes > torch.cuda.mem_get_info(device)[0] // 2
-    rb = ReplayBuffer(capacity, *shape, device, storage=torch.device("cpu") if on_host else device)
-    if size is None:  # not a carry read from a checkpoint
-        print(f"  {'replay buffer' if stage == 1 else 'stage-2 replay buffer'}: {nbytes // rb.capacity} bytes per transition, "
-              f"{nbytes / 2**20:.1f} MiB for {rb.capacity} transitions on {rb.storage.type}", flush=True)  # fmt: skip
-    return rb
-
-
-def buffer_bytes(rb: ReplayBuffer) -> int:
-    return sum(t.numel() * t.element_size() for t in buffer_state(rb).values() if isinstance(t, torch.Tensor))
 
 
 SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arrived

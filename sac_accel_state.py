@@ -885,7 +885,7 @@ POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_e
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
     stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate switch_patience
     bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features""".split()
-CHECKPOINT_FORMAT = "accelerator-checkpoint-v2"  # v2: every checkpoint holds its stage's replay buffer
+CHECKPOINT_FORMAT = "accelerator-checkpoint-v3"  # v2: every checkpoint holds its buffer; v3: RGB rows of final frames
 
 
 def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared

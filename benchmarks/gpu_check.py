@@ -35,8 +35,6 @@ CASES = {
                       ["--stage1-steps", "10000", "--stage2-steps", "5000", "--learning-starts", "2000", "--stage2-learning-starts", "0"]),
     "rgb_maniskill": ("sac_accel_rgb.py", ["--env-id", "PullCube-v1", "--num-envs", "50", "--num-eval-envs", "16"],
                       ["--stage1-steps", "7500", "--stage2-steps", "2500", "--learning-starts", "2500", "--stage2-learning-starts", "0"]),
-    "rgb_maniskill_bf16": ("sac_accel_rgb.py", ["--env-id", "PullCube-v1", "--num-envs", "50", "--num-eval-envs", "16", "--bf16"],
-                           ["--stage1-steps", "5000", "--stage2-steps", "1500", "--learning-starts", "2500", "--stage2-learning-starts", "0"]),
 }  # fmt: skip
 COMMON = [
     "--eval-frequency",

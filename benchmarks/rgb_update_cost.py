@@ -8,7 +8,6 @@ measured here: seconds per env step = 1 / env_sps + utd * SAC step + bc_epochs *
 
     OMP_NUM_THREADS=1 python benchmarks/rgb_update_cost.py --repeats 5
     OMP_NUM_THREADS=1 python benchmarks/rgb_update_cost.py --repeats 5 --env-steps 100   # with PullCube-v1's step rate
-    OMP_NUM_THREADS=1 python benchmarks/rgb_update_cost.py --repeats 3 --bf16            # --bf16's autocast
 """
 
 import argparse
@@ -54,10 +53,9 @@ def main():
     p.add_argument("--camera-size", type=int, default=64)
     p.add_argument("--num-envs", type=int, default=1, help="envs that fill T (1: ManiSkill on a CPU; 50 on a GPU)")
     p.add_argument("--env-steps", type=int, default=0, help="also time this many PullCube-v1 steps (0: skip)")
-    p.add_argument("--bf16", action="store_true", help="the script's --bf16: bf16 autocast in the forward passes")
     a = p.parse_args()
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    args = rgb.Args(camera_size=a.camera_size, bf16=a.bf16)
+    args = rgb.Args(camera_size=a.camera_size)
     state_dim, act_dim, B, C, H = 28, 4, args.batch_size, args.context_len, a.camera_size  # PullCube-v1
     torch.manual_seed(0)
     learner = rgb.Learner(args, state_dim, act_dim, device)
@@ -102,7 +100,7 @@ def main():
     def bc_now():
         return rgb.embed_distinct_frames(transformer, bc_windows.rgb, keys)
 
-    print(f"{device}, {torch.get_num_threads()} thread(s), {'bf16 autocast' if a.bf16 else 'fp32'}; {a.camera_size}x{a.camera_size} frames, C {C}, batch {B}; "
+    print(f"{device}, {torch.get_num_threads()} thread(s); {a.camera_size}x{a.camera_size} frames, C {C}, batch {B}; "
           f"a BC minibatch of {args.bc_batch_size} windows holds {len(keys.unique())} distinct frames in "
           f"{keys.numel()} slots (T of {T} windows from {a.num_envs} env(s))")  # fmt: skip
     results = {}

@@ -1,5 +1,5 @@
 """sac_accel_rgb.py: what images change. Frame windows, the frame-once replay buffer with its final-frame
-store, the encoder trained by the critic loss only, the buffer's memory, and tiny real runs on PullCube-v1 rgb.
+rows, the encoder trained by the critic loss only, the buffer's memory, and tiny real runs on PullCube-v1 rgb.
 
 The table's generic tests (conftest.SCRIPTS) run the script's ManiSkill cases; the ones written for state vectors
 or gymnasium envs are here in their image form.
@@ -114,7 +114,7 @@ def test_trajectory_buffer_keeps_uint8_windows_and_refuses_overflow():
 
 
 # ---------------------------------------------------------------------------------------
-# The replay buffer: each frame once, final frames in the side store, windows by index
+# The replay buffer: each frame once, final frames in rows of their own, windows by index
 # ---------------------------------------------------------------------------------------
 def fill(rb, episodes_per_env, num_envs, episode_len):
     """Every env runs episodes of episode_len steps; frame value 10 * episode + step (+ 100 for env 1), final
@@ -140,12 +140,12 @@ def fill(rb, episodes_per_env, num_envs, episode_len):
     return expected_next
 
 
-def make_buffer(capacity, num_envs, episode_len):
-    return rgb.ReplayBuffer(capacity, (H, H, 3), STATE_DIM, ACT_DIM, num_envs, episode_len, torch.device("cpu"))
+def make_buffer(capacity, num_envs):
+    return rgb.ReplayBuffer(capacity, (H, H, 3), STATE_DIM, ACT_DIM, num_envs, torch.device("cpu"))
 
 
 def test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot():
-    rb = make_buffer(capacity=100, num_envs=2, episode_len=4)
+    rb = make_buffer(capacity=100, num_envs=2)
     expected_next = fill(rb, episodes_per_env=3, num_envs=2, episode_len=4)
     batch = rb.sample(500, 1)
     for reward, next_value in zip(batch.rewards.long().tolist(), names(batch.next_obs)):
@@ -153,8 +153,12 @@ def test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot():
     finals = {9, 19, 29, 109, 119, 129}
     assert finals & set(names(batch.next_obs)), "no episode end sampled"
     assert not finals & set(names(batch.obs))  # final frames are never some slot's o_t
-    # The newest step's transitions wait until their o_{t+1} is stored.
-    assert rb.size == 3 * 4 * 2 - 2 and not {23, 123} & set(batch.rewards.long().tolist())
+    assert set(batch.rewards.long().tolist()) == set(expected_next)  # every transition, once its o_{t+1} is stored
+    assert rb.size == 3 * (4 + 1) * 2 and rb.sampleable.sum() == 3 * 4 * 2  # each episode end adds a final row
+    # A new step's transitions wait for their o_{t+1}, the next row.
+    rb.add(frames_of([30, 130]), frames_of([31, 131]), torch.zeros(2, ACT_DIM), torch.tensor([30.0, 130.0]), torch.zeros(2),
+           torch.tensor([False, False]), torch.tensor([6, 7]), torch.tensor([0, 0]))  # fmt: skip
+    assert not {30, 130} & set(rb.sample(500, 1).rewards.long().tolist()) and rb.sampleable.sum() == 3 * 4 * 2
 
 
 def add_steps(rb, values, episode_id, first_step, final=None):
@@ -168,32 +172,31 @@ def add_steps(rb, values, episode_id, first_step, final=None):
 
 @pytest.mark.parametrize("through", ["load_buffer", "copy_newest"])
 def test_a_resume_mid_episode_never_pairs_a_frame_with_the_next_episodes_first(through):
-    """A checkpoint taken mid-episode, then the envs reset (a resume): the newest saved step's o_{t+1} is its true
-    next frame, never the new episode's reset frame that the buffer's next slot holds."""
-    rb = make_buffer(capacity=100, num_envs=1, episode_len=4)
+    """A checkpoint taken mid-episode, then the envs reset (a resume): the newest saved step's o_{t+1} never comes
+    (the new episode's reset frame fills the buffer's next slot), so that step is never sampled; every other is,
+    with its own next frame."""
+    rb = make_buffer(capacity=100, num_envs=1)
     add_steps(rb, [10, 11, 12, 13], episode_id=0, first_step=0, final=19)
     add_steps(rb, [20, 21], episode_id=1, first_step=0)  # checkpoint here: frame 21's o_{t+1} is 22
     saved = rgb.buffer_state(rb)
-    resumed = make_buffer(capacity=100, num_envs=1, episode_len=4)
+    resumed = make_buffer(capacity=100, num_envs=1)
     if through == "load_buffer":
         rgb.load_buffer(resumed, saved)
     else:  # stage 2 from a stage-1 checkpoint: its carry is loaded, then copied into the stage-2 buffer
-        carry = rgb.load_buffer(make_buffer(capacity=len(saved["actions"]), num_envs=1, episode_len=4), saved)
+        carry = rgb.load_buffer(make_buffer(capacity=len(saved["actions"]), num_envs=1), saved)
         resumed.copy_newest(carry, 100)
     add_steps(resumed, [200, 201, 202, 203], episode_id=2, first_step=0, final=209)  # the resumed env's new episode
     add_steps(resumed, [300], episode_id=3, first_step=0)
-    expected = {10: 11, 11: 12, 12: 13, 13: 19, 20: 21, 21: 22, 200: 201, 201: 202, 202: 203, 203: 209}
+    expected = {10: 11, 11: 12, 12: 13, 13: 19, 20: 21, 200: 201, 201: 202, 202: 203, 203: 209}
     batch = resumed.sample(2000, 3)
     pairs = dict(zip(batch.rewards.long().tolist(), names(batch.next_obs)))
     assert pairs == expected  # every transition sampled, each with its own next frame
     for reward, window in zip(batch.rewards.long().tolist(), names(batch.next_windows)):
         assert all(v // 100 == reward // 100 and (v >= 100 or v // 10 == reward // 10) for v in window), window
-    # Resumes do not eat into the side store's room: each grows it by the N entries it adds.
-    assert resumed.final_capacity >= make_buffer(capacity=100, num_envs=1, episode_len=4).final_capacity
 
 
 def test_frame_windows_never_cross_episodes_and_next_window_is_shifted():
-    rb = make_buffer(capacity=100, num_envs=2, episode_len=4)
+    rb = make_buffer(capacity=100, num_envs=2)
     fill(rb, episodes_per_env=3, num_envs=2, episode_len=4)
     batch = rb.sample(300, 3)
     for reward, window, next_window in zip(batch.rewards.long().tolist(), names(batch.windows), names(batch.next_windows)):
@@ -205,18 +208,18 @@ def test_frame_windows_never_cross_episodes_and_next_window_is_shifted():
 
 
 def test_ring_wraparound_keeps_windows_and_final_frames_valid():
-    rb = make_buffer(capacity=20, num_envs=2, episode_len=4)  # 10 steps per env: older episodes overwritten
+    rb = make_buffer(capacity=20, num_envs=2)  # 10 rows: older episodes overwritten
     expected_next = fill(rb, episodes_per_env=5, num_envs=2, episode_len=4)
     batch = rb.sample(400, 3)
     for reward, window, next_value in zip(batch.rewards.long().tolist(), names(batch.windows), names(batch.next_obs)):
         assert next_value == expected_next[reward]
         assert all(v // 10 == reward // 10 for v in window)  # same episode
-        assert reward // 10 % 10 >= 2  # episodes 0 and 1 are gone
-    assert rb.final_capacity == 5 + 4  # capacity / episode_len + 2 N: never overwritten while in use
+    # 25 rows written (5 episodes of 4 steps and a final row): the ring holds the last 10, episodes 3 and 4.
+    assert {r // 10 % 10 for r in batch.rewards.long().tolist()} == {3, 4}
 
 
 def test_carried_frames_keep_their_next_frames_final_frames_and_windows():
-    source = make_buffer(capacity=100, num_envs=2, episode_len=4)
+    source = make_buffer(capacity=100, num_envs=2)
     expected_next = fill(source, episodes_per_env=5, num_envs=2, episode_len=4)
     ids = torch.tensor([10, 11])
 
@@ -227,9 +230,9 @@ def test_carried_frames_keep_their_next_frames_final_frames_and_windows():
     step([50, 150], 0, source)
     step([51, 151], 1, source)  # episode 5 goes on across the hand-over
     expected_next.update({50: 51, 150: 151, 51: 52, 151: 152})
-    rb = make_buffer(capacity=30, num_envs=2, episode_len=4)
-    assert rb.copy_newest(source, 15) == 14  # whole env steps: the last 7 of each env
-    assert rb.size == 12 and rb.final_pos.item() == 2 * 2  # episodes 3 and 4 ended in the carried steps
+    rb = make_buffer(capacity=30, num_envs=2)
+    assert rb.copy_newest(source, 19) == 18  # whole rows: the last 9 (episode 3's last step and final row, ...)
+    assert rb.size == 18 and rb.open
     step([52, 152], 2, rb)  # stage 2's first step gives the newest carried step its o_{t+1}
     batch = rb.sample(400, 3)
     assert set(batch.rewards.long().tolist()) == {33, 40, 41, 42, 43, 50, 51, 133, 140, 141, 142, 143, 150, 151}
@@ -241,9 +244,9 @@ def test_carried_frames_keep_their_next_frames_final_frames_and_windows():
 
 
 def test_buffer_state_round_trips():
-    rb = make_buffer(capacity=40, num_envs=2, episode_len=4)
+    rb = make_buffer(capacity=40, num_envs=2)
     fill(rb, episodes_per_env=3, num_envs=2, episode_len=4)
-    copy = rgb.load_buffer(make_buffer(capacity=40, num_envs=2, episode_len=4), rgb.buffer_state(rb))
+    copy = rgb.load_buffer(make_buffer(capacity=40, num_envs=2), rgb.buffer_state(rb))
     torch.manual_seed(0)
     a = copy.sample(64, 3)
     torch.manual_seed(0)
@@ -252,11 +255,13 @@ def test_buffer_state_round_trips():
 
 
 def test_bytes_per_transition_is_one_frame_plus_the_state():
-    rb = make_buffer(capacity=1000, num_envs=1, episode_len=50)
+    rb = make_buffer(capacity=1000, num_envs=1)
     frame, state = H * H * 3, 4 * STATE_DIM
-    per_transition = rgb.buffer_bytes(rb) / rb.capacity
-    # o_t's frame and state, the small fields (action, reward, flags, ids: < 64 bytes), one final frame per 50.
-    assert frame + state < per_transition < frame + state + 64 + (frame + state) / 50 * 1.1
+    per_slot = sum(t.nbytes for t in rgb.buffer_state(rb).values() if torch.is_tensor(t)) / rb.capacity
+    # o_t's frame and state and the small fields (action, reward, flags, ids: < 64 bytes); with ManiSkill's 50-step
+    # episodes one slot in 51 holds a final frame.
+    per_transition = per_slot * 51 / 50
+    assert frame + state < per_slot < frame + state + 64
     windows = 2 * 5 * 4 * (H * H * 3 + STATE_DIM) + 4 * (ACT_DIM + 2)  # w_t and w_{t+1} as float32 C-5 windows
     assert windows > 35 * per_transition
 
@@ -386,28 +391,6 @@ def test_distinct_frames_go_through_the_cnn_once_however_often_the_windows_hold_
     out = rgb.embed_distinct_frames(learner.transformer, windows_of(values).rgb, values)
     assert seen == [8] and out.shape == (8, 3, 8)
     assert torch.equal(out[1, 1], out[2, 0]) and torch.equal(out[0, 0], out[0, 2])  # frame 0 pads window 0
-
-
-def test_bf16_autocast_runs_every_update_on_cpu_and_stays_close_to_fp32():
-    """--bf16 (meant for GPUs) on the CPU: a stage-1 step, a BC round and a stage-2 step from the same state give
-    losses within a few percent of fp32, and the parameters stay fp32."""
-    losses = {}
-    for bf16 in (False, True):
-        torch.manual_seed(0)
-        args, learner = small_learner(bf16=bf16, bc_epochs=1, bc_batch_size=4, bc_frequency=8)
-        batch = random_batch(n=8)
-        torch.manual_seed(1)
-        qf_loss, _, encoded = rgb.sac_critic_update(learner, batch, learner.actor, args)
-        actor = rgb.sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded)["actor_loss"]
-        T = rgb.TrajectoryBuffer(8, 3, (H, H, 3), STATE_DIM, 2 * ACT_DIM, torch.device("cpu"))
-        T.add(batch.windows, torch.randn(8, 2 * ACT_DIM), torch.arange(24).view(8, 3))
-        bc = rgb.bc_round(learner, T, args)["bc_loss"]
-        learner.hand_over(args.stage2_actor_lr)
-        stage2, _, _ = rgb.sac_critic_update(learner, batch, learner.transformer, args)
-        losses[bf16] = torch.stack([qf_loss, actor, bc, stage2]).float()
-        assert all(p.dtype == torch.float32 for p in learner.transformer.parameters())
-    assert torch.allclose(losses[True], losses[False], rtol=0.05, atol=1e-3), losses
-    assert (losses[True] != losses[False]).all(), "a loss is bit-identical: bf16 autocast did not reach it"
 
 
 def windows_of(values):
@@ -642,11 +625,11 @@ def test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch(
 
 def test_start_line_reports_about_one_frame_plus_the_state_per_transition(maniskill_ok, rgb_run):
     out = rgb_run["out"]
-    match = re.search(r"replay buffer: (\d+) bytes per transition, ([\d.]+) MiB for (\d+) transitions", out)
+    match = re.search(r"replay buffer: ([\d.]+) MiB for (\d+) slots \((\d+) bytes each\)", out)
     assert match, out
-    per_transition, capacity = int(match.group(1)), int(match.group(3))
+    per_slot, capacity = int(match.group(3)), int(match.group(2))
     frame, state = 32 * 32 * 3, 4 * 28  # PullCube-v1: 28 state entries
-    assert capacity == 1000 and frame + state < per_transition < 1.05 * (frame + state) + 64
+    assert capacity == 1000 and frame + state < per_slot < frame + state + 64
 
 
 def test_same_seed_same_rgb_run(maniskill_ok, tmp_path, monkeypatch):
@@ -666,14 +649,14 @@ def test_same_seed_same_rgb_run(maniskill_ok, tmp_path, monkeypatch):
 
 def record_buffer_capacities(monkeypatch):
     """The capacity of every replay buffer a run allocates, in order."""
-    capacities, original = [], rgb.make_replay_buffer
+    capacities = []
 
-    def recording(*args, **kwargs):
-        rb = original(*args, **kwargs)
-        capacities.append(rb.capacity)
-        return rb
+    class Recording(rgb.ReplayBuffer):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            capacities.append(self.capacity)
 
-    monkeypatch.setattr(rgb, "make_replay_buffer", recording)
+    monkeypatch.setattr(rgb, "ReplayBuffer", Recording)
     return capacities
 
 
@@ -688,11 +671,12 @@ def test_stage2_from_the_rgb_stage1_checkpoint_and_evaluate(maniskill_ok, rgb_ru
     assert capacities == [1000, 500]
     final = load_checkpoint_file(run_dir, "final")
     assert final["run"]["global_step"] == 300 and final["run"]["switch_step"] == 250
-    # The default carry (half of the 500-slot stage-2 buffer): the newest 250 transitions of the saved stage 1.
+    # The default carry (half of the 500-slot stage-2 buffer): the newest 250 slots of the saved stage 1, which holds
+    # 250 steps and 5 rows of final frames (PullCube's episodes last 50 steps).
     saved_stage1 = load_checkpoint_file(rgb_run["run_dir"], "stage1")["buffer"]
-    assert saved_stage1["stored"] == 250
-    for k in ("rgb", "state", "rewards", "episode_ids", "episode_steps", "dones"):
-        assert torch.equal(final["buffer"][k][:250], saved_stage1[k][:250]), k
+    assert saved_stage1["size"] == 255
+    for k in ("rgb", "state", "rewards", "episode_ids", "episode_steps"):
+        assert torch.equal(final["buffer"][k][:250], saved_stage1[k][5:255]), k
     saved = load_checkpoint_file(rgb_run["run_dir"], "stage1")["learner"]
     assert any(not torch.equal(saved["encoder"][k], final["learner"]["encoder"][k]) for k in saved["encoder"])
     capsys.readouterr()
@@ -720,8 +704,9 @@ def test_maniskill_episode_ends_are_time_limits_stored_as_not_terminated(maniski
     """ignore_terminations: every PullCube episode ends at its 50-step limit, stored with terminated 0 (the
     critics bootstrap through it; test_critic_target_bootstraps_from_o_t1_and_stops_only_at_terminal_states)."""
     saved = load_checkpoint_file(rgb_run["run_dir"], "final")["buffer"]
-    ends = saved["dones"].nonzero().squeeze(1)
-    assert len(ends) >= 6 and torch.equal(saved["episode_steps"][ends], torch.full_like(ends, 49))
+    finals = (saved["episode_steps"] == 50).nonzero().squeeze(1)  # the rows of final frames, one step past the last
+    assert len(finals) >= 6 and torch.equal(saved["episode_steps"][finals - 1], torch.full_like(finals, 49))
+    assert (saved["episode_steps"][: saved["size"]] <= 50).all() and not saved["sampleable"][finals].any()
     assert not saved["terminations"].any()
 
 
@@ -730,16 +715,12 @@ SHORT = ["--env-id", "PullCube-v1", "--buffer-size", "1000", "--stage2-buffer-si
 
 
 def assert_no_slot_pairs_two_episodes(rb):
-    """Every sampleable slot k whose episode goes on finds its o_{t+1} in slot k + N: the same episode, one step on.
-    Returns the sampleable slots."""
-    N = rb.num_envs
-    slots = (rb.pos - N - 1 - torch.arange(rb.size)) % rb.capacity
-    going_on = slots[~rb.dones[slots]]
-    following = (going_on + N) % rb.capacity
-    bad = (rb.episode_ids[following] != rb.episode_ids[going_on]) | (
-        rb.episode_steps[following] != rb.episode_steps[going_on] + 1
-    )
-    assert not bad.any(), f"slots {going_on[bad].tolist()} pair a frame with another episode's"
+    """Every sampleable slot k finds its o_{t+1} in slot k + N: the same episode, one step on (a final frame, at an
+    episode end). Returns the sampleable slots."""
+    slots = rb.sampleable.nonzero().squeeze(1)
+    following = (slots + rb.num_envs) % rb.capacity
+    bad = (rb.episode_ids[following] != rb.episode_ids[slots]) | (rb.episode_steps[following] != rb.episode_steps[slots] + 1)
+    assert not bad.any(), f"slots {slots[bad].tolist()} pair a frame with another episode's"
     return slots
 
 
@@ -778,7 +759,7 @@ def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_b
     path = err.split("resume with: python sac_accel_rgb.py --checkpoint ")[1].split()[0]
     saved = torch.load(os.path.join(tmp_path, path), weights_only=True)
     step, saved_rb = saved["run"]["global_step"], saved["buffer"]
-    assert 60 <= step < 120 and saved["run"]["stage"] == 1 and saved_rb["stored"] == step
+    assert 60 <= step < 120 and saved["run"]["stage"] == 1 and saved_rb["size"] == step + step // 50  # + final rows
     assert saved["run"]["update_count"] > 0 and saved["run"]["bc_steps"] > 0
     for name in rgb.Learner.OPTIMIZERS:
         if name != "ascent_optimizer":  # exists only with --ascent
@@ -806,16 +787,13 @@ def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_b
     (state,) = entry.calls
     assert_state_equal(state["learner"], saved["learner"], "learner")  # every network and optimizer
     assert torch.equal(state["rng"], saved["rng"]["torch"])
-    assert state["rb_size"] == step - 1
-    # The saved buffer, slot for slot; its newest step sealed (the envs restart), with the saved o_{t+1}.
-    loaded = state["rb"]
+    assert state["rb_size"] == saved_rb["size"]
+    loaded = state["rb"]  # the saved buffer, slot for slot
     for k in rgb.ReplayBuffer.KEYS:
-        if k != "dones":
-            assert torch.equal(loaded[k], saved_rb[k]), k
-    assert torch.equal(loaded["dones"][: step - 1], saved_rb["dones"][: step - 1]) and loaded["dones"][step - 1]
-    rb = sessions[0].rb
-    sealed = rb.next_obs_of(torch.tensor([step - 1]))
-    assert torch.equal(sealed.rgb, saved_rb["pending_rgb"]) and torch.equal(sealed.state, saved_rb["pending_state"])
+        assert torch.equal(loaded[k], saved_rb[k]), k
+    # The newest saved step's o_{t+1} never comes (the envs restart): it is never sampled, every older step is.
+    rb, newest = sessions[0].rb, saved_rb["size"] - 1
+    assert not rb.sampleable[newest] and rb.sampleable[:newest].sum() == step - 1
     assert_no_slot_pairs_two_episodes(rb)
     # Episode ids continue: no new episode can be joined to a saved one in a window.
     saved_ids = saved_rb["episode_ids"][:step]
@@ -905,24 +883,22 @@ def test_stage2_from_a_mid_episode_stage1_checkpoint_pairs_no_frame_with_another
     maniskill_ok, switch_run, tmp_path, monkeypatch
 ):
     """stage1.pt at step 60 ends mid-episode (step 9 of the second); stage 2 from it resets the envs, so the newest
-    carried step's next slot holds another episode's first frame. The buffer seals that step with its true
-    o_{t+1}."""
+    carried step's next slot holds another episode's first frame: that step is never sampled."""
     ck = os.path.join(switch_run["run_dir"], "checkpoints", "stage1.pt")
     carry = torch.load(ck, weights_only=True)["buffer"]
-    assert carry["stored"] == 60 and carry["episode_steps"][59] == 9 and not carry["dones"][59]
+    # 50 steps, the row of final frames, 10 steps of the second episode
+    assert carry["size"] == 61 and carry["episode_steps"][60] == 9 and not carry["sampleable"][60]
     capacities = record_buffer_capacities(monkeypatch)
     entry = Capture(monkeypatch, rgb, "run_stage2", lambda s: s)
     code, run_dir = run_script(rgb, ["--checkpoint", ck, "--stage2-steps", "10"], tmp_path, monkeypatch)
     assert code == 0
     assert capacities == [len(carry["actions"]), 500]  # the saved stage-1 buffer at its size, then the stage-2 one
     rb = entry.calls[0].rb
-    assert len(assert_no_slot_pairs_two_episodes(rb)) == 60 + 10 - 1
-    assert rb.episode_ids[60:70].min() > rb.episode_ids[:60].max()  # the resumed envs' new episode
-    assert rb.dones[59]  # the newest carried step, sealed
-    sealed = rb.next_obs_of(torch.tensor([59]))
-    true_next = switch_run["stage2"][0].rb  # the in-run hand-over stored o_60 in slot 60
-    assert torch.equal(sealed.rgb[0], true_next.rgb[60]) and torch.equal(sealed.state[0], true_next.state[60])
-    assert not torch.equal(rb.rgb[60], true_next.rgb[60])  # this run's slot 60: the reset frame
+    assert len(assert_no_slot_pairs_two_episodes(rb)) == 60 - 1 + 10 - 1  # all but the two newest steps of a rollout
+    assert rb.episode_ids[61:71].min() > rb.episode_ids[:61].max()  # the resumed envs' new episode
+    assert not rb.sampleable[60]  # the newest carried step
+    in_run = switch_run["stage2"][0].rb  # the in-run hand-over stored o_{t+1} of that step in slot 61
+    assert not torch.equal(rb.rgb[61], in_run.rgb[61])  # this run's slot 61: the reset frame
     final = load_checkpoint_file(run_dir, "final")
     assert final["run"]["switch_step"] == 60 and final["run"]["global_step"] == 70
 
@@ -935,9 +911,7 @@ def test_transformer_from_scratch_allocates_only_the_stage2_buffer(maniskill_ok,
     out = capsys.readouterr().out
     assert code == 0
     assert capacities == [500]
-    assert len(re.findall(r"^  stage-2 replay buffer: ", out, re.MULTILINE)) == 1 and not re.search(
-        r"^  replay buffer: ", out, re.MULTILINE
-    )
+    assert len(re.findall(r"^  replay buffer: ", out, re.MULTILINE)) == 1
     assert "stage 1: none (the transformer learns from scratch)" in out
     tags = scalars(run_dir)
     assert {v for _, v in tags["charts/stage"]} == {2.0}
