@@ -152,9 +152,6 @@ class Obs:
     def __getitem__(self, index) -> Obs:
         return self.map(lambda x: x[index])
 
-    def to(self, device: torch.device) -> Obs:
-        return self.map(lambda x: x.to(device))
-
     @property
     def device(self) -> torch.device:
         return self.state.device
@@ -267,13 +264,13 @@ class TransformerActor(nn.Module):
         return gaussian_head(self.head(self.norm(encode_last_token(self.encoder, x, self.causal_mask))))
 
 
-def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor, keys: torch.Tensor) -> torch.Tensor:
-    """The frames [B, C, H, W, 3] of a minibatch of windows through the transformer's CNN once per distinct frame
-    (keys [B, C]: equal keys, equal frames), gathered back to [B, C, cnn_features]. T's windows come from consecutive
-    steps, so a minibatch holds most frames in several windows; the gradient of a shared frame is the sum, as before."""
-    unique, inverse = torch.unique(keys, return_inverse=True)
-    first = torch.empty_like(unique).scatter_(0, inverse.flatten(), torch.arange(keys.numel(), device=keys.device))
-    return transformer.embed_frames(rgb.flatten(0, 1)[first])[inverse]
+def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor) -> torch.Tensor:
+    """The frames [B, C, H, W, 3] of a minibatch of windows through the transformer's CNN once per distinct frame,
+    gathered back to [B, C, cnn_features]. T's windows come from consecutive steps, so a minibatch holds most frames in
+    several windows; equal frames embed equally, and a shared frame's gradient is the sum over its windows, as before."""
+    frames = rgb.flatten(0, 1)
+    unique, inverse = torch.unique(frames.flatten(1), dim=0, return_inverse=True)  # pixel-equal frames count once
+    return transformer.embed_frames(unique.view(-1, *frames.shape[1:]))[inverse].view(*rgb.shape[:2], -1)
 
 
 class Temperature(nn.Module):  # shared
@@ -321,9 +318,7 @@ class Learner:
         self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
         # The encoder is trained by the critic loss only: it sits here, once, and nowhere else.
-        self.q_optimizer = adam(
-            [*self.encoder.parameters(), *self.qf1.parameters(), *self.qf2.parameters()], args.q_learning_rate
-        )
+        self.q_optimizer = adam([p for m in (self.encoder, self.qf1, self.qf2) for p in m.parameters()], args.q_learning_rate)
         self.alpha_optimizer = adam(self.temperature.parameters(), args.alpha_learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
@@ -411,24 +406,15 @@ class TrajectoryBuffer:
     def __init__(self, capacity, context_len, frame_shape, state_dim, label_dim, device):
         self.windows = Obs(*frames_and_states((capacity, context_len), frame_shape, state_dim, device))
         self.labels = torch.zeros(capacity, label_dim, device=device)
-        self.frame_keys = torch.zeros(capacity, context_len, dtype=torch.long, device=device)  # see frame_keys
         self.size = 0
 
-    def add(self, windows: Obs, labels: torch.Tensor, keys: torch.Tensor) -> None:
+    def add(self, windows: Obs, labels: torch.Tensor) -> None:
         n = windows.state.shape[0]
         if self.size + n > self.labels.shape[0]:
             raise RuntimeError("trajectory buffer overflow: BC rounds must clear T every bc_frequency steps")
         s = slice(self.size, self.size + n)
-        self.windows.rgb[s], self.windows.state[s] = windows.rgb, windows.state
-        self.labels[s], self.frame_keys[s] = labels, keys
+        self.windows.rgb[s], self.windows.state[s], self.labels[s] = windows.rgb, windows.state, labels
         self.size += n
-
-
-def frame_keys(rollout: Rollout, context_len: int) -> torch.Tensor:
-    """Keys [N, C] of the frames of the windows w_t: episode id and step in episode of each slot (a padded slot holds
-    o_0): equal keys, equal frames, unique over the run."""
-    back = torch.arange(context_len - 1, -1, -1, device=rollout.episode_ids.device)
-    return rollout.episode_ids[:, None] * 2**32 + (rollout.episode_steps[:, None] - back).clamp(min=0)
 
 
 # own version: observations are Obs (frame and state)
@@ -493,15 +479,10 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, context_len: int) -> Batch:
         idx = torch.multinomial(self.sampleable.float(), batch_size, replacement=True)  # uniform over the sampleable
-        following = (idx + self.num_envs) % self.capacity
-        obs, next_obs = Obs(self.rgb[idx], self.state[idx]), Obs(self.rgb[following], self.state[following])
-        if context_len == 1:  # the CNN accelerator: views, no copies
-            windows, next_windows = obs[:, None], next_obs[:, None]
-        else:
-            slots = self.window_slots(idx, context_len)
-            windows = Obs(self.rgb[slots], self.state[slots])
-            next_windows = append_step(windows, next_obs)
-        return Batch(obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
+        slots, following = self.window_slots(idx, context_len), (idx + self.num_envs) % self.capacity
+        windows, next_obs = Obs(self.rgb[slots], self.state[slots]), Obs(self.rgb[following], self.state[following])
+        rest = (self.actions[idx], self.rewards[idx], self.terminations[idx], windows, append_step(windows, next_obs))
+        return Batch(windows[:, -1], next_obs, *rest)  # o_t: the window's last slot
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
         """Fill this (empty) buffer with the newest `count` slots of `source` (final rows included), oldest first;
@@ -572,29 +553,31 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     """Alg. 3 (and with --ascent Alg. 4): bc_epochs shuffled passes over T, then clear T. SAC has no target actor, so
     Alg. 3, line 5 has no target transformer to update."""
     n, B, transformer = trajectories.size, args.bc_batch_size, learner.transformer
-    windows, labels, keys = trajectories.windows[:n], trajectories.labels[:n], trajectories.frame_keys[:n]
+    windows, labels = trajectories.windows[:n], trajectories.labels[:n]
 
-    def output(w: Obs, k: torch.Tensor):  # pi_theta(w), each distinct frame of the minibatch through the CNN once
-        return transformer(w, embed_distinct_frames(transformer, w.rgb, k))
+    def output(w: Obs):  # pi_theta(w), each distinct frame of the minibatch through the CNN once
+        return transformer(w, embed_distinct_frames(transformer, w.rgb))
 
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
         transformer.eval()
         # In minibatches: C frames per window through the CNN at once would take gigabytes for a full T.
-        chunks = [(windows[i : i + B], keys[i : i + B], labels[i : i + B]) for i in range(0, n, B)]
-        fresh_loss = sum(bc_loss_of(output(w, k), y) * len(y) for w, k, y in chunks) / n
+        starts = range(0, n, B)
+        fresh_loss = (
+            sum(bc_loss_of(output(windows[i : i + B]), labels[i : i + B]) * len(labels[i : i + B]) for i in starts) / n
+        )
     transformer.train()
     losses, ascent_losses = [], []
     for _ in range(args.bc_epochs):
         order = torch.randperm(trajectories.size, device=labels.device)
         for start in range(0, trajectories.size, args.bc_batch_size):
             idx = order[start : start + args.bc_batch_size]
-            w, y, k = windows[idx], labels[idx], keys[idx]
+            w, y = windows[idx], labels[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free mean and log-std.
-            losses.append(gradient_step(learner, "bc_loss", bc_loss_of(output(w, k), y), learner.transformer_optimizer))
+            losses.append(gradient_step(learner, "bc_loss", bc_loss_of(output(w), y), learner.transformer_optimizer))
             if args.ascent:  # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w), same minibatch
                 with torch.no_grad():
                     encoded = learner.encode(w[:, -1])
-                ascent_loss, _ = sac_actor_loss(learner, lambda w: output(w, k), encoded, w)  # the CNN has moved
+                ascent_loss, _ = sac_actor_loss(learner, output, encoded, w)  # the CNN has moved
                 ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
     transformer.eval()
     trajectories.size = 0  # Alg. 1, line 15: cleared, T holds only fresh data
@@ -715,7 +698,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
                 windows = Obs(windows.rgb, windows.state + torch.randn_like(windows.state) * args.bc_state_noise)
                 with torch.no_grad():
                     labels = torch.cat(learner.actor(learner.encode(windows[:, -1])), 1)
-            trajectories.add(windows, labels, frame_keys(rollout, args.context_len))
+            trajectories.add(windows, labels)
         rollout.advance(next_obs, done)
         run.global_step = step = step + N
         log.episodes(finished, step)
@@ -828,13 +811,12 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
 
     def replay_buffer(size: int) -> ReplayBuffer:
         rb = ReplayBuffer(size, envs.frame_shape, envs.obs_dim, envs.act_dim, args.num_envs, device)
-        nbytes = sum(t.nbytes for t in buffer_state(rb).values() if torch.is_tensor(t))
-        print(f"  replay buffer: {nbytes / 2**20:.1f} MiB for {rb.capacity} slots ({nbytes // rb.capacity} bytes each)")
+        nbytes = sum(getattr(rb, k).nbytes for k in rb.KEYS)
+        print(f"  replay buffer: {nbytes / 2**20:.1f} MiB, {rb.capacity} slots of {nbytes // rb.capacity} bytes")
         return rb
 
-    T = TrajectoryBuffer(
-        args.bc_frequency + args.num_envs, args.context_len, envs.frame_shape, envs.obs_dim, 2 * envs.act_dim, device
-    )
+    labels = 2 * envs.act_dim  # the accelerator's pre-tanh mean and log-std
+    T = TrajectoryBuffer(args.bc_frequency + args.num_envs, args.context_len, envs.frame_shape, envs.obs_dim, labels, device)
     return T, lambda size=args.buffer_size: replay_buffer(size), lambda size=args.stage2_buffer_size: replay_buffer(size)
 
 
@@ -1055,18 +1037,13 @@ def validate(a: Args) -> None:  # shared
             raise UsageError(message)
 
 
-MIN_CAMERA_SIZE = 32  # the CNN pools by 16 below 128 pixels: smaller frames would leave it a 1x1 map or none
-
-
 # own version: camera tasks of ManiSkill only, frames the CNN can take
 def own_checks(a: Args) -> list[tuple[bool, str]]:
     """This script's checks beyond validate's: (condition that must hold, the line that says why not)."""
     maniskill, on_cpu = env_family(a.env_id) == "maniskill", a.device == "cpu" or not torch.cuda.is_available()
     return [
-        (maniskill, (f"{a.env_id} is not a ManiSkill id: sac_accel_rgb.py learns from ManiSkill's cameras (for state "
-                     "observations use sac_accel_state.py)")),
-        (a.camera_size >= MIN_CAMERA_SIZE, (f"--camera-size {a.camera_size} is too small: the CNN's four poolings need "
-                                            f"frames of at least {MIN_CAMERA_SIZE} pixels")),
+        (maniskill, f"{a.env_id} is not a ManiSkill id: this script reads its cameras (for states: sac_accel_state.py)"),
+        (a.camera_size >= 32, f"--camera-size {a.camera_size} is too small: the CNN pools by 16, frames need at least 32 pixels"),
         (not on_cpu or a.num_envs == a.num_eval_envs == 1,
          "ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 and --num-eval-envs 1"),
     ]  # fmt: skip
@@ -1153,14 +1130,11 @@ class VecEnv:
                            sensor_configs={"width": camera_size, "height": camera_size},
                            render_backend="gpu" if cuda else "cpu", sim_backend="physx_cuda" if cuda else "physx_cpu",
                            render_mode="rgb_array" if render else None)  # fmt: skip
-            if len(env.unwrapped._sensors) != 1:
-                env.close()
+            if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
                 raise UsageError(f"{env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
             env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)  # {"rgb": uint8 [N, H, W, 3], "state"}
         self.envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
         spaces, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        if not isinstance(act_space, gym.spaces.Box):
-            raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")  # fmt: skip
         self.frame_shape = tuple(spaces["rgb"].shape)  # (H, W, 3)
         self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
         low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)

@@ -64,7 +64,7 @@ def main():
                   torch.randn(B, C + 1, state_dim, device=device))  # fmt: skip
     batch = rgb.Batch(seq[:, C - 1], seq[:, C], torch.rand(B, act_dim, device=device) * 2 - 1,
                       torch.randn(B, device=device), torch.zeros(B, device=device), seq[:, :C], seq[:, 1:])  # fmt: skip
-    # A BC minibatch: bc_batch_size of T's windows, drawn as bc_round draws them, frames shared as the keys say.
+    # A BC minibatch: bc_batch_size of T's windows, drawn as bc_round draws them: equal keys, equal frames.
     T = args.bc_frequency + a.num_envs
     keys = t_keys(a.num_envs, T, C, 50)[torch.randperm(T)[: args.bc_batch_size]].to(device)
     _, inverse = torch.unique(keys, return_inverse=True)
@@ -98,7 +98,7 @@ def main():
         return step
 
     def bc_now():
-        return rgb.embed_distinct_frames(transformer, bc_windows.rgb, keys)
+        return rgb.embed_distinct_frames(transformer, bc_windows.rgb)
 
     print(f"{device}, {torch.get_num_threads()} thread(s); {a.camera_size}x{a.camera_size} frames, C {C}, batch {B}; "
           f"a BC minibatch of {args.bc_batch_size} windows holds {len(keys.unique())} distinct frames in "

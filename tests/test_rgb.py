@@ -104,13 +104,10 @@ def test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after
 def test_trajectory_buffer_keeps_uint8_windows_and_refuses_overflow():
     T = rgb.TrajectoryBuffer(4, 3, (H, H, 3), STATE_DIM, 2 * ACT_DIM, torch.device("cpu"))
     window = rgb.ContextWindow(frames_of([7, 8]), 3)
-    T.add(window.windows, torch.ones(2, 2 * ACT_DIM), torch.tensor([[7, 7, 7], [8, 8, 8]]))
-    assert T.size == 2 and T.frame_keys[:2].tolist() == [[7, 7, 7], [8, 8, 8]]
+    T.add(window.windows, torch.ones(2, 2 * ACT_DIM))
     assert T.size == 2 and names(T.windows[:2]) == [[7, 7, 7], [8, 8, 8]] and T.windows.rgb.dtype == torch.uint8
     with pytest.raises(RuntimeError, match="overflow"):
-        T.add(
-            rgb.ContextWindow(frames_of([1, 2, 3]), 3).windows, torch.ones(3, 2 * ACT_DIM), torch.zeros(3, 3, dtype=torch.long)
-        )
+        T.add(rgb.ContextWindow(frames_of([1, 2, 3]), 3).windows, torch.ones(3, 2 * ACT_DIM))
 
 
 # ---------------------------------------------------------------------------------------
@@ -361,7 +358,7 @@ def test_frames_embedded_once_give_the_losses_and_gradients_of_embedding_every_s
     old = rgb.bc_loss_of(transformer(windows), labels)
     old_grads = transformer_grads(learner, old)
     torch.manual_seed(3)  # the same dropout draws
-    new = rgb.bc_loss_of(transformer(windows, rgb.embed_distinct_frames(transformer, windows.rgb, values)), labels)
+    new = rgb.bc_loss_of(transformer(windows, rgb.embed_distinct_frames(transformer, windows.rgb)), labels)
     assert torch.allclose(old, new, **close)
     assert all(torch.allclose(a, b, **close) for a, b in zip(old_grads, transformer_grads(learner, new)))
     # Stage 2: w_t's frames (with gradients) serve the actor step, and with o_{t+1}'s the critic target's w_{t+1}.
@@ -388,7 +385,7 @@ def test_distinct_frames_go_through_the_cnn_once_however_often_the_windows_hold_
     seen = []
     learner.transformer.frame_encoder.register_forward_hook(lambda module, inputs, output: seen.append(len(inputs[0])))
     values = (torch.arange(8)[:, None] + torch.arange(3)[None] - 2).clamp(min=0)  # frames 0-7, each in up to 3 windows
-    out = rgb.embed_distinct_frames(learner.transformer, windows_of(values).rgb, values)
+    out = rgb.embed_distinct_frames(learner.transformer, windows_of(values).rgb)
     assert seen == [8] and out.shape == (8, 3, 8)
     assert torch.equal(out[1, 1], out[2, 0]) and torch.equal(out[0, 0], out[0, 2])  # frame 0 pads window 0
 
@@ -470,7 +467,7 @@ def test_bc_rounds_reduce_the_loss_on_fixed_frame_windows():
     losses = []
     for _ in range(3):
         T = rgb.TrajectoryBuffer(65, 3, (H, H, 3), STATE_DIM, 2 * ACT_DIM, torch.device("cpu"))
-        T.add(windows, labels, frame_values)  # a frame's value is its key: equal values, equal frames
+        T.add(windows, labels)
         stats = rgb.bc_round(learner, T, args)
         assert T.size == 0 and stats["bc_steps"] == 3 * 4
         losses.append(stats["bc_loss_fresh"].item())
@@ -533,11 +530,11 @@ def rgb_run(tmp_path_factory):
         mp.setattr(rgb, "soft_update", checked_soft_update)
         original_add = rgb.TrajectoryBuffer.add
 
-        def recording_add(self, windows, labels, keys):
+        def recording_add(self, windows, labels):
             rollout = sessions[0].rollout
             pushed.append((windows.rgb.clone(), rollout.obs.rgb.clone(), int(rollout.episode_steps[0]),
-                           int(rollout.episode_ids[0]), keys.clone()))  # fmt: skip
-            original_add(self, windows, labels, keys)
+                           int(rollout.episode_ids[0])))  # fmt: skip
+            original_add(self, windows, labels)
 
         mp.setattr(rgb.TrajectoryBuffer, "add", recording_add)
         original_embed, original_distinct = rgb.TransformerActor.embed_frames, rgb.embed_distinct_frames
@@ -546,11 +543,12 @@ def rgb_run(tmp_path_factory):
             (bc_frames if in_bc else embedded).append((frames.shape[:-3].numel(), torch.is_grad_enabled()))
             return original_embed(self, frames)
 
-        def counting_distinct(transformer, frames, keys):
+        def counting_distinct(transformer, frames):
             in_bc.append(True)
-            out = original_distinct(transformer, frames, keys)
+            out = original_distinct(transformer, frames)
             in_bc.clear()
-            distinct.append((keys.numel(), len(keys.unique()), sum(n for n, _ in bc_frames)))
+            distinct.append((frames.shape[:2].numel(), len(frames.flatten(0, 1).flatten(1).unique(dim=0)),
+                             sum(n for n, _ in bc_frames)))  # fmt: skip
             bc_frames.clear()
             return out
 
@@ -580,8 +578,7 @@ def test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_star
     pushed = rgb_run["pushed"]
     assert len(pushed) == 250 - 100  # every step after the random phase
     distinct_last_two = 0
-    for (window, current, step, episode, keys), previous in zip(pushed, [None] + pushed[:-1]):
-        assert keys.tolist() == [[episode * 2**32 + max(step - back, 0) for back in (2, 1, 0)]]  # frame keys
+    for (window, current, step, episode), previous in zip(pushed, [None] + pushed[:-1]):
         window = window[0]  # [C, H, W, 3] of the one env
         assert torch.equal(window[-1], current[0])  # ends with the frame the accelerator acted on
         padding = max(3 - 1 - step, 0)
@@ -592,7 +589,7 @@ def test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_star
             distinct_last_two += not torch.equal(window[-1], window[-2])
     # Not C copies of the current frame: with the shift check above, frames that differ prove real history.
     # (About 80% of consecutive 32x32 frames differ here; a slow arm leaves some pixel-identical.)
-    assert distinct_last_two > 0.5 * sum(step >= 1 for _, _, step, _, _ in pushed)
+    assert distinct_last_two > 0.5 * sum(step >= 1 for _, _, step, _ in pushed)
 
 
 def test_each_distinct_frame_runs_the_transformers_cnn_once_per_gradient_step(maniskill_ok, rgb_run):
@@ -625,7 +622,7 @@ def test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch(
 
 def test_start_line_reports_about_one_frame_plus_the_state_per_transition(maniskill_ok, rgb_run):
     out = rgb_run["out"]
-    match = re.search(r"replay buffer: ([\d.]+) MiB for (\d+) slots \((\d+) bytes each\)", out)
+    match = re.search(r"replay buffer: ([\d.]+) MiB, (\d+) slots of (\d+) bytes", out)
     assert match, out
     per_slot, capacity = int(match.group(3)), int(match.group(2))
     frame, state = 32 * 32 * 3, 4 * 28  # PullCube-v1: 28 state entries
@@ -822,14 +819,14 @@ def switch_run(tmp_path_factory):
         stage2 = Capture(mp, rgb, "run_stage2", lambda s: s)
         original_add, original_bc_round = rgb.TrajectoryBuffer.add, rgb.bc_round
 
-        def recording_add(self, windows, labels, keys):
+        def recording_add(self, windows, labels):
             learner, seen = sessions[0].learner, sessions[0].rollout.window.windows
             with torch.no_grad():
                 label_of = lambda w: torch.cat(learner.actor(learner.encode(w[:, -1])), 1)
                 pushed.append({"windows": Obs(windows.rgb.clone(), windows.state.clone()),
                                "seen": Obs(seen.rgb.clone(), seen.state.clone()), "labels": labels.clone(),
                                "label_of_pushed": label_of(windows), "label_of_seen": label_of(seen)})  # fmt: skip
-            original_add(self, windows, labels, keys)
+            original_add(self, windows, labels)
 
         def recording_bc_round(learner, trajectories, args):
             bc_rounds.append(trajectories.windows.rgb[: trajectories.size].clone())

@@ -1470,8 +1470,8 @@ MUTATIONS = [
     Mutation(
         "M158",
         "RGB BC rounds never step the transformer",
-        old="bc_loss_of(output(w, k), y), learner.transformer_optimizer))",
-        new="bc_loss_of(output(w, k), y), torch.optim.SGD(transformer.parameters(), lr=0.0)))",
+        old="bc_loss_of(output(w), y), learner.transformer_optimizer))",
+        new="bc_loss_of(output(w), y), torch.optim.SGD(transformer.parameters(), lr=0.0)))",
         tests=(RGB + "test_bc_rounds_reduce_the_loss_on_fixed_frame_windows",),
         scripts=RGB_ONLY,
     ),
@@ -1575,7 +1575,7 @@ MUTATIONS = [
     Mutation(
         "M173",
         "RGB BC embeds every slot of every window (no frame shared between windows)",
-        old="    return transformer.embed_frames(rgb.flatten(0, 1)[first])[inverse]",
+        old="    return transformer.embed_frames(unique.view(-1, *frames.shape[1:]))[inverse].view(*rgb.shape[:2], -1)",
         new="    return transformer.embed_frames(rgb)",
         tests=(RGB + "test_distinct_frames_go_through_the_cnn_once_however_often_the_windows_hold_them",),
         scripts=RGB_ONLY,
