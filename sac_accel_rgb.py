@@ -82,7 +82,6 @@ class Args:
     bc_epochs: int = 20  # passes over T per BC round (0: no BC)
     bc_batch_size: int = 256  # BC minibatch
     bc_learning_rate: float = 3e-4  # Adam learning rate of the transformer during BC
-    bc_state_noise: float = 0.0  # std of Gaussian noise on pushed windows' states (not frames), labelled on the noised state
     ascent: bool = False  # after each BC step, also step on SAC's actor loss with the accelerator's critics (Alg. 4)
 
     # the switch: stage 1 ends at the first evaluation where a rule holds, or when its budget is spent
@@ -152,10 +151,6 @@ class Obs:
     def __getitem__(self, index) -> Obs:
         return self.map(lambda x: x[index])
 
-    @property
-    def device(self) -> torch.device:
-        return self.state.device
-
 
 def where(done: torch.Tensor, a: Obs, b: Obs) -> Obs:
     """a where done [N], else b: torch.where over the leading dimension."""
@@ -184,8 +179,7 @@ class Encoder(nn.Module):
 
     def __init__(self, camera_size: int, features: int):
         super().__init__()
-        pool = 4 if camera_size >= 128 else 2
-        self.cnn = nn.Sequential(nn.Conv2d(3, 16, 3, padding=1), nn.ReLU(), nn.MaxPool2d(pool),
+        self.cnn = nn.Sequential(nn.Conv2d(3, 16, 3, padding=1), nn.ReLU(), nn.MaxPool2d(4 if camera_size >= 128 else 2),
                                  nn.Conv2d(16, 32, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
                                  nn.Conv2d(32, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
                                  nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2),
@@ -338,13 +332,11 @@ class Learner:
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     def policies(self, stage1: bool, bc_steps: int) -> dict[str, Callable]:
-        """Deterministic policies on windows (Obs [N, C, ...]), tanh of the Gaussian's mean: the transformer (once BC
-        has trained it, or in stage 2) and, in stage 1, the accelerator on the window's last observation."""
+        """Deterministic policies on windows (tanh of the mean): the transformer once BC has trained it, in stage 1 pi_phi."""
         self.transformer.eval()
-        policies = {"transformer": lambda w: torch.tanh(self.transformer(w)[0])} if bc_steps > 0 or not stage1 else {}
-        if stage1:
-            policies["accelerator"] = lambda w: torch.tanh(self.actor(self.encode(w[:, -1]))[0])
-        return policies
+        transformer, actor = self.transformer, self.actor
+        policies = {"transformer": lambda w: torch.tanh(transformer(w)[0])} if bc_steps > 0 or not stage1 else {}
+        return {**policies, "accelerator": lambda w: torch.tanh(actor(self.encode(w[:, -1]))[0])} if stage1 else policies
 
 
 def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
@@ -384,8 +376,8 @@ class Rollout:  # shared
     def __init__(self, envs: VecEnv, context_len: int, seed: int, first_episode_id: int):
         self.obs = envs.reset(seed=seed)
         self.window = ContextWindow(self.obs, context_len)
-        self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=self.obs.device)
-        self.episode_steps = torch.zeros(envs.num_envs, dtype=torch.long, device=self.obs.device)
+        self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=envs.device)
+        self.episode_steps = torch.zeros(envs.num_envs, dtype=torch.long, device=envs.device)
 
     def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:
         self.window.advance(next_obs, done)
@@ -455,18 +447,15 @@ class ReplayBuffer:
         self.pos, self.size = 0, 0
 
     def add(self, obs: Obs, final_obs: Obs, actions, rewards, terminations, done, episode_ids, episode_steps) -> None:
-        """obs: o_t; final_obs: o_{t+1} where the episode ended (read only there); done: it ended."""
-        self.write(obs, actions, rewards, terminations, episode_ids, episode_steps, step=True)
-        if done.any():  # a host sync, as ManiSkill's own auto-reset makes at every step
-            self.write(final_obs, actions, rewards, terminations, episode_ids, episode_steps + 1, step=False)
-
-    def write(self, obs: Obs, actions, rewards, terminations, episode_ids, episode_steps, step: bool) -> None:
-        N, previous = self.num_envs, (self.pos - self.num_envs) % self.capacity
-        self.sampleable[previous : previous + N] = self.open  # an open step's o_{t+1} is this row
-        values = (obs.rgb, obs.state, actions, rewards, terminations, episode_ids, episode_steps, False)
-        for key, value in zip(self.KEYS, values):
-            getattr(self, key)[self.pos : self.pos + N] = value
-        self.pos, self.size, self.open = (self.pos + N) % self.capacity, min(self.size + N, self.capacity), step
+        """A row of o_t; then, where the episodes ended (a host sync, as ManiSkill's own auto-reset makes every step), the
+        row of final_obs, their o_{t+1}."""
+        rows = [(obs, episode_steps, True)] + [(final_obs, episode_steps + 1, False)] * bool(done.any())
+        for row, steps, opens in rows:
+            N, previous = self.num_envs, (self.pos - self.num_envs) % self.capacity
+            self.sampleable[previous : previous + N] = self.open  # an open step's o_{t+1} is this row
+            for key, value in zip(self.KEYS, (row.rgb, row.state, actions, rewards, terminations, episode_ids, steps, False)):
+                getattr(self, key)[self.pos : self.pos + N] = value
+            self.pos, self.size, self.open = (self.pos + N) % self.capacity, min(self.size + N, self.capacity), opens
 
     def window_slots(self, idx: torch.Tensor, context_len: int) -> torch.Tensor:
         """Slot indices [B, C] of the windows ending at slots idx (oldest first)."""
@@ -684,7 +673,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         random_phase = step < args.learning_starts
         with torch.no_grad():
             if random_phase:
-                actions = torch.rand(N, envs.act_dim, device=rollout.obs.device) * 2 - 1
+                actions = torch.rand(N, envs.act_dim, device=envs.device) * 2 - 1
             else:
                 mean, log_std = learner.actor(learner.encode(rollout.obs))
                 actions, _ = sample_action(mean, log_std)
@@ -692,13 +681,8 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         # Alg. 1, line 7: store the transition; o_{t+1} is the true final observation at an episode end.
         rb.add(rollout.obs, final_obs, actions, rewards, terminations, done, rollout.episode_ids, rollout.episode_steps)
         # Alg. 1, lines 8-9: push (w_t, noise-free label: pi_phi's pre-tanh mean and log-std) into T.
-        if not random_phase and args.bc_epochs > 0:
-            windows, labels = rollout.window.windows, torch.cat([mean, log_std], 1)
-            if args.bc_state_noise > 0:  # the states are noised and labelled anew, the frames cloned as seen
-                windows = Obs(windows.rgb, windows.state + torch.randn_like(windows.state) * args.bc_state_noise)
-                with torch.no_grad():
-                    labels = torch.cat(learner.actor(learner.encode(windows[:, -1])), 1)
-            trajectories.add(windows, labels)
+        if not random_phase and args.bc_epochs > 0:  # (no state noise on images: docs/method.md)
+            trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1))
         rollout.advance(next_obs, done)
         run.global_step = step = step + N
         log.episodes(finished, step)
@@ -779,7 +763,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         # Alg. 2, line 3: the transformer acts on w_t by sampling (dropout off), from the first stage-2 step on.
         with torch.no_grad():
             if from_scratch and step < args.learning_starts:
-                actions = torch.rand(N, envs.act_dim, device=rollout.obs.device) * 2 - 1
+                actions = torch.rand(N, envs.act_dim, device=envs.device) * 2 - 1
             else:
                 actions, _ = sample_action(*transformer(rollout.window.windows))
         next_obs, final_obs, rewards, terminations, done, finished = env_step(envs, learner.monitor, actions)
@@ -1022,13 +1006,10 @@ def validate(a: Args) -> None:  # shared
         (a.tau <= 1, f"--tau must be in (0, 1] (got {a.tau})"),
         (a.d_model % a.n_heads == 0, f"--d-model {a.d_model} must be divisible by --n-heads {a.n_heads}"),
         (a.stage1_steps + a.stage2_steps > 0, "--stage1-steps 0 and --stage2-steps 0 leave nothing to run"),
-        (a.batch_size <= a.buffer_size, f"--batch-size {a.batch_size} is larger than --buffer-size {a.buffer_size} can ever hold"),
-        (a.stage2_batch_size <= a.stage2_buffer_size,
-         f"--stage2-batch-size {a.stage2_batch_size} is larger than --stage2-buffer-size {a.stage2_buffer_size} can ever hold"),
-        (a.carry <= a.stage2_buffer_size,
-         f"--stage2-carry-transitions {a.carry} is more than --stage2-buffer-size {a.stage2_buffer_size} holds"),
-        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency,
-         f"--bc-batch-size {a.bc_batch_size} is larger than the {a.bc_frequency} windows a BC round collects (--bc-frequency)"),
+        (a.batch_size <= a.buffer_size, "--batch-size is more than --buffer-size can ever hold"),
+        (a.stage2_batch_size <= a.stage2_buffer_size, "--stage2-batch-size is more than --stage2-buffer-size can ever hold"),
+        (a.carry <= a.stage2_buffer_size, f"--stage2-carry-transitions {a.carry} is more than --stage2-buffer-size holds"),
+        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency, "--bc-batch-size is more than the --bc-frequency windows a BC round collects"),
         (not a.evaluate or a.checkpoint is not None, "--evaluate needs --checkpoint PATH (the policies to evaluate)"),
         (a.device != "cuda" or torch.cuda.is_available(), "--device cuda, but torch sees no CUDA device"),
         *own_checks(a),
@@ -1062,7 +1043,6 @@ def start(argv: list[str]):  # shared
     run_dir = next(d for s in itertools.count(int(time.time())) if not os.path.exists(d := f"{base}{s}"))
     if args.capture_video and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo videos without a display: Mesa's EGL renders on the CPU
-    show_mujoco_warnings_once()
     if not args.evaluate:
         print(f"{SCRIPT_NAME}: {args.env_id} ({family}) on {device}; run dir {run_dir}", flush=True)
         if filled:
@@ -1083,15 +1063,6 @@ def plan_line(args: Args) -> str:  # shared
     stage2 = f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {lr}, learning starts {args.stage2_learning_starts}"
     stage2 += f", carries up to {carry} stage-1 transitions" if carry else ""
     return f"stage 1: {stage1}; stage 2: {stage2 if args.stage2_steps else 'none (the accelerator alone)'}"
-
-
-def show_mujoco_warnings_once() -> None:  # shared
-    """MuJoCo prints each model warning for every env it builds, to stdout and MUJOCO_LOG.TXT: once, to stderr."""
-    seen = set()
-    with contextlib.suppress(ImportError):
-        import mujoco
-
-        mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
 
 
 @contextlib.contextmanager
@@ -1198,7 +1169,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
     rng = {"torch": torch.get_rng_state()}
-    if rollout.obs.device.type == "cuda":
+    if rollout.episode_ids.device.type == "cuda":
         rng["cuda"] = torch.cuda.get_rng_state()
     learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
     buffer = buffer_state(rb) if rb is not None else None

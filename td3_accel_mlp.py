@@ -200,6 +200,7 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: C
     def thunk():  # render_mode only when recording: many custom envs do not take the keyword at all
         return wrap(gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id))
 
+    show_mujoco_warnings_once()  # after the divider
     try:  # SAME_STEP autoreset: the step that ends an episode returns the reset observation, o_{t+1} in info
         return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
@@ -348,8 +349,8 @@ class Rollout:  # shared
     def __init__(self, envs: VecEnv, context_len: int, seed: int, first_episode_id: int):
         self.obs = envs.reset(seed=seed)
         self.window = ContextWindow(self.obs, context_len)
-        self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=self.obs.device)
-        self.episode_steps = torch.zeros(envs.num_envs, dtype=torch.long, device=self.obs.device)
+        self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=envs.device)
+        self.episode_steps = torch.zeros(envs.num_envs, dtype=torch.long, device=envs.device)
 
     def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:
         self.window.advance(next_obs, done)
@@ -597,7 +598,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         random_phase = step < args.learning_starts
         with torch.no_grad():
             if random_phase:
-                actions = torch.rand(N, envs.act_dim, device=rollout.obs.device) * 2 - 1
+                actions = torch.rand(N, envs.act_dim, device=envs.device) * 2 - 1
             else:
                 clean_actions = learner.actor(rollout.obs)
                 actions = (clean_actions + torch.randn_like(clean_actions) * args.exploration_noise).clamp(-1, 1)
@@ -673,7 +674,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         # Alg. 2, line 3: the transformer acts on w_t with exploration noise (dropout off).
         with torch.no_grad():
             if from_scratch and step < args.learning_starts:
-                actions = torch.rand(N, envs.act_dim, device=rollout.obs.device) * 2 - 1
+                actions = torch.rand(N, envs.act_dim, device=envs.device) * 2 - 1
             else:
                 actions = learner.transformer(rollout.window.windows)
                 actions = (actions + torch.randn_like(actions) * args.exploration_noise).clamp(-1, 1)
@@ -920,13 +921,10 @@ def validate(a: Args) -> None:  # shared
         (a.tau <= 1, f"--tau must be in (0, 1] (got {a.tau})"),
         (a.d_model % a.n_heads == 0, f"--d-model {a.d_model} must be divisible by --n-heads {a.n_heads}"),
         (a.stage1_steps + a.stage2_steps > 0, "--stage1-steps 0 and --stage2-steps 0 leave nothing to run"),
-        (a.batch_size <= a.buffer_size, f"--batch-size {a.batch_size} is larger than --buffer-size {a.buffer_size} can ever hold"),
-        (a.stage2_batch_size <= a.stage2_buffer_size,
-         f"--stage2-batch-size {a.stage2_batch_size} is larger than --stage2-buffer-size {a.stage2_buffer_size} can ever hold"),
-        (a.carry <= a.stage2_buffer_size,
-         f"--stage2-carry-transitions {a.carry} is more than --stage2-buffer-size {a.stage2_buffer_size} holds"),
-        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency,
-         f"--bc-batch-size {a.bc_batch_size} is larger than the {a.bc_frequency} windows a BC round collects (--bc-frequency)"),
+        (a.batch_size <= a.buffer_size, "--batch-size is more than --buffer-size can ever hold"),
+        (a.stage2_batch_size <= a.stage2_buffer_size, "--stage2-batch-size is more than --stage2-buffer-size can ever hold"),
+        (a.carry <= a.stage2_buffer_size, f"--stage2-carry-transitions {a.carry} is more than --stage2-buffer-size holds"),
+        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency, "--bc-batch-size is more than the --bc-frequency windows a BC round collects"),
         (not a.evaluate or a.checkpoint is not None, "--evaluate needs --checkpoint PATH (the policies to evaluate)"),
         (a.device != "cuda" or torch.cuda.is_available(), "--device cuda, but torch sees no CUDA device"),
         *own_checks(a),
@@ -956,7 +954,6 @@ def start(argv: list[str]):  # shared
     run_dir = next(d for s in itertools.count(int(time.time())) if not os.path.exists(d := f"{base}{s}"))
     if args.capture_video and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # MuJoCo videos without a display: Mesa's EGL renders on the CPU
-    show_mujoco_warnings_once()
     if not args.evaluate:
         print(f"{SCRIPT_NAME}: {args.env_id} ({family}) on {device}; run dir {run_dir}", flush=True)
         if filled:
@@ -980,7 +977,7 @@ def plan_line(args: Args) -> str:  # shared
 
 
 def show_mujoco_warnings_once() -> None:  # shared
-    """MuJoCo prints each model warning for every env it builds, to stdout and MUJOCO_LOG.TXT: once, to stderr."""
+    """MuJoCo prints each model warning for every env it builds, to stdout and MUJOCO_LOG.TXT: once per vector env."""
     seen = set()
     with contextlib.suppress(ImportError):
         import mujoco
@@ -1047,7 +1044,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
     rng = {"torch": torch.get_rng_state()}
-    if rollout.obs.device.type == "cuda":
+    if rollout.episode_ids.device.type == "cuda":
         rng["cuda"] = torch.cuda.get_rng_state()
     learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
     buffer = buffer_state(rb) if rb is not None else None

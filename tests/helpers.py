@@ -58,7 +58,7 @@ def check_windows(rb, idx, context_len):
 def checkpoint_parts(script, args):
     """What write_checkpoint reads, for a 5-entry observation and 2 actions."""
     device = torch.device("cpu")
-    envs = types.SimpleNamespace(reset=lambda seed: torch.zeros(1, 5), num_envs=1)
+    envs = types.SimpleNamespace(reset=lambda seed: torch.zeros(1, 5), num_envs=1, device=torch.device("cpu"))
     learner = script.Learner(args, obs_dim=5, act_dim=2, device=device)
     rollout = script.Rollout(envs, args.context_len, seed=0, first_episode_id=0)
     return script.RunState(), learner, script.ReplayBuffer(10, 5, 2, 1, device), rollout

@@ -91,7 +91,9 @@ def test_carrying_more_than_the_stage2_buffer_holds_is_refused(script, spec, tmp
     code, _ = run_script(script, ["--env-id", env, "--stage2-buffer-size", "500", "--stage2-carry-transitions", "501"],
                          tmp_path, monkeypatch)  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "is more than --stage2-buffer-size 500 holds" in err[0], err
+    assert (
+        code == 2 and len(err) == 1 and "--stage2-carry-transitions 501 is more than --stage2-buffer-size holds" in err[0]
+    ), err
 
 
 def test_a_run_allocates_only_the_buffers_of_the_stages_it_runs(script, spec, tmp_path, monkeypatch):

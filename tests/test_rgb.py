@@ -802,12 +802,12 @@ def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_b
 
 
 SWITCH = [*SHORT, "--stage1-steps", "1000", "--stage2-steps", "10", "--eval-frequency", "60", "--bc-frequency", "60",
-          "--switch-threshold", "-1e9", "--ascent", "--bc-state-noise", "0.05"]  # fmt: skip
+          "--switch-threshold", "-1e9", "--ascent"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def switch_run(tmp_path_factory):
-    """Stage 1 with --ascent and --bc-state-noise 0.05, ended by --switch-threshold at its first evaluation after a
+    """Stage 1 with --ascent, ended by --switch-threshold at its first evaluation after a
     BC round: step 60, mid-episode (PullCube's episodes last 50 steps); then 10 stage-2 steps. Records every window
     pushed into T with the rollout's own window and the labels of both, T at the BC round, and the stage-2 session."""
     require_vulkan()
@@ -825,7 +825,7 @@ def switch_run(tmp_path_factory):
                 label_of = lambda w: torch.cat(learner.actor(learner.encode(w[:, -1])), 1)
                 pushed.append({"windows": Obs(windows.rgb.clone(), windows.state.clone()),
                                "seen": Obs(seen.rgb.clone(), seen.state.clone()), "labels": labels.clone(),
-                               "label_of_pushed": label_of(windows), "label_of_seen": label_of(seen)})  # fmt: skip
+                               "label_of_seen": label_of(seen)})  # fmt: skip
             original_add(self, windows, labels)
 
         def recording_bc_round(learner, trajectories, args):
@@ -843,19 +843,14 @@ def switch_run(tmp_path_factory):
     return {"run_dir": run_dir, "pushed": pushed, "bc_rounds": bc_rounds, "stage2": stage2.calls, "out": out.getvalue()}
 
 
-def test_bc_state_noise_noises_only_the_states_of_pushed_windows_and_ascent_steps(maniskill_ok, switch_run):
-    """--bc-state-noise: each pushed window's states carry exactly the requested noise, its frames are the ones the
-    rollout saw, and the label is the accelerator's on the noised window. --ascent: its steps run, with their own
-    optimizer."""
+def test_pushed_windows_are_the_rollouts_own_labelled_by_the_accelerator_and_ascent_steps(maniskill_ok, switch_run):
+    """Each pushed window is the one the rollout acted on (frames and states as seen: no state noise on images), its
+    label the accelerator's on it. --ascent: its steps run, with their own optimizer."""
     pushed = switch_run["pushed"]
     assert len(pushed) == 60 - 40  # every step after the random phase, up to the BC round at 60
     for p in pushed:
-        assert torch.equal(p["windows"].rgb, p["seen"].rgb)  # frames as seen
-        torch.testing.assert_close(p["labels"], p["label_of_pushed"], rtol=0, atol=1e-6)  # labelled on the noised state
-        assert not torch.allclose(p["labels"], p["label_of_seen"], rtol=0, atol=1e-4)
-    noise = torch.cat([(p["windows"].state - p["seen"].state).flatten() for p in pushed])
-    assert len(noise) == 20 * 3 * 28  # every state entry of every slot (PullCube-v1: 28)
-    assert abs(noise.std().item() - 0.05) < 0.0075 and abs(noise.mean().item()) < 0.01
+        assert torch.equal(p["windows"].rgb, p["seen"].rgb) and torch.equal(p["windows"].state, p["seen"].state)
+        torch.testing.assert_close(p["labels"], p["label_of_seen"], rtol=0, atol=1e-6)
     (in_T,) = switch_run["bc_rounds"]
     assert torch.equal(in_T, torch.cat([p["seen"].rgb for p in pushed]))  # T keeps the frames, uint8, as seen
     tags = scalars(switch_run["run_dir"])

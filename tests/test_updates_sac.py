@@ -185,7 +185,7 @@ class Setup:
         windows = self.sequences(n, seed)[:, :C]
         g = torch.Generator().manual_seed(seed + 1)
         labels = torch.cat([torch.randn(n, A, generator=g), -3 + torch.rand(n, A, generator=g) * 3], 1)
-        T.add(windows, labels, *([torch.arange(n * C).view(n, C)] if self.rgb else []))  # RGB: every frame distinct
+        T.add(windows, labels)
         return T, windows, labels
 
     def to_stage2(self):

@@ -255,8 +255,8 @@ MUTATIONS = [
     Mutation(
         "M17",
         "episode ids restart at 0 after a resume (Rollout ignores first_episode_id)",
-        old="self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=self.obs.device)",
-        new="self.episode_ids = torch.arange(envs.num_envs, device=self.obs.device)",
+        old="self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=envs.device)",
+        new="self.episode_ids = torch.arange(envs.num_envs, device=envs.device)",
         tests=(
             RESUME + "test_rollout_episode_ids_stay_unique_across_a_restart",
             RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",
@@ -518,8 +518,8 @@ MUTATIONS = [
     Mutation(
         "M49",
         "o_{t+1} of an episode's last step is read from the next slot (the reset frame): no row of final frames",
-        old="        if done.any():  # a host sync",
-        new="        if False:  # a host sync",
+        old="[(final_obs, episode_steps + 1, False)] * bool(done.any())",
+        new="[(final_obs, episode_steps + 1, False)] * 0",
         tests=(RGB + "test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot",),
         scripts=RGB_ONLY,
     ),
@@ -546,8 +546,8 @@ MUTATIONS = [
     Mutation(
         "M52",
         "a row of final frames is sampled as a transition (its o_{t+1}: the next episode's first frame)",
-        old="        self.sampleable[previous : previous + N] = self.open",
-        new="        self.sampleable[previous : previous + N] = True",
+        old="            self.sampleable[previous : previous + N] = self.open",
+        new="            self.sampleable[previous : previous + N] = True",
         tests=(RGB + "test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot",),
         scripts=RGB_ONLY,
     ),
@@ -684,8 +684,8 @@ MUTATIONS = [
     Mutation(
         "M69",
         "the RGB CNN pools by 4 first at every camera size (a 2x2 map at 64x64)",
-        old="        pool = 4 if camera_size >= 128 else 2",
-        new="        pool = 4",
+        old="nn.MaxPool2d(4 if camera_size >= 128 else 2)",
+        new="nn.MaxPool2d(4)",
         tests=(RGB + "test_the_cnn_is_maniskills_baseline_at_every_camera_size",),
         scripts=RGB_ONLY,
     ),
@@ -1533,10 +1533,10 @@ MUTATIONS = [
     ),
     Mutation(
         "M166",
-        "RGB --bc-state-noise labels the un-noised window",
-        old="labels = torch.cat(learner.actor(learner.encode(windows[:, -1])), 1)",
-        new="labels = torch.cat(learner.actor(learner.encode(rollout.window.windows[:, -1])), 1)",
-        tests=(RGB + "test_bc_state_noise_noises_only_the_states_of_pushed_windows_and_ascent_steps",),
+        "RGB T is labelled with the executed (sampled) action, not the accelerator's pre-tanh mean",
+        old="trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1))",
+        new="trajectories.add(rollout.window.windows, torch.cat([actions, log_std], 1))",
+        tests=(RGB + "test_pushed_windows_are_the_rollouts_own_labelled_by_the_accelerator_and_ascent_steps",),
         scripts=RGB_ONLY,
     ),
     Mutation(
