@@ -1,17 +1,12 @@
-"""SAC Accelerator with a CNN accelerator on camera images, ManiSkill RGB (Alg. 1-4 of the method's paper;
-docs/method.md).
+"""SAC Accelerator with a CNN accelerator on ManiSkill camera frames (Alg. 1-4 of the method's paper; docs/method.md).
 
-A small CNN actor-critic learns a ManiSkill task from camera frames plus the robot's proprioceptive state by SAC and,
-while it learns, trains a transformer actor by behaviour cloning on windows of its own trajectories (stage 1). Then
-the transformer takes over, keeps the accelerator's critics (their CNN encoder included) and temperature, and is
-fine-tuned online by SAC (stage 2). It is sac_accel_state.py with images in place of state vectors
-(`diff sac_accel_state.py sac_accel_rgb.py`); docs/method.md lists what images change and why.
+sac_accel_state.py with a camera frame beside the robot's state (`diff` them; docs/method.md says what images change):
+a CNN actor-critic learns by SAC and trains a transformer by behaviour cloning (stage 1); the transformer takes over
+its critics, their CNN encoder and the temperature (stage 2). Machinery follows the divider `# === Beyond the algorithm ===`.
 
     python sac_accel_rgb.py --env-id PullCube-v1
     python sac_accel_rgb.py --env-id PushCube-v1 --camera-size 128
     python sac_accel_rgb.py --stage1-steps 0            # the transformer from scratch
-
-Read it top to bottom as sac_accel_state.py; machinery follows the divider `# === Beyond the algorithm ===`.
 """
 
 from __future__ import annotations
@@ -41,13 +36,9 @@ SCRIPT_NAME = "sac_accel_rgb"
 
 @dataclass
 class Args:
-    """SAC Accelerator on camera images: a CNN accelerator trains a transformer actor by behaviour cloning (stage 1),
-    then the transformer is fine-tuned online with the accelerator's critics and temperature (stage 2).
-
-    Examples: `python sac_accel_rgb.py --env-id PullCube-v1`; resume: `--checkpoint runs/RUN/checkpoints/latest.pt`.
-    The values below are those of ManiSkill's CPU simulation; FAMILY_DEFAULTS lists what a GPU changes (default
-    depends on the env family and the device).
-    """
+    """SAC Accelerator on camera frames: a CNN accelerator trains a transformer by behaviour cloning (stage 1), then
+    the transformer is fine-tuned with its critics and temperature (stage 2). The values are ManiSkill's on a CPU;
+    FAMILY_DEFAULTS says what a GPU changes. Resume: `--checkpoint runs/RUN/checkpoints/latest.pt`."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -93,12 +84,10 @@ class Args:
     stage2_buffer_size: int = 30_000  # stage-2 replay buffer
     stage2_batch_size: int = 256  # stage-2 minibatch
     stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; the from-scratch baseline uses
-    learning_rate); from the TD3 measurement, re-checked with SAC on HalfCheetah-v4 (docs/results.md)"""
+    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; from scratch: learning_rate)"""
     stage2_carry_transitions: Optional[int] = None
-    """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
-    were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2); it removed the
-    hand-over dip on HalfCheetah-v4 (docs/results.md)"""
+    """newest stage-1 slots copied into the stage-2 buffer at the hand-over, so the critics keep their data (it removed
+    the hand-over dip, docs/results.md); default: half of stage2_buffer_size; 0: empty, the paper's stage 2"""
     stage2_learning_starts: int = 5_000  # stage-2 env steps the pretrained transformer acts (samples) before any update
 
     # evaluation and logging
@@ -129,8 +118,7 @@ class Args:
         return self.stage2_buffer_size // 2 if self.stage2_carry_transitions is None else self.stage2_carry_transitions
 
 
-# What the device changes in Args where no flag is given: the paper's 50 GPU envs, or the one env per process of
-# ManiSkill's CPU simulation. utd stays 0.25 on a CPU: the same gradient steps per transition.
+# What the device changes where no flag is given: the paper's 50 GPU envs, or ManiSkill's one CPU env per process.
 FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
                    "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
 
@@ -138,8 +126,7 @@ FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episode
 # ---- Observations: (frame, state) on the training device; the ManiSkill envs that return them follow the divider -----
 @dataclass
 class Obs:
-    """Observations of a batch (or windows of them): camera frames and proprioceptive states, indexed together over
-    the leading dimensions, so obs[idx], windows[:, -1] and windows[:n] read as on the state scripts' tensors."""
+    """Camera frames and robot states of a batch (or of windows), indexed together: obs[idx], windows[:, -1]."""
 
     rgb: torch.Tensor  # uint8 [..., H, W, 3], as ManiSkill renders it
     state: torch.Tensor  # float32 [..., state_dim]
@@ -151,10 +138,17 @@ class Obs:
     def __getitem__(self, index) -> Obs:
         return self.map(lambda x: x[index])
 
+    def where(self, done: torch.Tensor, other: Obs) -> Obs:
+        """This Obs where done [N], else other: torch.where over the leading dimension."""
+        return self.map(lambda x, y: torch.where(done.reshape(-1, *[1] * (x.dim() - 1)), x, y), other)
 
-def where(done: torch.Tensor, a: Obs, b: Obs) -> Obs:
-    """a where done [N], else b: torch.where over the leading dimension."""
-    return a.map(lambda x, y: torch.where(done.reshape(-1, *[1] * (x.dim() - 1)), x, y), b)
+    def repeat_step(self, context_len: int) -> Obs:
+        """[N, ...] -> [N, C, ...]: C copies of each entry (a window padded with its first observation)."""
+        return self.map(lambda x: x[:, None].expand(-1, context_len, *x.shape[1:]).clone())
+
+    def append_step(self, newest: Obs) -> Obs:
+        """[N, C, ...], [N, ...] -> the window one step on: oldest dropped, newest last."""
+        return self.map(lambda w, x: torch.cat([w[:, 1:], x[:, None]], 1), newest)
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
@@ -174,8 +168,8 @@ def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tens
 
 
 class Encoder(nn.Module):
-    """CNN: frames uint8 [B, H, W, 3] -> features [B, features]; ManiSkill's SAC-RGBD baseline encoder. Its first
-    pooling is by 4 from 128 pixels, as the baseline's, so 64x64 and 128x128 frames both end on a 4x4x64 map."""
+    """ManiSkill's SAC-RGBD baseline CNN: frames uint8 [B, H, W, 3] -> [B, features]; its first pooling is by 4 from 128
+    pixels, so 64x64 and 128x128 frames both end on a 4x4x64 map."""
 
     def __init__(self, camera_size: int, features: int):
         super().__init__()
@@ -192,8 +186,7 @@ class Encoder(nn.Module):
 
 
 class Actor(nn.Module):
-    """The accelerator's actor pi_phi: encoded o_t (CNN features, state) -> (pre-tanh mean, log-std) of a
-    tanh-squashed Gaussian over [-1, 1]."""
+    """The accelerator's actor pi_phi: encoded o_t -> (pre-tanh mean, log-std) of a tanh-squashed Gaussian over [-1, 1]."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
@@ -230,9 +223,8 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
 
 # own version: each frame embedded by its own CNN, joined with its state
 class TransformerActor(nn.Module):
-    """Transformer actor pi_theta: window (frames [B, C, H, W, 3], states [B, C, state_dim]) -> (pre-tanh mean,
-    log-std) from the last token. The transformer's own CNN embeds each frame (one for all C slots), joined with its
-    step's state before the projection to d_model."""
+    """Transformer actor pi_theta: window (frames, states) -> (pre-tanh mean, log-std) from the last token; its own CNN
+    embeds each slot's frame, joined with the slot's state before the projection to d_model."""
 
     def __init__(self, args: Args, state_dim: int, out_dim: int):
         super().__init__()
@@ -251,17 +243,15 @@ class TransformerActor(nn.Module):
         return self.frame_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1)
 
     def forward(self, windows: Obs, frames: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """frames: the windows' frames already embedded [B, C, cnn_features], so that a frame several windows share
-        runs the CNN once (the updates); else each slot's frame is embedded here (acting)."""
+        """frames: the windows' frames already embedded [B, C, cnn_features] (the updates), else embedded here."""
         frames = self.embed_frames(windows.rgb) if frames is None else frames
         x = self.embed(torch.cat([frames, windows.state], 2)) + self.pos_embed
         return gaussian_head(self.head(self.norm(encode_last_token(self.encoder, x, self.causal_mask))))
 
 
 def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor) -> torch.Tensor:
-    """The frames [B, C, H, W, 3] of a minibatch of windows through the transformer's CNN once per distinct frame,
-    gathered back to [B, C, cnn_features]. T's windows come from consecutive steps, so a minibatch holds most frames in
-    several windows; equal frames embed equally, and a shared frame's gradient is the sum over its windows, as before."""
+    """Frames [B, C, H, W, 3] through the transformer's CNN once per distinct frame -> [B, C, cnn_features]: T's windows
+    share most frames, and a shared frame's gradient is the sum over its windows, as if embedded in each."""
     frames = rgb.flatten(0, 1)
     unique, inverse = torch.unique(frames.flatten(1), dim=0, return_inverse=True)  # pixel-equal frames count once
     return transformer.embed_frames(unique.view(-1, *frames.shape[1:]))[inverse].view(*rgb.shape[:2], -1)
@@ -298,8 +288,7 @@ class Learner:
 
     def __init__(self, args: Args, state_dim: int, act_dim: int, device: torch.device):
         encoded_dim = args.cnn_features + state_dim
-        # Alg. 1, lines 1-2: the CNN encoder, the accelerator's actor, twin critics with targets, the transformer; SAC
-        # has no target actors, and the critic targets read the online encoder.
+        # Alg. 1, lines 1-2 (SAC: no target actors; the critic targets read the online encoder).
         self.encoder = Encoder(args.camera_size, args.cnn_features).to(device)
         self.actor = Actor(encoded_dim, act_dim, args.hidden_dim).to(device)
         critics = (QNetwork(encoded_dim, act_dim, args.hidden_dim).to(device) for _ in range(4))
@@ -325,9 +314,8 @@ class Learner:
         return torch.cat([self.encoder(obs.rgb), obs.state], 1)
 
     def hand_over(self, actor_lr: float) -> None:
-        """Alg. 2, line 1: keep the critics (their encoder included), their targets and Adam state, and the temperature
-        with its Adam state (never reset); drop pi_phi. The transformer gets a fresh Adam: BC and policy gradients
-        differ in scale."""
+        """Alg. 2, line 1: keep the critics, their encoder and targets, the temperature and their Adam states; drop pi_phi.
+        The transformer gets a fresh Adam: BC and policy gradients differ in scale."""
         self.actor = self.actor_optimizer = self.ascent_optimizer = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
@@ -345,28 +333,17 @@ def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
 
 
 # ---- Windows and buffers ---------------------------------------------------------------------------------------------
-def repeat_step(obs: Obs, context_len: int) -> Obs:
-    """[N, ...] -> [N, C, ...]: C copies of each entry (a window padded with its first observation)."""
-    return obs.map(lambda x: x[:, None].expand(-1, context_len, *x.shape[1:]).clone())
-
-
-def append_step(window: Obs, newest: Obs) -> Obs:
-    """[N, C, ...], [N, ...] -> the window one step on: oldest dropped, newest last."""
-    return window.map(lambda w, x: torch.cat([w[:, 1:], x[:, None]], 1), newest)
-
-
 # own version: windows of Obs (frames and states)
 class ContextWindow:
-    """Rolling windows of the last C observations (frames and states) of each env's current episode: after a reset
-    all C slots hold the episode's first observation (left padding with o_0, never a window across episodes, and
-    never C copies of the current frame later in the episode)."""
+    """Rolling windows of the last C observations of each env's current episode: after a reset all C slots hold the
+    episode's first observation (left padding with o_0, never a window across episodes)."""
 
     def __init__(self, first_obs: Obs, context_len: int):
-        self.windows = repeat_step(first_obs, context_len)
+        self.windows = first_obs.repeat_step(context_len)
 
     def advance(self, next_obs: Obs, done: torch.Tensor) -> None:
         """next_obs: the observation the env returned (the reset observation where done)."""
-        self.windows = where(done, repeat_step(next_obs, self.windows.state.shape[1]), append_step(self.windows, next_obs))
+        self.windows = next_obs.repeat_step(self.windows.state.shape[1]).where(done, self.windows.append_step(next_obs))
 
 
 class Rollout:  # shared
@@ -386,17 +363,13 @@ class Rollout:  # shared
         self.obs = next_obs
 
 
-def frames_and_states(shape: tuple, frame_shape: tuple, state_dim: int, device: torch.device) -> tuple[torch.Tensor, ...]:
-    """Zeros of the given leading shape for frames (uint8, as rendered) and states (float32)."""
-    return torch.zeros(*shape, *frame_shape, dtype=torch.uint8, device=device), torch.zeros(*shape, state_dim, device=device)
-
-
 # own version: uint8 frame windows with their states
 class TrajectoryBuffer:
     """T: (window, label) pairs for behaviour cloning, cleared after each BC round; frames as uint8."""
 
     def __init__(self, capacity, context_len, frame_shape, state_dim, label_dim, device):
-        self.windows = Obs(*frames_and_states((capacity, context_len), frame_shape, state_dim, device))
+        frames = torch.zeros(capacity, context_len, *frame_shape, dtype=torch.uint8, device=device)  # uint8, as rendered
+        self.windows = Obs(frames, torch.zeros(capacity, context_len, state_dim, device=device))
         self.labels = torch.zeros(capacity, label_dim, device=device)
         self.size = 0
 
@@ -423,24 +396,19 @@ class Batch:
 
 # own version: each frame stored once, final frames in rows of their own
 class ReplayBuffer:
-    """Ring buffer of transitions with each frame stored once, as uint8; windows gathered by index.
-
-    Slot k holds o_t (frame and state), a_t, r_t, terminated, its episode id and step in episode; not o_{t+1}: that is
-    the same env's next slot, N on (the N envs write a row of N consecutive slots per step). At an episode end the next
-    step's row holds the new episodes' first frames, so the true final observations are written before it, in a row of
-    their own that no transition starts from. ManiSkill's envs here end their episodes together (ignore_terminations,
-    one time limit), so 1 row in episode_len + 1 holds final frames. `sampleable` marks the slots whose o_{t+1} is
-    stored: neither final rows nor the newest step, whose o_{t+1} comes with the next row (after a resume it never
-    does: the envs start new episodes). Windows follow the state scripts' rule (a slot k steps back joins only with
-    the same episode id and step s-k, else the earliest slot that does pads it)."""
+    """Ring buffer with each frame stored once (uint8): slot k holds o_t, a_t, r_t, terminated, episode id and step;
+    o_{t+1} is the same env's next slot, N on (the N envs write a row of N slots per step). ManiSkill's envs here end
+    their episodes together (ignore_terminations, one time limit): the final observations get a row of their own,
+    before the new episodes' first. `sampleable`: the slots whose o_{t+1} is stored (not final rows, not the newest
+    step; after a resume, whose envs start anew, never that one). Windows follow the state scripts' rule."""
 
     KEYS = ("rgb", "state", "actions", "rewards", "terminations", "episode_ids", "episode_steps", "sampleable")
 
     def __init__(self, capacity, frame_shape, state_dim, act_dim, num_envs, device):
         self.num_envs, self.device = num_envs, device
         self.capacity = n = math.ceil(capacity / num_envs) * num_envs
-        self.rgb, self.state = frames_and_states((n,), frame_shape, state_dim, device)
         zeros = partial(torch.zeros, n, device=device)
+        self.rgb, self.state = zeros(*frame_shape, dtype=torch.uint8), zeros(state_dim)
         self.actions, self.rewards, self.terminations = zeros(act_dim), zeros(), zeros()
         self.episode_ids, self.episode_steps = zeros(dtype=torch.long) - 1, zeros(dtype=torch.long)
         self.sampleable, self.open = zeros(dtype=torch.bool), False  # open: the newest row is a step awaiting o_{t+1}
@@ -470,13 +438,12 @@ class ReplayBuffer:
         idx = torch.multinomial(self.sampleable.float(), batch_size, replacement=True)  # uniform over the sampleable
         slots, following = self.window_slots(idx, context_len), (idx + self.num_envs) % self.capacity
         windows, next_obs = Obs(self.rgb[slots], self.state[slots]), Obs(self.rgb[following], self.state[following])
-        rest = (self.actions[idx], self.rewards[idx], self.terminations[idx], windows, append_step(windows, next_obs))
+        rest = (self.actions[idx], self.rewards[idx], self.terminations[idx], windows, windows.append_step(next_obs))
         return Batch(windows[:, -1], next_obs, *rest)  # o_t: the window's last slot
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` slots of `source` (final rows included), oldest first;
-        returns how many. Episode ids and steps come along, each env's slots stay N apart: windows continue into what
-        the same episodes add next, and an open newest step gets its o_{t+1} from the first row written here."""
+        """Fill this (empty) buffer with the newest `count` slots of `source`, final rows included, oldest first; returns
+        how many. Windows and an open newest step continue into what the same episodes add next."""
         count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
         for k in self.KEYS:
@@ -496,10 +463,8 @@ def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: to
 
 
 def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: Args, next_frames=None):
-    """Returns the loss, Q1's values and the encoded o_t, detached, for the actor step to reuse. next_frames: the
-    frames of w_{t+1} already through the transformer's CNN (stage 2)."""
-    # Alg. 1 lines 10-13 / Alg. 2 lines 5-8, for SAC: clipped double-Q soft target, a' sampled from the policy: the
-    # accelerator on the encoded o_{t+1}, or the transformer on w_{t+1}.
+    """Returns the loss, Q1's values and the encoded o_t (detached, for the actor step); next_frames: w_{t+1} embedded."""
+    # Alg. 1 lines 10-13 / Alg. 2 lines 5-8, for SAC: clipped double-Q soft target, a' sampled from the policy.
     with torch.no_grad():
         next_encoded = learner.encode(batch.next_obs)
         next_out = policy(batch.next_windows, next_frames) if policy is learner.transformer else policy(next_encoded)
@@ -539,8 +504,7 @@ def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) 
 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
-    """Alg. 3 (and with --ascent Alg. 4): bc_epochs shuffled passes over T, then clear T. SAC has no target actor, so
-    Alg. 3, line 5 has no target transformer to update."""
+    """Alg. 3 (and with --ascent Alg. 4): bc_epochs shuffled passes over T, then clear T (SAC: no target transformer)."""
     n, B, transformer = trajectories.size, args.bc_batch_size, learner.transformer
     windows, labels = trajectories.windows[:n], trajectories.labels[:n]
 
@@ -663,25 +627,20 @@ def crossed(previous: int, now: int, every: int) -> bool:  # shared
 
 # ---- Stage 1: acceleration (Alg. 1) ----------------------------------------------------------------------------------
 def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save) -> str:
-    """The accelerator learns by SAC and trains the transformer by BC, until an evaluation ends stage 1 (one is forced
-    once the budget is spent); returns the switch reason."""
+    """The accelerator learns by SAC and trains the transformer by BC until an evaluation ends stage 1; returns why."""
     N, latest = args.num_envs, {}
     while True:
         safe_point()  # SIGINT/SIGTERM stop the run here, between env steps (after the divider)
         step = run.global_step
         # Alg. 1, lines 5-6: uniform random actions first, then a sample of pi_phi(.|o_t).
-        random_phase = step < args.learning_starts
         with torch.no_grad():
-            if random_phase:
-                actions = torch.rand(N, envs.act_dim, device=envs.device) * 2 - 1
-            else:
-                mean, log_std = learner.actor(learner.encode(rollout.obs))
-                actions, _ = sample_action(mean, log_std)
+            mean, log_std = learner.actor(learner.encode(rollout.obs))
+            actions = sample_action(mean, log_std)[0] if step >= args.learning_starts else torch.rand_like(mean) * 2 - 1
         next_obs, final_obs, rewards, terminations, done, finished = env_step(envs, learner.monitor, actions)
         # Alg. 1, line 7: store the transition; o_{t+1} is the true final observation at an episode end.
         rb.add(rollout.obs, final_obs, actions, rewards, terminations, done, rollout.episode_ids, rollout.episode_steps)
         # Alg. 1, lines 8-9: push (w_t, noise-free label: pi_phi's pre-tanh mean and log-std) into T.
-        if not random_phase and args.bc_epochs > 0:  # (no state noise on images: docs/method.md)
+        if step >= args.learning_starts and args.bc_epochs > 0:  # (no state noise on images: docs/method.md)
             trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1))
         rollout.advance(next_obs, done)
         run.global_step = step = step + N
@@ -732,10 +691,8 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
 
 # ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
 def stage2_update(learner: Learner, batch: Batch, args: Args) -> dict:
-    """Alg. 2, lines 5-15: a SAC step of the critics, then of the transformer. w_t and w_{t+1} share C-1 frames: each
-    frame goes through the transformer's CNN once, with gradients for the actor step, and o_{t+1} without (the
-    target's only). The CNN has no dropout: the target (eval mode) and the actor step (train mode) read the same
-    embeddings."""
+    """Alg. 2, lines 5-15: SAC's critic, then actor step. w_t and w_{t+1} share C-1 frames: each goes through the CNN
+    once (it has no dropout, so the target, in eval mode, and the actor step read the same embeddings)."""
     transformer, latest = learner.transformer, {}
     frames = transformer.embed_frames(batch.windows.rgb)
     with torch.no_grad():
@@ -751,9 +708,7 @@ def stage2_update(learner: Learner, batch: Batch, args: Args) -> dict:
 
 # own version: frame windows; the critics encode o_t once per update (stage2_update)
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
-    """The transformer acts and is fine-tuned by SAC with the accelerator's critics and temperature, for stage2_steps.
-    The from-scratch baseline (switch at step 0) is this loop alone: fresh critics and temperature, random actions
-    for learning_starts."""
+    """The transformer acts and is fine-tuned by SAC with the critics and temperature; from scratch, this loop alone."""
     N, C, latest, transformer = args.num_envs, args.context_len, {}, learner.transformer
     from_scratch, end = run.switch_step == 0, run.switch_step + args.stage2_steps
     while run.global_step < end:
@@ -1123,7 +1078,7 @@ class VecEnv:
         done, finished = (terminated | truncated).to(self.device), []
         final_obs = obs = self.observation(obs)
         if "final_info" in info:
-            final_obs = where(done, self.observation(info["final_observation"]), obs)
+            final_obs = self.observation(info["final_observation"]).where(done, obs)
             episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
             # Tasks without a success signal have no success_* entries: they are evaluated by return.
             stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}

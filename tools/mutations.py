@@ -526,9 +526,9 @@ MUTATIONS = [
     Mutation(
         "M50",
         "acting windows hold C copies of the current frame (the authors' act-time defect)",
-        old="        self.windows = where(done, repeat_step(next_obs, self.windows.state.shape[1]), append_step(self.windows, next_obs))",
+        old="        self.windows = next_obs.repeat_step(self.windows.state.shape[1]).where(done, self.windows.append_step(next_obs))",
         new="        C = self.windows.state.shape[1]\n"
-        "        self.windows = where(done, repeat_step(next_obs, C), Obs(repeat_step(next_obs, C).rgb, append_step(self.windows, next_obs).state))",
+        "        self.windows = next_obs.repeat_step(C).where(done, Obs(next_obs.repeat_step(C).rgb, self.windows.append_step(next_obs).state))",
         tests=(
             RGB + "test_window_holds_the_last_c_frames_padded_with_the_first_and_restarts_after_reset",
             RGB + "test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start",
