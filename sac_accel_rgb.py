@@ -1,4 +1,4 @@
-"""SAC Accelerator with a CNN accelerator on ManiSkill camera frames (Alg. 1-4 of the method's paper; docs/method.md).
+"""SAC Accelerator with a CNN accelerator on ManiSkill camera frames (Alg. 1-3 of the method's paper; docs/method.md).
 
 sac_accel_state.py with a camera frame beside the robot's state (`diff` them; docs/method.md says what images change):
 a CNN actor-critic learns by SAC and trains a transformer by behaviour cloning (stage 1); the transformer takes over
@@ -73,7 +73,6 @@ class Args:
     bc_epochs: int = 20  # passes over T per BC round (0: no BC)
     bc_batch_size: int = 256  # BC minibatch
     bc_learning_rate: float = 3e-4  # Adam learning rate of the transformer during BC
-    ascent: bool = False  # after each BC step, also step on SAC's actor loss with the accelerator's critics (Alg. 4)
 
     # the switch: stage 1 ends at the first evaluation where a rule holds, or when its budget is spent
     switch_threshold: Optional[float] = None  # switch once the transformer's eval reaches this (return; ManiSkill: success)
@@ -284,7 +283,7 @@ class Learner:
     """Every network and optimizer of both stages."""
 
     MODULES = ("encoder", "actor", "qf1", "qf2", "qf1_target", "qf2_target", "transformer", "temperature")
-    OPTIMIZERS = ("actor_optimizer", "q_optimizer", "alpha_optimizer", "transformer_optimizer", "ascent_optimizer")
+    OPTIMIZERS = ("actor_optimizer", "q_optimizer", "alpha_optimizer", "transformer_optimizer")
 
     def __init__(self, args: Args, state_dim: int, act_dim: int, device: torch.device):
         encoded_dim = args.cnn_features + state_dim
@@ -304,7 +303,6 @@ class Learner:
         self.q_optimizer = adam([p for m in (self.encoder, self.qf1, self.qf2) for p in m.parameters()], args.q_learning_rate)
         self.alpha_optimizer = adam(self.temperature.parameters(), args.alpha_learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
-        self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         self.monitor = LossMonitor(LOSS_NAMES, device)
         for name in self.MODULES if args.compile else ():
             getattr(self, name).compile()
@@ -316,7 +314,7 @@ class Learner:
     def hand_over(self, actor_lr: float) -> None:
         """Alg. 2, line 1: keep the critics, their encoder and targets, the temperature and their Adam states; drop pi_phi.
         The transformer gets a fresh Adam: BC and policy gradients differ in scale."""
-        self.actor = self.actor_optimizer = self.ascent_optimizer = None
+        self.actor = self.actor_optimizer = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     def policies(self, stage1: bool, bc_steps: int) -> dict[str, Callable]:
@@ -504,7 +502,7 @@ def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) 
 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
-    """Alg. 3 (and with --ascent Alg. 4): bc_epochs shuffled passes over T, then clear T (SAC: no target transformer)."""
+    """Alg. 3: bc_epochs shuffled passes over T, then clear T (SAC: no target transformer; no Alg. 4 on images)."""
     n, B, transformer = trajectories.size, args.bc_batch_size, learner.transformer
     windows, labels = trajectories.windows[:n], trajectories.labels[:n]
 
@@ -514,12 +512,10 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
         transformer.eval()
         # In minibatches: C frames per window through the CNN at once would take gigabytes for a full T.
-        starts = range(0, n, B)
-        fresh_loss = (
-            sum(bc_loss_of(output(windows[i : i + B]), labels[i : i + B]) * len(labels[i : i + B]) for i in starts) / n
-        )
+        chunks = [(windows[i : i + B], labels[i : i + B]) for i in range(0, n, B)]
+        fresh_loss = sum(bc_loss_of(output(w), y) * len(y) for w, y in chunks) / n
     transformer.train()
-    losses, ascent_losses = [], []
+    losses = []
     for _ in range(args.bc_epochs):
         order = torch.randperm(trajectories.size, device=labels.device)
         for start in range(0, trajectories.size, args.bc_batch_size):
@@ -527,15 +523,9 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             w, y = windows[idx], labels[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free mean and log-std.
             losses.append(gradient_step(learner, "bc_loss", bc_loss_of(output(w), y), learner.transformer_optimizer))
-            if args.ascent:  # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w), same minibatch
-                with torch.no_grad():
-                    encoded = learner.encode(w[:, -1])
-                ascent_loss, _ = sac_actor_loss(learner, output, encoded, w)  # the CNN has moved
-                ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
     transformer.eval()
     trajectories.size = 0  # Alg. 1, line 15: cleared, T holds only fresh data
-    stats = {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
-    return stats | ({"ascent_loss": torch.stack(ascent_losses).mean()} if ascent_losses else {})
+    return {"bc_loss_fresh": fresh_loss, "bc_loss": torch.stack(losses).mean(), "bc_steps": len(losses)}
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
@@ -804,7 +794,7 @@ def train(argv: list[str]) -> None:  # shared
 
 # === Beyond the algorithm ===
 # The machinery: envs, non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
-LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss", "ascent_loss")
+LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss")
 
 
 class LossMonitor:  # shared

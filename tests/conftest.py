@@ -52,7 +52,7 @@ COVERED = {  # the generic test -> its image version in tests/test_rgb.py
     "test_sigterm_saves_and_the_printed_command_continues_the_same_run": "test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length",
     "test_rollout_episode_ids_stay_unique_across_a_restart": "test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length",
     "test_transformer_from_scratch_baseline": "test_transformer_from_scratch_allocates_only_the_stage2_buffer",
-    "test_bc_state_noise_and_ascent": "test_pushed_windows_are_the_rollouts_own_labelled_by_the_accelerator_and_ascent_steps",
+    "test_bc_state_noise_and_ascent": "test_pushed_windows_are_the_rollouts_own_labelled_by_the_accelerator",
     "test_non_finite_loss_stops_the_run": "test_non_finite_loss_stops_the_rgb_run_without_saving_the_poisoned_state",
     "test_write_checkpoint_is_atomic_loads_weights_only_and_refuses_a_non_finite_state": "test_non_finite_loss_stops_the_rgb_run_without_saving_the_poisoned_state",
     "test_switch_rules_in_a_real_run": "test_switch_threshold_ends_stage1_early_in_an_rgb_run",

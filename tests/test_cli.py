@@ -48,8 +48,8 @@ def test_resolve_args_takes_checkpoint_settings_and_refuses_conflicts(script):
 
 
 def test_parse_args_names_the_fields_the_command_line_gives(script):
-    args, given = script.parse_args(["--env-id", "X", "--context_len=4", "--no-ascent", "--seed", "3"])
-    assert given == {"env_id", "context_len", "ascent", "seed"} and (args.context_len, args.ascent) == (4, False)
+    args, given = script.parse_args(["--env-id", "X", "--context_len=4", "--no-capture-video", "--seed", "3"])
+    assert given == {"env_id", "context_len", "capture_video", "seed"} and (args.context_len, args.capture_video) == (4, False)
 
 
 def test_parse_args_folds_tyro_errors_into_one_line(script):

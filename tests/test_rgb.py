@@ -759,8 +759,7 @@ def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_b
     assert 60 <= step < 120 and saved["run"]["stage"] == 1 and saved_rb["size"] == step + step // 50  # + final rows
     assert saved["run"]["update_count"] > 0 and saved["run"]["bc_steps"] > 0
     for name in rgb.Learner.OPTIMIZERS:
-        if name != "ascent_optimizer":  # exists only with --ascent
-            assert len(saved["learner"][name]["state"]) > 0, f"{name} saved without its state"
+        assert len(saved["learner"][name]["state"]) > 0, f"{name} saved without its state"
 
     sessions, added_ids = [], []
 
@@ -802,12 +801,12 @@ def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_b
 
 
 SWITCH = [*SHORT, "--stage1-steps", "1000", "--stage2-steps", "10", "--eval-frequency", "60", "--bc-frequency", "60",
-          "--switch-threshold", "-1e9", "--ascent"]  # fmt: skip
+          "--switch-threshold", "-1e9"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def switch_run(tmp_path_factory):
-    """Stage 1 with --ascent, ended by --switch-threshold at its first evaluation after a
+    """Stage 1 ended by --switch-threshold at its first evaluation after a
     BC round: step 60, mid-episode (PullCube's episodes last 50 steps); then 10 stage-2 steps. Records every window
     pushed into T with the rollout's own window and the labels of both, T at the BC round, and the stage-2 session."""
     require_vulkan()
@@ -843,9 +842,9 @@ def switch_run(tmp_path_factory):
     return {"run_dir": run_dir, "pushed": pushed, "bc_rounds": bc_rounds, "stage2": stage2.calls, "out": out.getvalue()}
 
 
-def test_pushed_windows_are_the_rollouts_own_labelled_by_the_accelerator_and_ascent_steps(maniskill_ok, switch_run):
+def test_pushed_windows_are_the_rollouts_own_labelled_by_the_accelerator(maniskill_ok, switch_run):
     """Each pushed window is the one the rollout acted on (frames and states as seen: no state noise on images), its
-    label the accelerator's on it. --ascent: its steps run, with their own optimizer."""
+    label the accelerator's on it; BC runs without Alg. 4's ascent (not offered on images)."""
     pushed = switch_run["pushed"]
     assert len(pushed) == 60 - 40  # every step after the random phase, up to the BC round at 60
     for p in pushed:
@@ -854,9 +853,7 @@ def test_pushed_windows_are_the_rollouts_own_labelled_by_the_accelerator_and_asc
     (in_T,) = switch_run["bc_rounds"]
     assert torch.equal(in_T, torch.cat([p["seen"].rgb for p in pushed]))  # T keeps the frames, uint8, as seen
     tags = scalars(switch_run["run_dir"])
-    assert steps_of(tags, "losses/ascent_loss") == steps_of(tags, "losses/bc_loss") == [60]
-    stage1 = load_checkpoint_file(switch_run["run_dir"], "stage1")
-    assert len(stage1["learner"]["ascent_optimizer"]["state"]) > 0
+    assert steps_of(tags, "losses/bc_loss") == [60] and "losses/ascent_loss" not in tags
 
 
 def test_switch_threshold_ends_stage1_early_in_an_rgb_run(maniskill_ok, switch_run):

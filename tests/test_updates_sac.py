@@ -451,7 +451,7 @@ def test_bc_round_takes_the_plain_gaussian_bc_steps_in_randperm_order(name):
     assert_unchanged(learner, held)  # BC moves the transformer alone: no accelerator, encoder, critic or alpha
 
 
-@pytest.mark.parametrize("name", SAC_SCRIPTS)
+@pytest.mark.parametrize("name", ["sac_accel_state"])  # the RGB script has no ascent step (docs/method.md)
 def test_bc_round_ascent_step_is_the_plain_sac_actor_loss_on_the_windows_last_observation(name):
     s = Setup(name, bc_epochs=1, bc_batch_size=16, ascent=True)
     learner = s.learner

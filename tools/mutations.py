@@ -1363,14 +1363,6 @@ MUTATIONS = [
         scripts=("sac_accel_state",),
     ),
     Mutation(
-        "M145",
-        "ascent's critics read the window's oldest observation",
-        old="                    encoded = learner.encode(w[:, -1])\n",
-        new="                    encoded = learner.encode(w[:, 0])\n",
-        tests=(SAC_UPDATES + "test_bc_round_ascent_step_is_the_plain_sac_actor_loss_on_the_windows_last_observation",),
-        scripts=("sac_accel_rgb",),
-    ),
-    Mutation(
         "M146",
         "transformer reads only the newest observation",
         old="self.embed(windows) + self.pos_embed",
@@ -1536,7 +1528,7 @@ MUTATIONS = [
         "RGB T is labelled with the executed (sampled) action, not the accelerator's pre-tanh mean",
         old="trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1))",
         new="trajectories.add(rollout.window.windows, torch.cat([actions, log_std], 1))",
-        tests=(RGB + "test_pushed_windows_are_the_rollouts_own_labelled_by_the_accelerator_and_ascent_steps",),
+        tests=(RGB + "test_pushed_windows_are_the_rollouts_own_labelled_by_the_accelerator",),
         scripts=RGB_ONLY,
     ),
     Mutation(
