@@ -680,23 +680,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
 
 
 # ---- Stage 2: online fine-tuning (Alg. 2) ----------------------------------------------------------------------------
-def stage2_update(learner: Learner, batch: Batch, args: Args) -> dict:
-    """Alg. 2, lines 5-15: SAC's critic, then actor step. w_t and w_{t+1} share C-1 frames: each goes through the CNN
-    once (it has no dropout, so the target, in eval mode, and the actor step read the same embeddings)."""
-    transformer, latest = learner.transformer, {}
-    frames = transformer.embed_frames(batch.windows.rgb)
-    with torch.no_grad():
-        next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
-    latest["qf_loss"], latest["qf1_values"], encoded = sac_critic_update(learner, batch, transformer, args, next_frames)
-    transformer.train()  # dropout in updates only
-    actor = partial(transformer, frames=frames)
-    latest.update(sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows))
-    transformer.eval()
-    soft_update(learner, ("qf1", "qf2"), args.tau)
-    return latest
-
-
-# own version: frame windows; the critics encode o_t once per update (stage2_update)
+# own version: frame windows, each frame through the transformer's CNN once per update
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
     """The transformer acts and is fine-tuned by SAC with the critics and temperature; from scratch, this loop alone."""
     N, C, latest, transformer = args.num_envs, args.context_len, {}, learner.transformer
@@ -718,12 +702,22 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         run.global_step = step = step + N
         log.episodes(finished, step)
 
-        # Alg. 2, lines 5-15: SAC with the transformer actor on windows.
+        # Alg. 2, lines 5-15: SAC with the transformer actor on windows. w_t and w_{t+1} share C-1 frames, so each goes
+        # through the CNN once (it has no dropout: the target, in eval mode, and the actor step read the same embeddings).
         ready = stage2_step >= args.stage2_learning_starts and (not from_scratch or step > args.learning_starts)
         if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                latest.update(stage2_update(learner, batch, args))
+                frames = transformer.embed_frames(batch.windows.rgb)
+                with torch.no_grad():
+                    next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
+                qf_loss, qf1_values, encoded = sac_critic_update(learner, batch, transformer, args, next_frames)
+                latest.update(qf_loss=qf_loss, qf1_values=qf1_values)
+                transformer.train()  # dropout in updates only
+                actor = partial(transformer, frames=frames)
+                latest.update(sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows))
+                transformer.eval()
+                soft_update(learner, ("qf1", "qf2"), args.tau)
         log.losses(latest, step, run.stage)
 
         # Evaluation: dense right after the switch, where the hand-over dip happens.

@@ -11,6 +11,7 @@ measured here: seconds per env step = 1 / env_sps + utd * SAC step + bc_epochs *
 """
 
 import argparse
+import functools
 import math
 import os
 import sys
@@ -76,15 +77,23 @@ def main():
         _, _, encoded = rgb.sac_critic_update(learner, batch, learner.actor, args)
         rgb.sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded)
 
-    def stage2_before():  # stage2_update before encode-once: every slot of w_{t+1} and of w_t through the CNN
+    def stage2_before():  # the stage-2 update before encode-once: every slot of w_{t+1} and of w_t through the CNN
         _, _, encoded = rgb.sac_critic_update(learner, batch, transformer, args)
         transformer.train()
         rgb.sac_actor_update(learner, transformer, learner.transformer_optimizer, encoded, batch.windows)
         transformer.eval()
-        rgb.soft_update(learner, ("qf1", "qf2"), args.tau)  # as stage2_update does
+        rgb.soft_update(learner, ("qf1", "qf2"), args.tau)  # as run_stage2 does
 
-    def stage2_now():  # the script's own stage-2 update, as run_stage2 calls it
-        rgb.stage2_update(learner, batch, args)
+    def stage2_now():  # the stage-2 update of the script's run_stage2 (a copy: keep it in step)
+        frames = transformer.embed_frames(batch.windows.rgb)
+        with torch.no_grad():
+            next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
+        _, _, encoded = rgb.sac_critic_update(learner, batch, transformer, args, next_frames)
+        transformer.train()
+        actor = functools.partial(transformer, frames=frames)
+        rgb.sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows)
+        transformer.eval()
+        rgb.soft_update(learner, ("qf1", "qf2"), args.tau)
 
     def bc_step(frames_of):
         def step():
