@@ -1,8 +1,6 @@
-"""SAC Accelerator with a CNN accelerator on ManiSkill camera frames (Alg. 1-3 of the method's paper; docs/method.md).
-
-sac_accel_state.py with a camera frame beside the robot's state (`diff` them; docs/method.md says what images change):
-a CNN actor-critic learns by SAC and trains a transformer by behaviour cloning (stage 1); the transformer takes over
-its critics, their CNN encoder and the temperature (stage 2). Machinery follows the divider `# === Beyond the algorithm ===`.
+"""SAC Accelerator with a CNN accelerator on ManiSkill camera frames (Alg. 1-3 of the method's paper; docs/method.md):
+sac_accel_state.py with a camera frame beside the robot's state (`diff` them; docs/method.md says what images change).
+Machinery follows the divider `# === Beyond the algorithm ===`.
 
     python sac_accel_rgb.py --env-id PullCube-v1
     python sac_accel_rgb.py --env-id PushCube-v1 --camera-size 128
@@ -167,8 +165,7 @@ def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tens
 
 
 class Encoder(nn.Module):
-    """ManiSkill's SAC-RGBD baseline CNN: frames uint8 [B, H, W, 3] -> [B, features]; its first pooling is by 4 from 128
-    pixels, so 64x64 and 128x128 frames both end on a 4x4x64 map."""
+    """ManiSkill's SAC-RGBD baseline CNN, uint8 [B, H, W, 3] -> [B, features]; 64x64 and 128x128 end on a 4x4x64 map."""
 
     def __init__(self, camera_size: int, features: int):
         super().__init__()
@@ -222,8 +219,7 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
 
 # own version: each frame embedded by its own CNN, joined with its state
 class TransformerActor(nn.Module):
-    """Transformer actor pi_theta: window (frames, states) -> (pre-tanh mean, log-std) from the last token; its own CNN
-    embeds each slot's frame, joined with the slot's state before the projection to d_model."""
+    """Transformer actor pi_theta: window -> (pre-tanh mean, log-std); its own CNN embeds each slot's frame."""
 
     def __init__(self, args: Args, state_dim: int, out_dim: int):
         super().__init__()
@@ -249,8 +245,7 @@ class TransformerActor(nn.Module):
 
 
 def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor) -> torch.Tensor:
-    """Frames [B, C, H, W, 3] through the transformer's CNN once per distinct frame -> [B, C, cnn_features]: T's windows
-    share most frames, and a shared frame's gradient is the sum over its windows, as if embedded in each."""
+    """Frames [B, C, H, W, 3] through the CNN once per distinct frame (T's windows share most) -> [B, C, cnn_features]."""
     frames = rgb.flatten(0, 1)
     unique, inverse = torch.unique(frames.flatten(1), dim=0, return_inverse=True)  # pixel-equal frames count once
     return transformer.embed_frames(unique.view(-1, *frames.shape[1:]))[inverse].view(*rgb.shape[:2], -1)
@@ -295,8 +290,7 @@ class Learner:
         self.transformer = TransformerActor(args, state_dim, 2 * act_dim).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:
-            target.load_state_dict(online.state_dict())
-            target.requires_grad_(False)
+            target.requires_grad_(False).load_state_dict(online.state_dict())
         self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
         # The encoder is trained by the critic loss only: it sits here, once, and nowhere else.
@@ -312,8 +306,7 @@ class Learner:
         return torch.cat([self.encoder(obs.rgb), obs.state], 1)
 
     def hand_over(self, actor_lr: float) -> None:
-        """Alg. 2, line 1: keep the critics, their encoder and targets, the temperature and their Adam states; drop pi_phi.
-        The transformer gets a fresh Adam: BC and policy gradients differ in scale."""
+        """Alg. 2, line 1: keep the critics (encoder, targets), temperature and Adam states; pi_theta gets a fresh Adam."""
         self.actor = self.actor_optimizer = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
@@ -333,8 +326,7 @@ def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
 # ---- Windows and buffers ---------------------------------------------------------------------------------------------
 # own version: windows of Obs (frames and states)
 class ContextWindow:
-    """Rolling windows of the last C observations of each env's current episode: after a reset all C slots hold the
-    episode's first observation (left padding with o_0, never a window across episodes)."""
+    """The last C observations of each env's current episode, left-padded with its o_0 (never across episodes)."""
 
     def __init__(self, first_obs: Obs, context_len: int):
         self.windows = first_obs.repeat_step(context_len)
@@ -394,11 +386,10 @@ class Batch:
 
 # own version: each frame stored once, final frames in rows of their own
 class ReplayBuffer:
-    """Ring buffer with each frame stored once (uint8): slot k holds o_t, a_t, r_t, terminated, episode id and step;
-    o_{t+1} is the same env's next slot, N on (the N envs write a row of N slots per step). ManiSkill's envs here end
-    their episodes together (ignore_terminations, one time limit): the final observations get a row of their own,
-    before the new episodes' first. `sampleable`: the slots whose o_{t+1} is stored (not final rows, not the newest
-    step; after a resume, whose envs start anew, never that one). Windows follow the state scripts' rule."""
+    """Ring buffer with each frame stored once: slot k holds o_t, a_t, r_t, terminated, episode id and step; o_{t+1} is
+    the same env's next slot (N envs write a row of N slots a step). ManiSkill's envs here end episodes together, and
+    their final observations get a row of their own. `sampleable`: slots whose o_{t+1} is stored (not final rows, not
+    the newest step; that one never after a resume, whose envs start anew). Windows as in the state scripts."""
 
     KEYS = ("rgb", "state", "actions", "rewards", "terminations", "episode_ids", "episode_steps", "sampleable")
 
@@ -413,8 +404,7 @@ class ReplayBuffer:
         self.pos, self.size = 0, 0
 
     def add(self, obs: Obs, final_obs: Obs, actions, rewards, terminations, done, episode_ids, episode_steps) -> None:
-        """A row of o_t; then, where the episodes ended (a host sync, as ManiSkill's own auto-reset makes every step), the
-        row of final_obs, their o_{t+1}."""
+        """A row of o_t; at an episode end also a row of final_obs (a host sync, as in ManiSkill's auto-reset)."""
         rows = [(obs, episode_steps, True)] + [(final_obs, episode_steps + 1, False)] * bool(done.any())
         for row, steps, opens in rows:
             N, previous = self.num_envs, (self.pos - self.num_envs) % self.capacity
@@ -440,8 +430,7 @@ class ReplayBuffer:
         return Batch(windows[:, -1], next_obs, *rest)  # o_t: the window's last slot
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` slots of `source`, final rows included, oldest first; returns
-        how many. Windows and an open newest step continue into what the same episodes add next."""
+        """Fill this (empty) buffer with the newest `count` slots of `source` in order; windows continue as in `source`."""
         count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
         for k in self.KEYS:
@@ -486,8 +475,7 @@ def sac_actor_loss(learner: Learner, actor: nn.Module, encoded: torch.Tensor, ac
 
 
 def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, encoded: torch.Tensor, actor_input) -> dict:
-    # Alg. 1 lines 17-18 / Alg. 2 lines 10-11, for SAC: the policy step, then the temperature step toward the target
-    # entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one).
+    # Alg. 1 lines 17-18 / Alg. 2 lines 10-11: policy, then temperature step on the same sample (SB3; CleanRL resamples).
     actor_loss, log_pi = sac_actor_loss(learner, actor, encoded, actor_input)
     actor_loss = gradient_step(learner, "actor_loss", actor_loss, optimizer)
     alpha_loss = (-learner.temperature() * (log_pi.detach() + learner.target_entropy)).mean()
@@ -702,8 +690,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         run.global_step = step = step + N
         log.episodes(finished, step)
 
-        # Alg. 2, lines 5-15: SAC with the transformer actor on windows. w_t and w_{t+1} share C-1 frames, so each goes
-        # through the CNN once (it has no dropout: the target, in eval mode, and the actor step read the same embeddings).
+        # Alg. 2, lines 5-15: SAC with the transformer actor on windows; each frame through its CNN once (no dropout there).
         ready = stage2_step >= args.stage2_learning_starts and (not from_scratch or step > args.learning_starts)
         if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
@@ -948,7 +935,7 @@ def validate(a: Args) -> None:  # shared
         (a.batch_size <= a.buffer_size, "--batch-size is more than --buffer-size can ever hold"),
         (a.stage2_batch_size <= a.stage2_buffer_size, "--stage2-batch-size is more than --stage2-buffer-size can ever hold"),
         (a.carry <= a.stage2_buffer_size, f"--stage2-carry-transitions {a.carry} is more than --stage2-buffer-size holds"),
-        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency, "--bc-batch-size is more than the --bc-frequency windows a BC round collects"),
+        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency, "--bc-batch-size is more than a BC round's windows (--bc-frequency)"),
         (not a.evaluate or a.checkpoint is not None, "--evaluate needs --checkpoint PATH (the policies to evaluate)"),
         (a.device != "cuda" or torch.cuda.is_available(), "--device cuda, but torch sees no CUDA device"),
         *own_checks(a),
@@ -963,7 +950,7 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
     maniskill, on_cpu = env_family(a.env_id) == "maniskill", a.device == "cpu" or not torch.cuda.is_available()
     return [
         (maniskill, f"{a.env_id} is not a ManiSkill id: this script reads its cameras (for states: sac_accel_state.py)"),
-        (a.camera_size >= 32, f"--camera-size {a.camera_size} is too small: the CNN pools by 16, frames need at least 32 pixels"),
+        (a.camera_size >= 32, f"--camera-size {a.camera_size} is too small: the CNN pools by 16 (at least 32 pixels)"),
         (not on_cpu or a.num_envs == a.num_eval_envs == 1,
          "ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 and --num-eval-envs 1"),
     ]  # fmt: skip
@@ -1018,30 +1005,24 @@ def maniskill_errors(env_id: str):  # shared
         raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
 
 
-def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
-    return VecEnv(args.env_id, num_envs, args.control_mode, args.camera_size, device, render)
-
-
 # own version: ManiSkill with a camera, observations as Obs
 class VecEnv:
-    """ManiSkill vector env with a camera, actions in [-1, 1], returning Obs on `device`; step() returns what the state
-    scripts' VecEnv does. The frames never leave the device: on a GPU no step copies an image to the host."""
+    """ManiSkill vector env of one camera, actions in [-1, 1], Obs on `device` (the frames never visit the host);
+    step() returns what the state scripts' VecEnv does. Made as make_vec_env(args, family, device, num_envs, render)."""
 
     note = ""  # a start line about these envs, if any
 
-    def __init__(self, env_id: str, num_envs: int, control_mode: str, camera_size: int, device: torch.device, render=False):
+    def __init__(self, args: Args, family: str, device: torch.device, num_envs: int, render: bool = False):
         from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
         from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-        self.family, self.num_envs, self.device = "maniskill", num_envs, device
-        with maniskill_errors(env_id):  # obs_mode rgb with one camera of --camera-size, flattened by ManiSkill
-            cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
-            env = gym.make(env_id, num_envs=num_envs, obs_mode="rgb", control_mode=control_mode,
-                           sensor_configs={"width": camera_size, "height": camera_size},
-                           render_backend="gpu" if cuda else "cpu", sim_backend="physx_cuda" if cuda else "physx_cpu",
-                           render_mode="rgb_array" if render else None)  # fmt: skip
+        self.family, self.num_envs, self.device, size, cuda = family, num_envs, device, args.camera_size, device.type == "cuda"
+        with maniskill_errors(args.env_id):  # render_backend: the default asks for a CUDA renderer
+            env = gym.make(args.env_id, num_envs=num_envs, obs_mode="rgb", control_mode=args.control_mode,
+                           sensor_configs=dict(width=size, height=size), render_backend="gpu" if cuda else "cpu",
+                           sim_backend=f"physx_{'cuda' if cuda else 'cpu'}", render_mode="rgb_array" if render else None)  # fmt: skip
             if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
-                raise UsageError(f"{env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
+                raise UsageError(f"{args.env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
             env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)  # {"rgb": uint8 [N, H, W, 3], "state"}
         self.envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
         spaces, act_space = self.envs.single_observation_space, self.envs.single_action_space
@@ -1073,6 +1054,9 @@ class VecEnv:
 
     def close(self):
         self.envs.close()
+
+
+make_vec_env = VecEnv  # the name train and evaluate_checkpoint make envs by, as in the state scripts
 
 
 def render_first(envs: VecEnv) -> np.ndarray:  # shared

@@ -915,7 +915,7 @@ def validate(a: Args) -> None:  # shared
         (a.batch_size <= a.buffer_size, "--batch-size is more than --buffer-size can ever hold"),
         (a.stage2_batch_size <= a.stage2_buffer_size, "--stage2-batch-size is more than --stage2-buffer-size can ever hold"),
         (a.carry <= a.stage2_buffer_size, f"--stage2-carry-transitions {a.carry} is more than --stage2-buffer-size holds"),
-        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency, "--bc-batch-size is more than the --bc-frequency windows a BC round collects"),
+        (not a.bc_epochs or a.bc_batch_size <= a.bc_frequency, "--bc-batch-size is more than a BC round's windows (--bc-frequency)"),
         (not a.evaluate or a.checkpoint is not None, "--evaluate needs --checkpoint PATH (the policies to evaluate)"),
         (a.device != "cuda" or torch.cuda.is_available(), "--device cuda, but torch sees no CUDA device"),
         *own_checks(a),
