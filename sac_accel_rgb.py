@@ -34,9 +34,7 @@ SCRIPT_NAME = "sac_accel_rgb"
 
 @dataclass
 class Args:
-    """SAC Accelerator on camera frames: a CNN accelerator trains a transformer by behaviour cloning (stage 1), then
-    the transformer is fine-tuned with its critics and temperature (stage 2). The values are ManiSkill's on a CPU;
-    FAMILY_DEFAULTS says what a GPU changes. Resume: `--checkpoint runs/RUN/checkpoints/latest.pt`."""
+    """SAC Accelerator on camera frames; values of ManiSkill on a CPU (FAMILY_DEFAULTS: on a GPU). Resume: --checkpoint."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -80,8 +78,7 @@ class Args:
     # stage 2: online fine-tuning
     stage2_buffer_size: int = 30_000  # stage-2 replay buffer
     stage2_batch_size: int = 256  # stage-2 minibatch
-    stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; from scratch: learning_rate)"""
+    stage2_actor_lr: float = 3e-5  # Adam learning rate of the pretrained transformer in stage 2 (scratch: learning_rate)
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 slots copied into the stage-2 buffer at the hand-over, so the critics keep their data (it removed
     the hand-over dip, docs/results.md); default: half of stage2_buffer_size; 0: empty, the paper's stage 2"""
@@ -128,23 +125,19 @@ class Obs:
     rgb: torch.Tensor  # uint8 [..., H, W, 3], as ManiSkill renders it
     state: torch.Tensor  # float32 [..., state_dim]
 
-    def map(self, fn: Callable, *others: Obs) -> Obs:
-        """fn on the frames, then on the states (of this and the other Obs)."""
+    def map(self, fn: Callable, *others: Obs) -> Obs:  # fn on the frames, then on the states (of this and the others)
         return Obs(fn(self.rgb, *(o.rgb for o in others)), fn(self.state, *(o.state for o in others)))
 
     def __getitem__(self, index) -> Obs:
         return self.map(lambda x: x[index])
 
-    def where(self, done: torch.Tensor, other: Obs) -> Obs:
-        """This Obs where done [N], else other: torch.where over the leading dimension."""
+    def where(self, done: torch.Tensor, other: Obs) -> Obs:  # this Obs where done [N], else other
         return self.map(lambda x, y: torch.where(done.reshape(-1, *[1] * (x.dim() - 1)), x, y), other)
 
-    def repeat_step(self, context_len: int) -> Obs:
-        """[N, ...] -> [N, C, ...]: C copies of each entry (a window padded with its first observation)."""
+    def repeat_step(self, context_len: int) -> Obs:  # [N, ...] -> [N, C, ...]: C copies (a window padded with o_0)
         return self.map(lambda x: x[:, None].expand(-1, context_len, *x.shape[1:]).clone())
 
-    def append_step(self, newest: Obs) -> Obs:
-        """[N, C, ...], [N, ...] -> the window one step on: oldest dropped, newest last."""
+    def append_step(self, newest: Obs) -> Obs:  # [N, C, ...], [N, ...] -> the window one step on
         return self.map(lambda w, x: torch.cat([w[:, 1:], x[:, None]], 1), newest)
 
 
@@ -206,8 +199,7 @@ class QNetwork(nn.Module):  # shared
 
 
 def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d]: the last token sees every key, so the top
-    layer computes attention and feed-forward for that one query (0.55-0.66 of the time, benchmarks/last_token_cost.py)."""
+    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py)."""
     *lower, top = encoder.layers
     for layer in lower:
         x = layer(x, src_mask=causal_mask, is_causal=True)
@@ -337,8 +329,7 @@ class ContextWindow:
 
 
 class Rollout:  # shared
-    """The training envs at step t: o_t, w_t, each env's episode id and step. Env j's k-th episode after a start at id b
-    has id b + j + kN: unique over the run, resumes included, so no window joins an old and a new episode."""
+    """The training envs at step t: o_t, w_t, episode ids (b + j + kN: unique across resumes) and steps in episode."""
 
     def __init__(self, envs: VecEnv, context_len: int, seed: int, first_episode_id: int):
         self.obs = envs.reset(seed=seed)
@@ -386,10 +377,9 @@ class Batch:
 
 # own version: each frame stored once, final frames in rows of their own
 class ReplayBuffer:
-    """Ring buffer with each frame stored once: slot k holds o_t, a_t, r_t, terminated, episode id and step; o_{t+1} is
-    the same env's next slot (N envs write a row of N slots a step). ManiSkill's envs here end episodes together, and
-    their final observations get a row of their own. `sampleable`: slots whose o_{t+1} is stored (not final rows, not
-    the newest step; that one never after a resume, whose envs start anew). Windows as in the state scripts."""
+    """Each frame stored once: slot k holds o_t, a_t, r_t, terminated, episode id and step; o_{t+1} is the same env's next
+    slot (N envs write a row of N a step). ManiSkill's envs here end episodes together; their final observations get a
+    row of their own. `sampleable`: o_{t+1} stored (not final rows, not the newest step: after a resume, never)."""
 
     KEYS = ("rgb", "state", "actions", "rewards", "terminations", "episode_ids", "episode_steps", "sampleable")
 
@@ -467,8 +457,7 @@ def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: A
 
 
 def sac_actor_loss(learner: Learner, actor: nn.Module, encoded: torch.Tensor, actor_input):
-    """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)], a sampled (reparameterised), alpha fixed; and
-    log pi, for the temperature step. encoded: o_t through the critics' encoder, detached: this loss never moves it."""
+    """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)] (alpha fixed) and log pi; encoded: o_t, detached."""
     actions, log_pi = sample_action(*actor(actor_input))
     q = torch.min(learner.qf1(encoded, actions), learner.qf2(encoded, actions))
     return (learner.temperature().detach() * log_pi - q).mean(), log_pi
@@ -519,8 +508,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
 @torch.no_grad()
 def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
-    """Deterministic actions on windows padded and reset as in training; each eval env runs a share of the episodes fixed
-    in advance, so short episodes are not favoured; returns their stats. `video`: the first env's first episode."""
+    """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
     window = ContextWindow(envs.reset(seed=seed), context_len)
     quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
     counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
@@ -721,8 +709,7 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
 
     def replay_buffer(size: int) -> ReplayBuffer:
         rb = ReplayBuffer(size, envs.frame_shape, envs.obs_dim, envs.act_dim, args.num_envs, device)
-        nbytes = sum(getattr(rb, k).nbytes for k in rb.KEYS)
-        print(f"  replay buffer: {nbytes / 2**20:.1f} MiB, {rb.capacity} slots of {nbytes // rb.capacity} bytes")
+        print(f"  replay buffer: {rb.capacity} slots of {sum(getattr(rb, k)[0].nbytes for k in rb.KEYS)} bytes")
         return rb
 
     labels = 2 * envs.act_dim  # the accelerator's pre-tanh mean and log-std
@@ -738,8 +725,8 @@ def train(argv: list[str]) -> None:  # shared
     torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = args.torch_deterministic, not args.torch_deterministic
     envs = make_vec_env(args, family, device, args.num_envs)
     eval_envs = make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)
-    if envs.note:
-        print(envs.note, flush=True)
+    if note := getattr(envs, "note", None):  # a start line that an env maker may set (the LSTM script's mask)
+        print(note, flush=True)
     learner = Learner(args, envs.obs_dim, envs.act_dim, device)
     trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, device)
     if checkpoint:  # restore the learner, the RNG stream and the replay buffer of the stage that continues
@@ -860,9 +847,8 @@ def main(argv: Optional[list[str]] = None) -> None:  # shared
         sys.exit(2)
 
 
-# With --checkpoint every field comes from the checkpoint unless given; LOCKED_FIELDS define the envs or the networks,
-# so a conflicting flag is refused; COMMAND_FIELDS belong to this command and machine, never to the checkpoint. Both
-# lists, and POSITIVE_FIELDS, name the fields of every script (a script checks those it has).
+# With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
+# is refused, COMMAND_FIELDS are this command's alone. These lists name the fields of every script.
 LOCKED_FIELDS = """env_id num_envs control_mode pomdp_keep obs_indices camera_size hidden_dim lstm_layers lstm_dropout
     cnn_features context_len d_model n_layers n_heads d_ff dropout""".split()
 COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video", "video_frequency")
@@ -874,8 +860,7 @@ CHECKPOINT_FORMAT = "accelerator-checkpoint-v3"  # v2: every checkpoint holds it
 
 
 def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared
-    """tyro's parser, its boxed error message folded into one UsageError line; and the names of the Args fields the
-    user typed (so defaults never override a checkpoint)."""
+    """tyro's parser, its boxed error folded into one UsageError line; and the typed fields (which override a checkpoint)."""
     captured, names = io.StringIO(), {f.name for f in fields(Args)}
     typed = {t[2:].split("=", 1)[0].replace("-", "_") for t in argv if t.startswith("--")}
     given = {n for n in typed if n in names} | {n[3:] for n in typed if n.startswith("no_") and n[3:] in names}
@@ -1007,10 +992,7 @@ def maniskill_errors(env_id: str):  # shared
 
 # own version: ManiSkill with a camera, observations as Obs
 class VecEnv:
-    """ManiSkill vector env of one camera, actions in [-1, 1], Obs on `device` (the frames never visit the host);
-    step() returns what the state scripts' VecEnv does. Made as make_vec_env(args, family, device, num_envs, render)."""
-
-    note = ""  # a start line about these envs, if any
+    """ManiSkill with one camera, actions in [-1, 1], Obs on `device` (frames never visit the host); as the state VecEnv."""
 
     def __init__(self, args: Args, family: str, device: torch.device, num_envs: int, render: bool = False):
         from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper

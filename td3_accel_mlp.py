@@ -92,8 +92,7 @@ class Args:
     # stage 2: online fine-tuning
     stage2_buffer_size: int = 100_000  # stage-2 replay buffer (ManiSkill: 10_000)
     stage2_batch_size: int = 256  # stage-2 minibatch
-    stage2_actor_lr: float = 3e-5
-    """Adam learning rate of the pretrained transformer in stage 2 (fresh optimizer; from scratch: learning_rate)"""
+    stage2_actor_lr: float = 3e-5  # Adam learning rate of the pretrained transformer in stage 2 (scratch: learning_rate)
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
     were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2; docs/results.md)"""
@@ -142,8 +141,6 @@ LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
 class VecEnv:  # shared
     """Vector env with actions in [-1, 1] and tensors on `device`; step() returns (next_obs, final_obs, reward, terminated,
     done, finished): next_obs resets where an episode ended, final_obs is the true o_{t+1}, finished (env, stats)."""
-
-    note = ""  # a start line about these envs, if any
 
     def __init__(self, env_id: str, family: str, num_envs: int, control_mode: str, device: torch.device, render=False):
         self.family, self.num_envs, self.device = family, num_envs, device
@@ -243,8 +240,7 @@ class QNetwork(nn.Module):  # shared
 
 
 def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1] of a pre-norm encoder, [B, C, d] -> [B, d]: the last token sees every key, so the top
-    layer computes attention and feed-forward for that one query (0.55-0.66 of the time, benchmarks/last_token_cost.py)."""
+    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py)."""
     *lower, top = encoder.layers
     for layer in lower:
         x = layer(x, src_mask=causal_mask, is_causal=True)
@@ -343,8 +339,7 @@ class ContextWindow:  # shared
 
 
 class Rollout:  # shared
-    """The training envs at step t: o_t, w_t, each env's episode id and step. Env j's k-th episode after a start at id b
-    has id b + j + kN: unique over the run, resumes included, so no window joins an old and a new episode."""
+    """The training envs at step t: o_t, w_t, episode ids (b + j + kN: unique across resumes) and steps in episode."""
 
     def __init__(self, envs: VecEnv, context_len: int, seed: int, first_episode_id: int):
         self.obs = envs.reset(seed=seed)
@@ -502,8 +497,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
 @torch.no_grad()
 def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
-    """Deterministic actions on windows padded and reset as in training; each eval env runs a share of the episodes fixed
-    in advance, so short episodes are not favoured; returns their stats. `video`: the first env's first episode."""
+    """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
     window = ContextWindow(envs.reset(seed=seed), context_len)
     quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
     counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
@@ -730,8 +724,8 @@ def train(argv: list[str]) -> None:  # shared
     torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = args.torch_deterministic, not args.torch_deterministic
     envs = make_vec_env(args, family, device, args.num_envs)
     eval_envs = make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)
-    if envs.note:
-        print(envs.note, flush=True)
+    if note := getattr(envs, "note", None):  # a start line that an env maker may set (the LSTM script's mask)
+        print(note, flush=True)
     learner = Learner(args, envs.obs_dim, envs.act_dim, device)
     trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, device)
     if checkpoint:  # restore the learner, the RNG stream and the replay buffer of the stage that continues
@@ -849,9 +843,8 @@ def main(argv: Optional[list[str]] = None) -> None:  # shared
         sys.exit(2)
 
 
-# With --checkpoint every field comes from the checkpoint unless given; LOCKED_FIELDS define the envs or the networks,
-# so a conflicting flag is refused; COMMAND_FIELDS belong to this command and machine, never to the checkpoint. Both
-# lists, and POSITIVE_FIELDS, name the fields of every script (a script checks those it has).
+# With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
+# is refused, COMMAND_FIELDS are this command's alone. These lists name the fields of every script.
 LOCKED_FIELDS = """env_id num_envs control_mode pomdp_keep obs_indices camera_size hidden_dim lstm_layers lstm_dropout
     cnn_features context_len d_model n_layers n_heads d_ff dropout""".split()
 COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video", "video_frequency")
@@ -863,8 +856,7 @@ CHECKPOINT_FORMAT = "accelerator-checkpoint-v3"  # v2: every checkpoint holds it
 
 
 def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared
-    """tyro's parser, its boxed error message folded into one UsageError line; and the names of the Args fields the
-    user typed (so defaults never override a checkpoint)."""
+    """tyro's parser, its boxed error folded into one UsageError line; and the typed fields (which override a checkpoint)."""
     captured, names = io.StringIO(), {f.name for f in fields(Args)}
     typed = {t[2:].split("=", 1)[0].replace("-", "_") for t in argv if t.startswith("--")}
     given = {n for n in typed if n in names} | {n[3:] for n in typed if n.startswith("no_") and n[3:] in names}

@@ -622,9 +622,9 @@ def test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch(
 
 def test_start_line_reports_about_one_frame_plus_the_state_per_transition(maniskill_ok, rgb_run):
     out = rgb_run["out"]
-    match = re.search(r"replay buffer: ([\d.]+) MiB, (\d+) slots of (\d+) bytes", out)
+    match = re.search(r"replay buffer: (\d+) slots of (\d+) bytes", out)
     assert match, out
-    per_slot, capacity = int(match.group(3)), int(match.group(2))
+    capacity, per_slot = int(match.group(1)), int(match.group(2))
     frame, state = 32 * 32 * 3, 4 * 28  # PullCube-v1: 28 state entries
     assert capacity == 1000 and frame + state < per_slot < frame + state + 64
 

@@ -1478,8 +1478,8 @@ MUTATIONS = [
     Mutation(
         "M160",
         "RGB stage 2 never soft-updates the critic targets",
-        old='    transformer.eval()\n    soft_update(learner, ("qf1", "qf2"), args.tau)\n',
-        new="    transformer.eval()\n",
+        old='                transformer.eval()\n                soft_update(learner, ("qf1", "qf2"), args.tau)\n',
+        new="                transformer.eval()\n",
         tests=(RGB + "test_every_critic_target_moves_by_tau_per_update_in_the_rgb_run",),
         scripts=RGB_ONLY,
     ),
