@@ -3,7 +3,6 @@ sac_accel_state.py with a camera frame beside the robot's state (`diff` them; do
 Machinery follows the divider `# === Beyond the algorithm ===`.
 
     python sac_accel_rgb.py --env-id PullCube-v1
-    python sac_accel_rgb.py --env-id PushCube-v1 --camera-size 128
     python sac_accel_rgb.py --stage1-steps 0            # the transformer from scratch
 """
 
@@ -34,7 +33,8 @@ SCRIPT_NAME = "sac_accel_rgb"
 
 @dataclass
 class Args:
-    """SAC Accelerator on camera frames; values of ManiSkill on a CPU (FAMILY_DEFAULTS: on a GPU). Resume: --checkpoint."""
+    """SAC Accelerator on camera frames. Examples: `--env-id PullCube-v1`. The values are ManiSkill's on a CPU; where the
+    default depends on the env family and the device, FAMILY_DEFAULTS says what a GPU changes."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run

@@ -968,9 +968,8 @@ def plan_line(args: Args) -> str:  # shared
     return f"stage 1: {stage1}; stage 2: {stage2 if args.stage2_steps else 'none (the accelerator alone)'}"
 
 
-def show_mujoco_warnings_once() -> None:  # shared
-    """MuJoCo prints each model warning for every env it builds, to stdout and MUJOCO_LOG.TXT: once per vector env."""
-    seen = set()
+def show_mujoco_warnings_once(seen: set[str] = set()) -> None:  # shared
+    """MuJoCo prints each model warning for every env it builds, to stdout and MUJOCO_LOG.TXT: once (`seen`: the process's)."""
     with contextlib.suppress(ImportError):
         import mujoco
 
