@@ -313,8 +313,7 @@ class Learner:
         self.transformer = TransformerActor(obs_dim, 2 * act_dim, *config).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:
-            target.load_state_dict(online.state_dict())
-            target.requires_grad_(False)
+            target.requires_grad_(False).load_state_dict(online.state_dict())
         self.transformer.eval()  # dropout only inside updates: it acts (and samples the next actions) in eval mode
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
         self.q_optimizer = adam([*self.qf1.parameters(), *self.qf2.parameters()], args.q_learning_rate)
