@@ -598,6 +598,7 @@ class RunState:  # shared
     transformer_evals: list[float] = field(default_factory=list)  # the switch rules' history, since BC began
     updates_owed: float = 0.0  # fractional gradient steps carried over (utd * num_envs need not be whole)
     next_episode_id: int = 0  # episode ids stay unique across a resume
+    cpu_seconds: float = 0.0  # the process CPU time of the run so far, at the last save
 
 
 def updates_due(run: RunState, updates_per_env_step: float):  # shared
@@ -672,14 +673,14 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
 def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared
     """The transformer takes over the critics (targets, Adam state); returns a new buffer with the newest stage-1 data."""
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
-    learner.hand_over(stage2_actor_lr(args, from_scratch=run.global_step == 0))
+    learner.hand_over(lr := stage2_actor_lr(args, from_scratch=run.global_step == 0))
     rb = stage2_buffer()
     carried = rb.copy_newest(stage1_rb, args.carry) if stage1_rb is not None else 0
     print(f"== stage 2 at step {run.global_step}: {reason}")
     if carried:
         print(f"  stage-2 buffer starts with the newest {carried} stage-1 transitions (--stage2-carry-transitions)")
     log.writer.add_text("charts/switch_reason", reason, run.global_step)
-    log.scalars({"switch_step": run.global_step}, run.global_step, "charts/")
+    log.scalars({"switch_step": run.global_step, "stage2_actor_lr": lr}, run.global_step, "charts/")  # the lr in use
     return rb
 
 
@@ -759,9 +760,10 @@ def train(argv: list[str]) -> None:  # shared
     else:  # Alg. 1, line 3: the stage-1 replay buffer (none where no stage-1 loop runs)
         rb = None if run.stage1_done else stage1_buffer()
     rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
-    log = Logger(run_dir, args, run.global_step)
+    log = Logger(run_dir, args, run)
 
     def save(name: str) -> str:
+        run.cpu_seconds = log.cpu_seconds()
         return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout)
 
     with stopping_safely(save, run, run_dir, [log.writer, envs, eval_envs]):
@@ -814,13 +816,17 @@ class Logger:  # shared
 
     EVAL_TAGS = {"return": "_return", "success_once": "_success", "success_at_end": "_success_at_end"}  # eval/<policy><tag>
 
-    def __init__(self, run_dir: str, args: Args, step: int):
+    def __init__(self, run_dir: str, args: Args, run: RunState):
         from torch.utils.tensorboard import SummaryWriter
 
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
         table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
         self.writer.add_text("hyperparameters", table)
-        self.time, self.step, self.excluded, self.sps = time.time(), step, 0.0, float("nan")
+        self.time, self.step, self.excluded, self.sps = time.time(), run.global_step, 0.0, float("nan")
+        self.cpu_origin = time.process_time() - run.cpu_seconds  # charts/cpu_time adds up the CPU seconds of all pieces
+
+    def cpu_seconds(self) -> float:  # a time axis that a busy neighbour on a shared machine does not stretch
+        return time.process_time() - self.cpu_origin
 
     def scalars(self, values: dict, step: int, prefix: str = "") -> None:
         for name, value in values.items():
@@ -837,7 +843,7 @@ class Logger:  # shared
         now = time.time()
         self.sps = (step - self.step) / max(now - self.time - self.excluded, 1e-9)
         self.time, self.step, self.excluded = now, step, 0.0
-        self.scalars({"SPS": self.sps, "stage": stage}, step, "charts/")
+        self.scalars({"SPS": self.sps, "stage": stage, "cpu_time": self.cpu_seconds()}, step, "charts/")
         self.scalars({k: v.mean() / 2 if k == "qf_loss" else v.mean() for k, v in latest.items()}, step, "losses/")
 
     def evaluation(self, results: dict, run: RunState, seconds: float) -> None:
@@ -845,6 +851,7 @@ class Logger:  # shared
         for name, s in results.items():
             self.scalars({f"{name}{tag}": s[k] for k, tag in self.EVAL_TAGS.items() if k in s}, run.global_step, "eval/")
             parts.append(f"{name} {s['return']:9.2f}" + (f" (success {s['success_once']:.2f})" if "success_once" in s else ""))
+        self.scalars({"cpu_time": self.cpu_seconds()}, run.global_step, "charts/")
         print(" | ".join(parts), flush=True)
         self.excluded += seconds
 

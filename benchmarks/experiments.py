@@ -79,6 +79,16 @@ def experiments() -> dict[str, list[Run]]:
             *[Run(td3, hc, f"buffer{k}k", s, ["--stage2-buffer-size", str(k * 1000)], after=stage1(s)) for k in (20, 10) for s in seeds(3)],
             *[Run(td3, hc, "scratch_buffer20k", s, ["--stage1-steps", "0", "--stage2-steps", "150000", "--stage2-buffer-size", "20000", *HALFCHEETAH_TD3]) for s in seeds(2)],
         ],
+        # 7. Which stage-2 rule to make the default (seed-paired from each seed's stage1.pt): today's default (the
+        # accelerated run's own stage 2: 100k buffer, carry 50k, lr 3e-5), the paper's (empty, lr 3e-4) and the 20k
+        # buffer with its 10k carry. HalfCheetah adds seeds 4 and 5 to experiments 1-3; Hopper-v4 is the second task.
+        # Listed seed by seed, so one core finishes a seed's arms before it starts the next seed's stage 1.
+        **{f"stage2_rule_{name}": [
+            run for s in seed_list for run in (
+                Run(td3, env, "accel", s, ["--stage1-steps", "100000", "--stage2-steps", "50000", *HALFCHEETAH_TD3]),
+                Run(td3, env, "paper_stage2", s, ["--stage2-actor-lr", "3e-4", "--stage2-carry-transitions", "0"], after=stage1(s)),
+                Run(td3, env, "buffer20k", s, ["--stage2-buffer-size", "20000"], after=stage1(s)),
+            )] for name, env, seed_list in (("halfcheetah_td3", hc, (4, 5)), ("hopper_td3", "Hopper-v4", seeds(3)))},
         # 4. RQ4, SAC on ManiSkill PullCube-v1 state, one physx_cpu env: the MLP SAC alone and the accelerated run. Stage 2
         # is 10k steps (the dense evaluations of the hand-over), what fitted one session beside the other runs; with
         # updates it ran at about 14 env steps per second on one core, so the paper's 100k would add some 2 h per seed.

@@ -53,7 +53,7 @@ CASES = {
         False,
     ),
 }
-TIMING_TAGS = ("charts/SPS",)
+TIMING_TAGS = ("charts/SPS", "charts/cpu_time")
 
 
 def scalars(run_dir: str) -> dict:
