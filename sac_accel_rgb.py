@@ -735,11 +735,15 @@ def train(argv: list[str]) -> None:  # shared
     else:  # Alg. 1, line 3: the stage-1 replay buffer (none where no stage-1 loop runs)
         rb = None if run.stage1_done else stage1_buffer()
     rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
+    if checkpoint:  # the episodes in flight go on where the env's state was saved (after the divider)
+        continue_episodes(checkpoint, envs, rollout, trajectories, reseed)
+        checkpoint = None  # restored: its buffer copy is freed
     log = Logger(run_dir, args, run)
 
     def save(name: str) -> str:
         run.cpu_seconds = log.cpu_seconds()
-        return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout)
+        episodes = episodes_in_flight(envs, rollout, trajectories)
+        return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, episodes)
 
     with stopping_safely(save, run, run_dir, [log.writer, envs, eval_envs]):
         at_switch = run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps)  # --stage1-steps 0, stage1.pt
@@ -753,8 +757,9 @@ def train(argv: list[str]) -> None:  # shared
             stage1_rb, rb = (rb if args.carry else None), None  # no carry: freed before stage 2's
             rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
             del stage1_rb  # stage 2 holds one buffer
-            if at_switch and run.global_step > 0:
-                run_evaluation(args, learner, eval_envs, run, log, stage1=False)  # the transformer at the switch
+            if at_switch and run.global_step > 0:  # the transformer at the switch, on stage 1's last evaluation episodes,
+                run.eval_count -= 1  # so no later evaluation's seed shifts
+                run_evaluation(args, learner, eval_envs, run, log, stage1=False)
         if run.stage == 2:
             run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save)
         else:
@@ -1076,7 +1081,7 @@ def load_checkpoint(path: str) -> dict:  # shared
     return state
 
 
-def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout):  # shared
+def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout, episodes=None):  # shared
     """Networks, optimizers, counters, RNG and the replay buffer, written atomically: a resume continues the run exactly."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
@@ -1086,7 +1091,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
     buffer = buffer_state(rb) if rb is not None else None
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
-                 rng=rng, buffer=buffer)  # fmt: skip
+                 rng=rng, buffer=buffer, episodes=episodes)  # fmt: skip
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(state, f"{path}.tmp")
     os.replace(f"{path}.tmp", path)  # atomic: a crash mid-write never leaves a truncated checkpoint behind
@@ -1139,6 +1144,18 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
         getattr(rb, k).copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
+
+
+# own version: ManiSkill's state is not saved, so a resume restarts the episodes in flight, as the start line says
+def episodes_in_flight(envs: VecEnv, rollout: Rollout, trajectories) -> None:
+    return None
+
+
+# own version: as episodes_in_flight
+def continue_episodes(checkpoint: dict, envs: VecEnv, rollout: Rollout, trajectories, reseed: bool) -> None:
+    print(
+        f"  episodes in flight restart (ManiSkill's state is not saved): fresh resets with seed {checkpoint['args']['seed']} + step"
+    )
 
 
 SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arrived

@@ -15,6 +15,7 @@ Read it top to bottom as td3_accel_mlp.py; machinery follows the divider `# === 
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import itertools
 import math
@@ -760,11 +761,15 @@ def train(argv: list[str]) -> None:  # shared
     else:  # Alg. 1, line 3: the stage-1 replay buffer (none where no stage-1 loop runs)
         rb = None if run.stage1_done else stage1_buffer()
     rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
+    if checkpoint:  # the episodes in flight go on where the env's state was saved (after the divider)
+        continue_episodes(checkpoint, envs, rollout, trajectories, reseed)
+        checkpoint = None  # restored: its buffer copy is freed
     log = Logger(run_dir, args, run)
 
     def save(name: str) -> str:
         run.cpu_seconds = log.cpu_seconds()
-        return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout)
+        episodes = episodes_in_flight(envs, rollout, trajectories)
+        return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, episodes)
 
     with stopping_safely(save, run, run_dir, [log.writer, envs, eval_envs]):
         at_switch = run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps)  # --stage1-steps 0, stage1.pt
@@ -778,8 +783,9 @@ def train(argv: list[str]) -> None:  # shared
             stage1_rb, rb = (rb if args.carry else None), None  # no carry: freed before stage 2's
             rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
             del stage1_rb  # stage 2 holds one buffer
-            if at_switch and run.global_step > 0:
-                run_evaluation(args, learner, eval_envs, run, log, stage1=False)  # the transformer at the switch
+            if at_switch and run.global_step > 0:  # the transformer at the switch, on stage 1's last evaluation episodes,
+                run.eval_count -= 1  # so no later evaluation's seed shifts
+                run_evaluation(args, learner, eval_envs, run, log, stage1=False)
         if run.stage == 2:
             run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save)
         else:
@@ -1063,7 +1069,7 @@ def load_checkpoint(path: str) -> dict:  # shared
     return state
 
 
-def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout):  # shared
+def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout, episodes=None):  # shared
     """Networks, optimizers, counters, RNG and the replay buffer, written atomically: a resume continues the run exactly."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
@@ -1073,7 +1079,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
     buffer = buffer_state(rb) if rb is not None else None
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
-                 rng=rng, buffer=buffer)  # fmt: skip
+                 rng=rng, buffer=buffer, episodes=episodes)  # fmt: skip
     os.makedirs(os.path.dirname(path), exist_ok=True)
     torch.save(state, f"{path}.tmp")
     os.replace(f"{path}.tmp", path)  # atomic: a crash mid-write never leaves a truncated checkpoint behind
@@ -1126,6 +1132,73 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
         getattr(rb, k).copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
+
+
+STATELESS_WRAPPERS = (
+    gym.Wrapper,
+    gym.wrappers.OrderEnforcing,
+    gym.wrappers.PassiveEnvChecker,
+    gym.wrappers.TransformObservation,
+)
+
+
+def simulator(env: gym.Env):  # shared
+    """(the unwrapped env, its TimeLimit wrappers, MuJoCo or None) where the whole state of the env can be read back:
+    gymnasium's own MuJoCo envs (mj_getState's integration state) and classic-control envs (their numpy `state`,
+    Pendulum), behind wrappers with no state but TimeLimit's step count; else None (custom and ManiSkill envs)."""
+    limits = []
+    while isinstance(env, gym.Wrapper):
+        if not isinstance(env, gym.wrappers.TimeLimit) and type(env) not in STATELESS_WRAPPERS:
+            return None
+        limits, env = limits + [env] * isinstance(env, gym.wrappers.TimeLimit), env.env
+    mj = sys.modules.get("mujoco")
+    mujoco_env = mj is not None and isinstance(getattr(env, "data", None), mj.MjData)
+    if not type(env).__module__.startswith("gymnasium.envs.") or not (
+        mujoco_env or isinstance(getattr(env, "state", None), np.ndarray)
+    ):
+        return None
+    return env, limits, mj if mujoco_env else None
+
+
+def episodes_in_flight(envs: VecEnv, rollout: Rollout, trajectories) -> Optional[dict]:  # shared
+    """What continues the training episodes exactly: each env's simulator state, RNG and time-limit counts, the
+    episode returns, o_t and w_t, and T's windows since the last BC round; None where an env's state is unreadable."""
+    parts = [simulator(env) for env in envs.envs.envs] if envs.family == "gymnasium" else [None]
+    if None in parts:
+        return None
+    sims = []
+    for env, limits, mj in parts:
+        if mj is not None:
+            mj.mj_getState(env.model, env.data, sim := np.empty(mj.mj_stateSize(env.model, mj.mjtState.mjSTATE_INTEGRATION)),
+                           mj.mjtState.mjSTATE_INTEGRATION)  # fmt: skip
+        sims.append(dict(sim=torch.as_tensor(sim if mj is not None else np.array(env.state)), rng=env.np_random.bit_generator.state,
+                         elapsed=[limit._elapsed_steps for limit in limits]))  # fmt: skip
+    return dict(envs=sims, returns=torch.as_tensor(envs.returns), lengths=torch.as_tensor(envs.lengths), obs=rollout.obs,
+                windows=rollout.window.windows, episode_ids=rollout.episode_ids, episode_steps=rollout.episode_steps,
+                bc_windows=trajectories.windows[: trajectories.size], bc_labels=trajectories.labels[: trajectories.size])  # fmt: skip
+
+
+def continue_episodes(checkpoint: dict, envs: VecEnv, rollout: Rollout, trajectories, reseed: bool) -> None:  # shared
+    """Put the saved episodes back in flight (the envs were reset only to be overwritten); where the checkpoint has none
+    or --seed starts a new stream, the episodes restart from fresh resets, as the start line says."""
+    saved = checkpoint.get("episodes")
+    if saved is None or reseed:
+        why = "--seed starts a new stream" if reseed else "this env's state cannot be saved"
+        return print(f"  episodes in flight restart ({why}): fresh resets with seed {checkpoint['args']['seed']} + step")
+    for (env, limits, mj), state in zip((simulator(env) for env in envs.envs.envs), saved["envs"]):
+        if mj is not None:
+            mj.mj_setState(env.model, env.data, state["sim"].numpy(), mj.mjtState.mjSTATE_INTEGRATION)
+        else:
+            env.state = state["sim"].numpy().copy()
+        env.np_random.bit_generator.state = state["rng"]
+        for limit, elapsed in zip(limits, state["elapsed"]):
+            limit._elapsed_steps = elapsed
+    envs.returns, envs.lengths = saved["returns"].numpy().copy(), saved["lengths"].numpy().copy()
+    to = functools.partial(torch.Tensor.to, device=rollout.obs.device)
+    rollout.obs, rollout.window.windows = to(saved["obs"]), to(saved["windows"])
+    rollout.episode_ids, rollout.episode_steps = to(saved["episode_ids"]), to(saved["episode_steps"])
+    trajectories.size = n = len(saved["bc_labels"])
+    trajectories.windows[:n], trajectories.labels[:n] = saved["bc_windows"], saved["bc_labels"]
 
 
 SIGNALLED: list[str] = []  # the signal that asked the run to stop, once one arrived

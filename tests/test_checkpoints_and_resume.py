@@ -358,3 +358,56 @@ def test_a_stage2_resume_keeps_the_carried_transitions(script, gym_spec, tmp_pat
         assert code == 0
         resumed = entry.calls[-1]
         assert resumed["rb_size"] == size and torch.equal(resumed["rb_obs"], saved["buffer"]["obs"][:size])
+
+
+def stopping_at(script, monkeypatch, step):
+    """SIGTERM the in-process run at the safe point where its env step count reaches `step` (mid-episode)."""
+    original, calls = script.safe_point, []
+
+    def signalling_safe_point():
+        calls.append(None)
+        if len(calls) == step + 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+        original()
+
+    monkeypatch.setattr(script, "safe_point", signalling_safe_point)
+
+
+def eval_scalars(run_dirs):
+    """{(tag, step): value} of every eval/ scalar over the pieces of one run."""
+    return {(tag, s): v for d in run_dirs for tag, events in scalars(d).items() if tag.startswith("eval/") for s, v in events}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", ["gym_env", "mujoco_env"])
+def test_a_run_stopped_twice_mid_episode_and_resumed_is_the_same_run_bit_for_bit(script, gym_spec, family, tmp_path, monkeypatch):
+    if family == "mujoco_env" and script.SCRIPT_NAME != "td3_accel_mlp":
+        pytest.skip("the MuJoCo state path is shared code: one script runs it")
+    # Pendulum's episodes are 200 steps, HalfCheetah's 1000: both stops fall inside an episode, the first one between
+    # two BC rounds (T holds 50 windows), the second in stage 2.
+    argv = ["--env-id", gym_spec[family], "--stage1-steps", "400", "--stage2-steps", "300", *gym_spec["tiny"],
+            "--eval-frequency", "150", "--checkpoint-frequency", "100000"]  # fmt: skip
+    (tmp_path / "alone").mkdir()
+    code, alone = run_script(script, argv, tmp_path / "alone", monkeypatch)
+    assert code == 0
+    pieces, command, started = [], argv, 0
+    for stop in (250, 550, None):
+        with monkeypatch.context() as m:
+            if stop is not None:
+                stopping_at(script, m, stop - started)
+            (tmp_path / str(stop)).mkdir()
+            code, run_dir = run_script(script, command, tmp_path / str(stop), m)
+        pieces.append(run_dir)
+        if stop is None:
+            break
+        assert code == 143
+        saved = load_checkpoint_file(run_dir, "latest")
+        assert saved["run"]["global_step"] == stop and saved["episodes"] is not None
+        command, started = ["--checkpoint", os.path.join(run_dir, "checkpoints", "latest.pt")], stop
+    assert code == 0
+    a, b = load_checkpoint_file(alone, "final"), load_checkpoint_file(pieces[-1], "final")
+    assert_state_equal(b["learner"], a["learner"], "learner")
+    assert_state_equal(b["rng"], a["rng"], "rng")
+    assert_state_equal(b["buffer"], a["buffer"], "buffer")
+    assert {**b["run"], "cpu_seconds": 0} == {**a["run"], "cpu_seconds": 0}
+    assert eval_scalars(pieces) == eval_scalars([alone]) and len(eval_scalars([alone])) >= 8
