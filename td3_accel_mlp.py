@@ -19,14 +19,18 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import glob
 import io
 import itertools
 import math
 import os
+import shlex
+import shutil
 import signal
 import sys
 import time
 import warnings
+import zipfile
 from dataclasses import asdict, dataclass, field, fields
 from typing import Callable, Literal, Optional
 
@@ -844,6 +848,10 @@ class NonFiniteLoss(Exception):  # shared
     """A loss became NaN or inf: the run stops without saving."""
 
 
+class CheckpointError(Exception):  # shared
+    """A checkpoint could not be written (a full disk): one line with what it needs and where to resume from."""
+
+
 class Interrupted(Exception):  # shared
     """SIGINT or SIGTERM arrived: at the next safe point the run saves a checkpoint and says how to resume."""
 
@@ -865,7 +873,7 @@ POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_e
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
     stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate switch_patience
     bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features""".split()
-CHECKPOINT_FORMAT = "accelerator-checkpoint-v3"  # v2: every checkpoint holds its buffer; v3: RGB rows of final frames
+CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v3: RGB rows of final frames; v4: filled slots only, episodes in flight
 
 
 def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared
@@ -1032,10 +1040,14 @@ def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # s
 def load_checkpoint(path: str) -> dict:  # shared
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint not found: {path}")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+    try:  # every entry against its CRC-32 first: torch.load reads a damaged tensor without a word
+        with zipfile.ZipFile(path) as archive:
+            damaged = archive.testzip()
+        state = None if damaged else torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise UsageError(f"cannot read checkpoint {path}: {str(e).splitlines()[0]}")
+        raise UsageError(f"cannot read checkpoint {path}: {(str(e).splitlines() or [type(e).__name__])[0]}")
+    if damaged:
+        raise UsageError(f"checkpoint {path} is damaged: its entry {damaged} fails its CRC-32 check")
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise UsageError(f"{path} is not a checkpoint of these scripts in their format {CHECKPOINT_FORMAT}")
     if state.get("script") != SCRIPT_NAME:
@@ -1054,12 +1066,39 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     buffer = buffer_state(rb) if rb is not None else None
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
                  rng=rng, buffer=buffer, episodes=episodes)  # fmt: skip
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    torch.save(state, f"{path}.tmp")
-    os.replace(f"{path}.tmp", path)  # atomic: a crash mid-write never leaves a truncated checkpoint behind
-    mib = sum(t.nbytes for t in (buffer or {}).values() if torch.is_tensor(t)) / 2**20
-    print(f"  checkpoint: {path} (with the replay buffer, {mib:.1f} MiB)")
+    folder, tmp = os.path.dirname(path), f"{path}.tmp"
+    os.makedirs(folder, exist_ok=True)
+    try:  # atomic and durable: a crash or power loss never leaves a truncated or empty checkpoint under its name
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        if os.path.basename(path) == "final.pt":  # it holds all that latest.pt held, later: one full buffer on disk
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(os.path.join(folder, "latest.pt"))
+    except (OSError, RuntimeError) as e:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        kept = max(glob.glob(os.path.join(folder, "*.pt")), key=os.path.getmtime, default=None)
+        raise CheckpointError(f"cannot write {path} ({(str(e).splitlines() or [type(e).__name__])[0]}): it needs about "
+                              f"{nbytes(state) / 2**20:.1f} MiB, {shutil.disk_usage(folder).free / 2**20:.1f} MiB are free on "
+                              f"its disk; " + (f"{kept} is intact, resume with: {resume_command(kept)}" if kept
+                              else "no earlier checkpoint of this run exists"))  # fmt: skip
+    print(f"  checkpoint: {path} (with the replay buffer, {nbytes(buffer) / 2**20:.1f} MiB)")
     return path
+
+
+def nbytes(x) -> int:  # shared
+    """Bytes of the tensors in a nested checkpoint entry."""
+    if isinstance(x, dict | list | tuple):
+        return sum(nbytes(v) for v in (x.values() if isinstance(x, dict) else x))
+    return x.nbytes if torch.is_tensor(x) else 0
+
+
+def resume_command(path: str) -> str:  # shared
+    """The command that resumes from `path`, runnable where it is printed (the script by the path it was started with)."""
+    return f"python {shlex.quote(os.path.relpath(__file__))} --checkpoint {shlex.quote(path)}"
 
 
 def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed):  # shared
@@ -1076,10 +1115,10 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
     saved = checkpoint["buffer"]
     if run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps):  # straight to the hand-over
         # Only read by the carry: the stage-1 buffer at its saved size, whatever --buffer-size says now.
-        return load_buffer(stage1_buffer(len(saved["actions"])), saved) if args.carry else None
+        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None
     rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
-    if len(saved["actions"]) != rb.capacity:
-        raise UsageError(f"{args.checkpoint} holds a replay buffer of {len(saved['actions'])} slots, this run's has "
+    if saved["capacity"] != rb.capacity:
+        raise UsageError(f"{args.checkpoint} holds a replay buffer of {saved['capacity']} slots, this run's has "
                          f"{rb.capacity}: a resume keeps the buffer size of its stage")  # fmt: skip
     return load_buffer(rb, saved)
 
@@ -1098,12 +1137,14 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # s
 
 
 def buffer_state(rb: ReplayBuffer) -> dict:  # shared
-    return {**{k: getattr(rb, k) for k in rb.KEYS}, "pos": rb.pos, "size": rb.size}
+    """The filled slots only (the first `size` until the ring wraps), copied out: torch.save writes a view's whole storage."""
+    filled = {k: v[: rb.size].clone() if rb.size < len(v := getattr(rb, k)) else v for k in rb.KEYS}
+    return {**filled, "pos": rb.pos, "size": rb.size, "capacity": rb.capacity}
 
 
 def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
     for k in rb.KEYS:
-        getattr(rb, k).copy_(state[k])
+        getattr(rb, k)[: state["size"]].copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
 
@@ -1149,7 +1190,7 @@ def episodes_in_flight(envs: VecEnv, rollout: Rollout, trajectories) -> Optional
                          elapsed=[limit._elapsed_steps for limit in limits]))  # fmt: skip
     return dict(envs=sims, returns=torch.as_tensor(envs.returns), lengths=torch.as_tensor(envs.lengths), obs=rollout.obs,
                 windows=rollout.window.windows, episode_ids=rollout.episode_ids, episode_steps=rollout.episode_steps,
-                bc_windows=trajectories.windows[: trajectories.size], bc_labels=trajectories.labels[: trajectories.size])  # fmt: skip
+                bc_windows=trajectories.windows[: trajectories.size].clone(), bc_labels=trajectories.labels[: trajectories.size].clone())  # fmt: skip
 
 
 def continue_episodes(checkpoint: dict, envs: VecEnv, rollout: Rollout, trajectories, reseed: bool) -> None:  # shared
@@ -1207,11 +1248,13 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
             yield
         except Interrupted as e:
             path = save("latest")
-            stop(f"{e} at step {run.global_step}; resume with: python {SCRIPT_NAME}.py --checkpoint {path}", 130 if str(e) == "SIGINT" else 143)  # fmt: skip
+            stop(f"{e} at step {run.global_step}; resume with: {resume_command(path)}", 130 if str(e) == "SIGINT" else 143)
     except KeyboardInterrupt:
         stop(f"stopped at step {run.global_step} without saving {kept}", 130)
     except NonFiniteLoss as e:
         stop(f"error: non-finite {e} by step {run.global_step}; stopping without saving the poisoned state {kept}", 1)
+    except CheckpointError as e:
+        stop(f"error: {e}", 1)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -11,8 +11,10 @@ import types
 import pytest
 import torch
 
-# Tiny networks gain nothing from a second thread, and lose much when the other core is busy.
+# Tiny networks gain nothing from a second thread, and lose much when the other core is busy (the scripts that tests
+# start as subprocesses too: with two threads beside a busy core a tiny run took 18 times as long).
 torch.set_num_threads(1)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if REPO not in sys.path:

@@ -1,6 +1,7 @@
 """Helpers of the test modules: tiny settings, filled buffers, window checks, scripted envs, tiny runs."""
 
 import os
+import signal
 import types
 
 import torch
@@ -91,13 +92,28 @@ def params_differ(a, b):
 
 
 def stage1_with_buffers(script, spec, tmp_path, monkeypatch):
-    """An accelerator-only run that leaves latest.pt (with its buffer) at step 200, mid stage 1."""
+    """An accelerator-only run of 400 steps stopped by SIGTERM at step 200: its latest.pt (with the buffer), mid stage 1."""
     argv = ["--env-id", "tests.envs:ShortPendulum-v0", "--stage1-steps", "400", "--stage2-steps", "0",
-            "--checkpoint-frequency", "200", "--buffer-size", "1000", *spec["tiny"]]  # fmt: skip
+            "--buffer-size", "1000", *spec["tiny"]]  # fmt: skip
     (tmp_path / "first").mkdir()
-    code, run_dir = run_script(script, argv, tmp_path / "first", monkeypatch)
-    assert code == 0
+    with monkeypatch.context() as m:
+        stopping_at(script, m, 200)
+        code, run_dir = run_script(script, argv, tmp_path / "first", m)
+    assert code == 143
     return os.path.join(run_dir, "checkpoints", "latest.pt")
+
+
+def stopping_at(script, monkeypatch, step):
+    """SIGTERM the in-process run at the safe point where its env step count reaches `step` (mid-episode)."""
+    original, calls = script.safe_point, []
+
+    def signalling_safe_point():
+        calls.append(None)
+        if len(calls) == step + 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+        original()
+
+    monkeypatch.setattr(script, "safe_point", signalling_safe_point)
 
 
 def read_lines(stream, lines):

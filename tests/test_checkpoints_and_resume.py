@@ -4,6 +4,8 @@ continues the same experiment (flags given at the resume win), and SIGINT/SIGTER
 
 import os
 import queue
+import shutil
+import shlex
 import signal
 import subprocess
 import sys
@@ -26,7 +28,7 @@ from tests.conftest import (
     scalars,
     steps_of,
 )
-from tests.helpers import checkpoint_parts, fill_buffer, read_lines, stage1_with_buffers, tiny_args
+from tests.helpers import checkpoint_parts, fill_buffer, read_lines, stage1_with_buffers, stopping_at, tiny_args
 
 
 def test_write_checkpoint_is_atomic_loads_weights_only_and_refuses_a_non_finite_state(script, tmp_path):
@@ -187,10 +189,11 @@ def test_resume_flags_win_and_a_resized_buffer_is_refused(script, spec, tmp_path
 
 @pytest.mark.slow
 def test_stage2_resume_takes_a_new_actor_lr(script, spec, tmp_path, monkeypatch):
-    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "400",
-            "--checkpoint-frequency", "400", *spec["tiny"]]  # fmt: skip
-    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
-    assert code == 0
+    argv = ["--env-id", spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "400", *spec["tiny"]]
+    with monkeypatch.context() as m:
+        stopping_at(script, m, 400)
+        code, run_dir = run_script(script, argv, tmp_path, m)
+    assert code == 143
     ck = os.path.join(run_dir, "checkpoints", "latest.pt")
     assert torch.load(ck, weights_only=True)["run"]["stage"] == 2
     entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
@@ -203,7 +206,8 @@ def test_stage2_resume_takes_a_new_actor_lr(script, spec, tmp_path, monkeypatch)
 
 @pytest.mark.slow
 def test_sigterm_saves_and_the_printed_command_continues_the_same_run(script, spec, tmp_path):
-    cmd = [sys.executable, os.path.join(REPO, f"{script.SCRIPT_NAME}.py"), "--env-id", spec["gym_env"],
+    # Started by a relative path from another folder: the printed command must name the script as it was started.
+    cmd = [sys.executable, os.path.relpath(os.path.join(REPO, f"{script.SCRIPT_NAME}.py"), tmp_path), "--env-id", spec["gym_env"],
            "--stage1-steps", "1200", "--stage2-steps", "0", *spec["tiny"], "--eval-frequency", "200"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})  # fmt: skip
@@ -222,15 +226,14 @@ def test_sigterm_saves_and_the_printed_command_continues_the_same_run(script, sp
     finally:
         proc.kill()
     assert proc.returncode == 143, err
-    resume = f"resume with: python {script.SCRIPT_NAME}.py --checkpoint "
-    assert resume in err
-    path = err.split("--checkpoint ")[1].split()[0]
+    printed = shlex.split(err.split("resume with: ")[1].splitlines()[0])
+    assert printed[:2] == ["python", cmd[1]] and printed[2] == "--checkpoint", printed
+    path = printed[3]
     saved = torch.load(os.path.join(tmp_path, path), weights_only=True)
     step = saved["run"]["global_step"]
     assert 400 <= step < 1200 and saved["run"]["stage"] == 1
     # Exactly the printed command: the accelerator-only run of 1200 steps goes on, nothing else.
-    result = subprocess.run([sys.executable, os.path.join(REPO, f"{script.SCRIPT_NAME}.py"), "--checkpoint", path],
-                            cwd=tmp_path, capture_output=True, text=True, timeout=300)  # fmt: skip
+    result = subprocess.run([sys.executable, *printed[1:]], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert f"resumed from {path} at step {step}" in result.stdout
     assert "== stage 2" not in result.stdout and "done: 1200 steps" in result.stdout
@@ -346,10 +349,12 @@ def test_a_stage2_resume_keeps_the_carried_transitions(script, gym_spec, tmp_pat
     entry = Capture(monkeypatch, script, "run_stage2", learner_snapshot)
     for carry, size in (("100", 300), ("0", 200)):  # carried + 200 stage-2 transitions
         argv = ["--env-id", gym_spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "400",
-                "--checkpoint-frequency", "400", "--stage2-carry-transitions", carry, *gym_spec["tiny"]]  # fmt: skip
+                "--stage2-carry-transitions", carry, *gym_spec["tiny"]]  # fmt: skip
         (tmp_path / carry).mkdir()
-        code, run_dir = run_script(script, argv, tmp_path / carry, monkeypatch)
-        assert code == 0
+        with monkeypatch.context() as m:
+            stopping_at(script, m, 400)
+            code, run_dir = run_script(script, argv, tmp_path / carry, m)
+        assert code == 143
         ck = os.path.join(run_dir, "checkpoints", "latest.pt")
         saved = torch.load(ck, weights_only=True)
         assert saved["run"]["stage"] == 2 and saved["buffer"]["size"] == size
@@ -360,19 +365,6 @@ def test_a_stage2_resume_keeps_the_carried_transitions(script, gym_spec, tmp_pat
         assert resumed["rb_size"] == size and torch.equal(resumed["rb_obs"], saved["buffer"]["obs"][:size])
 
 
-def stopping_at(script, monkeypatch, step):
-    """SIGTERM the in-process run at the safe point where its env step count reaches `step` (mid-episode)."""
-    original, calls = script.safe_point, []
-
-    def signalling_safe_point():
-        calls.append(None)
-        if len(calls) == step + 1:
-            os.kill(os.getpid(), signal.SIGTERM)
-        original()
-
-    monkeypatch.setattr(script, "safe_point", signalling_safe_point)
-
-
 def eval_scalars(run_dirs):
     """{(tag, step): value} of every eval/ scalar over the pieces of one run."""
     return {(tag, s): v for d in run_dirs for tag, events in scalars(d).items() if tag.startswith("eval/") for s, v in events}
@@ -380,7 +372,9 @@ def eval_scalars(run_dirs):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("family", ["gym_env", "mujoco_env"])
-def test_a_run_stopped_twice_mid_episode_and_resumed_is_the_same_run_bit_for_bit(script, gym_spec, family, tmp_path, monkeypatch):
+def test_a_run_stopped_twice_mid_episode_and_resumed_is_the_same_run_bit_for_bit(
+    script, gym_spec, family, tmp_path, monkeypatch
+):
     if family == "mujoco_env" and script.SCRIPT_NAME != "td3_accel_mlp":
         pytest.skip("the MuJoCo state path is shared code: one script runs it")
     # Pendulum's episodes are 200 steps, HalfCheetah's 1000: both stops fall inside an episode, the first one between
@@ -411,3 +405,92 @@ def test_a_run_stopped_twice_mid_episode_and_resumed_is_the_same_run_bit_for_bit
     assert_state_equal(b["buffer"], a["buffer"], "buffer")
     assert {**b["run"], "cpu_seconds": 0} == {**a["run"], "cpu_seconds": 0}
     assert eval_scalars(pieces) == eval_scalars([alone]) and len(eval_scalars([alone])) >= 8
+
+
+@pytest.mark.slow
+def test_a_damaged_empty_or_truncated_checkpoint_is_refused_in_one_line(script, gym_spec, tmp_path, monkeypatch, capsys):
+    import zipfile
+
+    argv = ["--env-id", gym_spec["gym_env"], "--stage1-steps", "200", "--stage2-steps", "0", *gym_spec["tiny"]]
+    code, run_dir = run_script(script, argv, tmp_path, monkeypatch)
+    assert code == 0
+    final = os.path.join(run_dir, "checkpoints", "final.pt")
+    data = open(final, "rb").read()
+    with zipfile.ZipFile(final) as archive:  # 16 bytes inside the largest stored tensor, the zip structure intact
+        entry = max(archive.infolist(), key=lambda i: i.file_size)
+    start = entry.header_offset + 30 + len(entry.filename.encode()) + len(entry.extra) + entry.file_size // 2
+    local_extra = int.from_bytes(data[entry.header_offset + 28 : entry.header_offset + 30], "little")
+    start += local_extra - len(entry.extra)  # the local header's extra field may differ from the central one's
+    damaged = data[:start] + bytes(b ^ 0xFF for b in data[start : start + 16]) + data[start + 16 :]
+    for name, content, says in [("damaged", damaged, f"its entry {entry.filename} fails its CRC-32 check"),
+                                ("empty", b"", "cannot read checkpoint"), ("truncated", data[: len(data) // 2], "cannot read")]:  # fmt: skip
+        path = tmp_path / f"{name}.pt"
+        path.write_bytes(content)
+        capsys.readouterr()
+        code, _ = run_script(script, ["--checkpoint", str(path)], tmp_path, monkeypatch)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and err[0].startswith("error: ") and says in err[0], (name, err)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("mounting a small tmpfs needs root")
+    yield disk
+    subprocess.run(["umount", str(disk)], check=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("when", ["final", "sigterm"])
+def test_a_full_disk_gives_one_line_leaves_no_tmp_and_keeps_the_earlier_checkpoint(
+    script, gym_spec, small_disk, when, monkeypatch, capsys
+):
+    original, writes = script.write_checkpoint, []
+
+    def filling_the_disk(path, *args):  # from the second checkpoint on, the disk has no space left
+        writes.append(path)
+        if len(writes) == 2:
+            with open(small_disk / "filler", "wb") as f:
+                os.posix_fallocate(f.fileno(), 0, shutil.disk_usage(small_disk).free)
+        return original(path, *args)
+
+    monkeypatch.setattr(script, "write_checkpoint", filling_the_disk)
+    argv = ["--env-id", gym_spec["gym_env"], "--stage1-steps", "400", "--stage2-steps", "0", "--checkpoint-frequency", "200",
+            *gym_spec["tiny"]]  # fmt: skip
+    with monkeypatch.context() as m:
+        if when == "sigterm":
+            stopping_at(script, m, 300)
+        code, run_dir = run_script(script, argv, small_disk, m)
+    err = capsys.readouterr().err.strip().splitlines()
+    if when == "sigterm":
+        assert err[0].startswith("SIGTERM: saving at the next safe point"), err
+        err = err[1:]
+    latest = os.path.join(run_dir, "checkpoints", "latest.pt")
+    assert len(writes) == 2, (code, writes, err)
+    assert code == 1 and len(err) == 1 and err[0].startswith(f"error: cannot write {writes[1]}"), err
+    assert "MiB are free on its disk" in err[0] and "is intact, resume with: python " in err[0]
+    assert err[0].endswith(f" --checkpoint {os.path.relpath(latest, small_disk)}")
+    assert sorted(os.listdir(os.path.dirname(latest))) == ["latest.pt"]  # no .tmp left, the earlier checkpoint kept
+    assert script.load_checkpoint(latest)["run"]["global_step"] == 200
+
+
+@pytest.mark.slow
+def test_a_resume_frees_the_loaded_checkpoint_once_restored(script, gym_spec, tmp_path, monkeypatch):
+    import gc
+    import weakref
+
+    ck = stage1_with_buffers(script, gym_spec, tmp_path, monkeypatch)
+    original, loaded = script.load_checkpoint, []
+
+    def loading(path):
+        state = original(path)
+        loaded.append(weakref.ref(state["buffer"]["actions"]))  # a copy held for the run would double the buffer's memory
+        return state
+
+    monkeypatch.setattr(script, "load_checkpoint", loading)
+    entry = Capture(monkeypatch, script, "run_stage1", lambda s: gc.collect() >= 0 and loaded[0]() is None)
+    (tmp_path / "resume").mkdir()
+    code, _ = run_script(script, ["--checkpoint", ck], tmp_path / "resume", monkeypatch)
+    assert code == 0 and entry.calls == [True]

@@ -254,7 +254,7 @@ def test_buffer_state_round_trips():
 def test_bytes_per_transition_is_one_frame_plus_the_state():
     rb = make_buffer(capacity=1000, num_envs=1)
     frame, state = H * H * 3, 4 * STATE_DIM
-    per_slot = sum(t.nbytes for t in rgb.buffer_state(rb).values() if torch.is_tensor(t)) / rb.capacity
+    per_slot = sum(getattr(rb, k).nbytes for k in rb.KEYS) / rb.capacity
     # o_t's frame and state and the small fields (action, reward, flags, ids: < 64 bytes); with ManiSkill's 50-step
     # episodes one slot in 51 holds a final frame.
     per_transition = per_slot * 51 / 50
