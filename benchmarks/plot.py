@@ -6,6 +6,7 @@ min-max band, and marks the stage switch with a vertical dashed line.
 
     python benchmarks/plot.py runs/*/ --out figures/curves.png
     python benchmarks/plot.py runs/*/ --out figures/wall.png --x wall   # the same curves against wall-clock time
+    python benchmarks/plot.py runs/*/ --out figures/cpu.png --x cpu     # against the run's own CPU time
 
 Configurations: a run directory is named `{env_id}__{exp_name}__{seed}__{unix_time}`, and a
 configuration is that name without the seed and the time. Runs that differ only in the seed are
@@ -35,6 +36,10 @@ different steps when a switch rule is on). A switch at step 0 (stage 1 skipped) 
 Wall clock (`--x wall`): time since a run's first logged scalar, from the events' wall_time; for a
 run in several pieces the pieces' durations are added up, so the time between a crash and its
 resume does not count. Minutes, or hours for runs longer than two hours.
+
+CPU time (`--x cpu`): the process's cumulative CPU seconds (`charts/cpu_time`, carried over a resume), interpolated
+at each evaluation's step: unlike wall time it does not stretch when a neighbour loads the machine. Older runs do
+not log it: for such a run a warning says so and its wall time is used (the axis label says so too).
 """
 
 import argparse
@@ -50,6 +55,7 @@ from matplotlib.figure import Figure
 
 POLICIES = ("accelerator", "transformer")
 SWITCH_TAG = "charts/switch_step"
+CPU_TAG = "charts/cpu_time"
 RUN_NAME = re.compile(r"^(?P<config>.+)__(?P<seed>-?\d+)__(?P<time>\d+)$")
 
 
@@ -161,13 +167,29 @@ def trained_points(scalars: dict, policy: str, tag: str) -> tuple[np.ndarray, np
     return steps[keep], elapsed[keep], values[keep]
 
 
-def switch_marks(seeds: dict[str, dict], column: int) -> list[float]:
+def cpu_seconds_at(scalars: dict, steps: np.ndarray) -> np.ndarray | None:
+    """The run's cumulative CPU seconds (charts/cpu_time) at `steps`, interpolated; None for a run that does not log it."""
+    if CPU_TAG not in scalars:
+        return None
+    at, _, seconds = scalars[CPU_TAG]
+    return np.interp(np.asarray(steps, dtype=float), at.astype(float), seconds)
+
+
+def x_values(scalars: dict, x: str, steps: np.ndarray, elapsed: np.ndarray) -> np.ndarray:
+    """The x of points logged at `steps`: env steps, wall seconds, or CPU seconds (wall seconds where there are none)."""
+    if x == "step":
+        return steps.astype(float)
+    cpu = cpu_seconds_at(scalars, steps) if x == "cpu" else None
+    return cpu if cpu is not None else elapsed.astype(float)
+
+
+def switch_marks(seeds: dict[str, dict], x: str = "step") -> list[float]:
     """x of each distinct stage switch of a configuration's seeds; a switch at step 0 (stage 1 skipped) hands nothing over."""
     marks = set()
     for scalars in seeds.values():
         if SWITCH_TAG in scalars:
-            steps, at = scalars[SWITCH_TAG][0], scalars[SWITCH_TAG][column]
-            marks.update(float(v) for v in at[steps > 0])
+            steps, elapsed, _ = scalars[SWITCH_TAG]
+            marks.update(float(v) for v in x_values(scalars, x, steps, elapsed)[steps > 0])
     return sorted(marks)
 
 
@@ -176,7 +198,7 @@ def make_figure(run_dirs: list[str], x: str = "step", metric: str = "auto") -> F
     if not run_dirs:
         raise PlotError("no run directories given (e.g. python benchmarks/plot.py runs/*/)")
     data = load(run_dirs)
-    column = 0 if x == "step" else 1  # merge_pieces gives (steps, elapsed seconds, values)
+    without_cpu = 0  # runs drawn on their wall time under --x cpu
 
     # Collect every curve first: the wall-clock unit depends on the longest run of all.
     panels = []  # (env, metric, [(configuration, {policy: [(x, y) of each seed]}, switch marks)])
@@ -185,17 +207,22 @@ def make_figure(run_dirs: list[str], x: str = "step", metric: str = "auto") -> F
         env_metric = choose_metric(configs, metric)
         entries = []
         for config, seeds in sorted(configs.items()):
+            if x == "cpu":
+                for seed in [seed for seed, s in seeds.items() if CPU_TAG not in s]:
+                    without_cpu += 1
+                    print(f"warning: {config} seed {seed} has no CPU-time scalar ({CPU_TAG}; an older run): its wall time "
+                          "is drawn", file=sys.stderr)  # fmt: skip
             policies = {}
             for policy in POLICIES:
                 tag = f"eval/{policy}_{env_metric}"
-                points = [trained_points(s, policy, tag) for s in seeds.values() if tag in s]
-                curves = [(p[column].astype(float), p[2]) for p in points if len(p[0])]
+                points = [(s, trained_points(s, policy, tag)) for s in seeds.values() if tag in s]
+                curves = [(x_values(s, x, p[0], p[1]), p[2]) for s, p in points if len(p[0])]
                 if curves:
                     policies[policy] = curves
                     longest = max([longest] + [cx.max() for cx, _ in curves])
             if policies:
                 name = config.split("__", 1)[-1]  # the env id is the title already
-                entries.append((name, policies, switch_marks(seeds, column)))
+                entries.append((name, policies, switch_marks(seeds, x)))
         if entries:
             panels.append((env, env_metric, entries))
     if not panels:
@@ -203,8 +230,13 @@ def make_figure(run_dirs: list[str], x: str = "step", metric: str = "auto") -> F
         raise PlotError(f"no {wanted} tags in the event files of {', '.join(run_dirs)}")
 
     scale, xlabel = 1.0, "environment steps"
-    if x == "wall":
-        scale, xlabel = (3600.0, "wall-clock time (hours)") if longest > 2 * 3600 else (60.0, "wall-clock time (minutes)")
+    if x != "step":
+        scale, unit = (3600.0, "hours") if longest > 2 * 3600 else (60.0, "minutes")
+        n_runs = sum(len(seeds) for configs in data.values() for seeds in configs.values())
+        if x == "wall" or without_cpu == n_runs:
+            xlabel = f"wall-clock time ({unit})" + ("; no CPU-time scalar in these runs" if x == "cpu" else "")
+        else:
+            xlabel = f"CPU time ({unit})" + ("; wall clock for runs without it" if without_cpu else "")
 
     # A bare Figure on an Agg canvas, not pyplot: no display needed, and no global figures to close.
     fig = Figure(figsize=(6.4 * len(panels), 5.6), layout="constrained")
@@ -245,7 +277,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dirs", nargs="*", help="run directories (runs/*/), or a folder of them (runs/)")
     parser.add_argument("--out", default="figures/curves.png", help="image to write; the extension picks the format")
-    parser.add_argument("--x", choices=["step", "wall"], default="step", help="x axis: env steps or wall-clock time")
+    parser.add_argument("--x", choices=["step", "wall", "cpu"], default="step",
+                        help="x axis: env steps, wall-clock time, or the run's CPU time (charts/cpu_time)")  # fmt: skip
     parser.add_argument(
         "--metric",
         choices=["auto", "return", "success"],

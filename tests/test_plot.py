@@ -9,7 +9,7 @@ from benchmarks import plot
 from tests.conftest import run_script, scalars
 
 BASE = 1_700_000_000.0  # wall_time of a run's first scalar; events below give seconds after it
-ACC, TR = "eval/accelerator_return", "eval/transformer_return"
+ACC, TR, CPU = "eval/accelerator_return", "eval/transformer_return", "charts/cpu_time"
 
 
 def write_run(root, name, events):
@@ -108,6 +108,31 @@ def test_wall_clock_adds_up_the_pieces_not_the_gap(pendulum):
     assert lines["td3_accel_mlp: transformer (n=2)"].get_ydata().tolist() == [-1400, -1150, -700, -450, -250]
     assert lines["td3_accel_mlp: accelerator (n=2)"].get_xdata().tolist() == [1, 2, 3]
     assert list(lines["td3_accel_mlp: switch"].get_xdata()) == [3, 3]
+
+
+def test_cpu_axis_interpolates_cpu_time_at_the_eval_steps(tmp_path, capsys):
+    """--x cpu: charts/cpu_time (logged between the evals here) at each eval's step; a run without it keeps wall time."""
+    cpu = [(0, 0.0, 0), (250, 300.0, 150), (500, 600.0, 300)]  # 1.2 CPU s per step: 2 min at step 100, 6 at the switch
+    write_run(tmp_path, "Pendulum-v1__new__1__1700000000",
+              {CPU: cpu, "charts/bc_steps": [(100, 8.0, 60)], "charts/switch_step": [(300, 300.0, 180)],
+               ACC: evals([-900, -700, -500]), TR: evals([-1500, -1100, -999, -600, -400])})  # fmt: skip
+    (ax,) = plot.make_figure([str(tmp_path)], x="cpu").axes
+    assert ax.get_xlabel() == "CPU time (minutes)"
+    lines = by_label(ax)
+    assert lines["new: transformer (n=1)"].get_xdata().tolist() == pytest.approx([2, 4, 6, 8, 10])
+    assert lines["new: accelerator (n=1)"].get_xdata().tolist() == pytest.approx([2, 4, 6])
+    assert list(lines["new: switch"].get_xdata()) == pytest.approx([6, 6])
+    assert capsys.readouterr().err == ""
+    # An older run with no charts/cpu_time: said on stderr, drawn on its wall time (0-4 minutes), and the label says so.
+    write_run(tmp_path, "Pendulum-v1__old__1__1700000000", {ACC: evals([1.0, 2, 3, 4, 5])})
+    (ax,) = plot.make_figure([str(tmp_path)], x="cpu").axes
+    assert ax.get_xlabel() == "CPU time (minutes); wall clock for runs without it"
+    assert by_label(ax)["old: accelerator (n=1)"].get_xdata().tolist() == [0, 1, 2, 3, 4]
+    assert by_label(ax)["new: transformer (n=1)"].get_xdata().tolist() == pytest.approx([2, 4, 6, 8, 10])
+    err = capsys.readouterr().err
+    assert "Pendulum-v1__old seed 1 has no CPU-time scalar" in err and err.count("\n") == 1
+    (ax,) = plot.make_figure([str(tmp_path / "Pendulum-v1__old__1__1700000000")], x="cpu").axes
+    assert ax.get_xlabel() == "wall-clock time (minutes); no CPU-time scalar in these runs"
 
 
 def test_merge_pieces_later_piece_wins():
@@ -262,6 +287,16 @@ def test_plots_two_real_tiny_runs(tmp_path, monkeypatch):
         assert lines[label].get_xdata().tolist() == [s for s, _ in logged[0][tag]]
         assert lines[label].get_ydata().tolist() == pytest.approx(values.mean(axis=0).tolist())
     assert list(lines["td3_accel_mlp: switch"].get_xdata()) == [300, 300]
+    # The scripts log charts/cpu_time at every evaluation: --x cpu draws those values, no wall-time fallback.
+    (ax,) = plot.make_figure(run_dirs, x="cpu").axes
+    assert ax.get_xlabel() == "CPU time (minutes)"
+    for tags, run_dir in zip(logged, run_dirs):
+        cpu = dict(tags[CPU])
+        merged = plot.load([run_dir])["Pendulum-v1"]["Pendulum-v1__td3_accel_mlp"]
+        (seed,) = merged.values()
+        steps = np.array([s for s, _ in tags[TR]])
+        assert plot.cpu_seconds_at(seed, steps).tolist() == pytest.approx([cpu[s] for s in steps])
+        assert all(b >= a for a, b in zip(sorted(cpu.values()), list(cpu.values())[1:]))
 
 
 def test_summarize_reports_finals_dips_and_first_reach(pendulum, monkeypatch, capsys):
@@ -271,17 +306,34 @@ def test_summarize_reports_finals_dips_and_first_reach(pendulum, monkeypatch, ca
     assert summarize.main() == 0
     out = capsys.readouterr().out
     # Seed 1's resumed piece replaces the switch eval (-999 -> -600); finals -200 and -300.
-    assert "Pendulum-v1__td3_accel_mlp (transformer, 2 seeds): final -250 +- 50" in out
-    assert "seed 1: switch at 300, eval -600; lowest in the next 10000 steps -400 at 400 (+200 from the switch eval)" in out
-    assert "seed 2: switch at 300, eval -800; lowest in the next 10000 steps -500 at 400 (+300 from the switch eval)" in out
-    assert "td3_accel_mlp seed 2: first transformer eval at or above it: step 400" in out
+    # -200 and -300: the sample std (ddof 1) is 71 (ddof 0, numpy's default, says 50); 2 values: the interval is their range
+    assert (
+        "Pendulum-v1__td3_accel_mlp (transformer, 2 seeds): final -250 +- 71 (sample std over seeds, ddof 1), "
+        "95% CI [-300, -200] of the mean; seed 1: -200 at 500 (0.08 h wall, no CPU-time scalar)" in out
+    )
+    assert (
+        "seed 1: switch at 300, transformer eval -600, accelerator's last eval -500 at 300; lowest transformer eval in the "
+        "next 10000 steps -400 at 400 (+200 from the transformer's switch eval, +100 from the accelerator's); "
+        "rule: not decided (switch eval not positive)" in out
+    )
+    assert "seed 2: switch at 300, transformer eval -800, accelerator's last eval -300 at 300; lowest transformer eval" in out
+    assert "(+300 from the transformer's switch eval, -200 from the accelerator's)" in out
+    assert "stage-2 rule" not in out  # negative returns: not decided
+    assert "td3_accel_mlp seed 2: first transformer eval at or above it: step 400, 0.07 h wall, no CPU-time scalar" in out
     assert "scratch seed 1: first transformer eval at or above it: never" in out
+    assert "Pendulum-v1__scratch (transformer, 1 seeds): final -1000 (1 seed: no std, no interval); seed 1: -1000" in out
     positive = pendulum.parent / "positive"
     write_run(positive, "Hopper-v4__accel__1__1700000000",
               {"charts/bc_steps": [(100, 8.0, 60)], "charts/switch_step": [(300, 300.0, 180)], TR: evals([100, 200, 400, 300, 500])})  # fmt: skip
     monkeypatch.setattr("sys.argv", ["summarize.py", str(positive)])
     assert summarize.main() == 0
-    assert "eval 400; lowest in the next 10000 steps 300 at 400 (75% of the switch eval)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert (
+        "transformer eval 400, no accelerator eval (none in this run; see --source); lowest transformer eval in the next "
+        "10000 steps 300 at 400 (75% of the transformer's switch eval); rule: not met" in out
+    )
+    assert "stage-2 rule (lowest transformer eval in the first 10000 stage-2 steps at least 90% of its switch eval): " in out
+    assert "met on 0 of 1 seeds, not every seed" in out
     # Stage 2 started from a stage-1 checkpoint: no BC in this run; its own eval at the switch step is the switch eval.
     from_stage1 = pendulum.parent / "from_stage1"
     write_run(from_stage1, "Hopper-v4__buffer20k__1__1700000000",
@@ -289,7 +341,8 @@ def test_summarize_reports_finals_dips_and_first_reach(pendulum, monkeypatch, ca
     monkeypatch.setattr("sys.argv", ["summarize.py", str(from_stage1)])
     assert summarize.main() == 0
     assert (
-        "switch at 300, eval 400; lowest in the next 10000 steps 200 at 400 (50% of the switch eval)"
+        "switch at 300, transformer eval 400, no accelerator eval (none in this run; see --source); lowest transformer "
+        "eval in the next 10000 steps 200 at 400 (50% of the transformer's switch eval); rule: not met"
         in capsys.readouterr().out
     )
 
@@ -303,8 +356,101 @@ def test_summarize_prints_success_rates_with_two_decimals(tmp_path, monkeypatch,
     monkeypatch.setattr("sys.argv", ["summarize.py", str(tmp_path), "--metric", "success", "--threshold", "0.8"])
     assert summarize.main() == 0
     out = capsys.readouterr().out
-    assert "sac_only (accelerator, 2 seeds): final 0.85 +- 0.05 (std over seeds); seed 1: 0.90 at 300" in out
+    assert "sac_only (accelerator, 2 seeds): final 0.85 +- 0.07 (sample std over seeds, ddof 1), 95% CI [0.80, 0.90]" in out
+    assert "seed 1: 0.90 at 300 (0.03 h wall, no CPU-time scalar)" in out
     assert "threshold: 0.80 (--threshold)" in out and "sac_only seed 1: first accelerator eval at or above it: step 300" in out
     monkeypatch.setattr("sys.argv", ["summarize.py", str(tmp_path), "--metric", "success_at_end"])
     assert summarize.main() == 0
-    assert "final 0.60 +- 0.10" in capsys.readouterr().out
+    assert "final 0.60 +- 0.14" in capsys.readouterr().out
+
+
+def test_bootstrap_interval_of_the_mean_and_of_a_difference():
+    from benchmarks import summarize
+
+    # 3 values have 10 distinct resamples; each extreme one (all three the same value) has probability 1/27 > 2.5%,
+    # so the 95% percentile interval is the range of the values, and the same on every call (a fixed seed).
+    assert summarize.bootstrap_ci([5668, 5777, 6323]) == (5668, 6323)
+    values = np.arange(40.0)  # many values: close to mean +- 1.96 standard errors (ddof 0, the bootstrap's)
+    lo, hi = summarize.bootstrap_ci(values)
+    half = 1.96 * values.std() / np.sqrt(len(values))
+    assert lo == pytest.approx(values.mean() - half, abs=0.4) and hi == pytest.approx(values.mean() + half, abs=0.4)
+    assert summarize.bootstrap_ci(values) == (lo, hi) and summarize.bootstrap_ci(values, seed=1) != (lo, hi)
+    # Two samples, each resampled on its own: constant groups give their difference; spread in either widens it.
+    assert summarize.bootstrap_ci([7.0, 7, 7], [2.0, 2]) == (5, 5)
+    lo, hi = summarize.bootstrap_ci([10.0, 20, 30], [0.0, 0, 0])
+    assert (lo, hi) == (10, 30)
+    assert summarize.verdict(1, 2) == "ends above" and summarize.verdict(-2, -1) == "ends below"
+    assert summarize.verdict(-1, 2) == summarize.verdict(0, 2) == "level (difference within noise)"
+    assert summarize.sample_std([-200, -300]) == pytest.approx(70.71, abs=0.01)
+
+
+@pytest.fixture
+def paired(tmp_path):
+    """Hopper-v4: `accel` (both stages, seeds 1-3) and `arm`, stage 2 from each seed's stage1.pt (seeds 1-4)."""
+    for seed, (accel_final, arm_final) in {1: (1000, 1010), 2: (1400, 1420), 3: (1800, 1830)}.items():
+        write_run(tmp_path, f"Hopper-v4__accel__{seed}__1700000000",
+                  {"charts/bc_steps": [(100, 8.0, 60)], "charts/switch_step": [(300, 300.0, 180)],
+                   ACC: evals([100, 300, 500]), TR: evals([50, 200, 400, 380, accel_final])})  # fmt: skip
+        # The arm's own eval at the switch (the run's first) is 400; its lowest in the next steps 360, then 340 on seed 3.
+        write_run(tmp_path, f"Hopper-v4__arm__{seed}__1700000100",
+                  {"charts/switch_step": [(300, 300.0, 0)], CPU: [(300, 900.0, 0), (500, 1620.0, 120)],
+                   TR: evals([400, 360 if seed < 3 else 340, arm_final], (300, 400, 500), (0, 60, 120))})  # fmt: skip
+    write_run(
+        tmp_path,
+        "Hopper-v4__arm__4__1700000100",
+        {"charts/switch_step": [(300, 300.0, 0)], TR: evals([400, 400, 1400], (300, 400, 500))},
+    )
+    return tmp_path
+
+
+def test_summarize_paired_differences_use_the_seeds_both_have(paired, monkeypatch, capsys):
+    from benchmarks import summarize
+
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(paired), "--paired", "accel"])
+    assert summarize.main() == 0
+    out = capsys.readouterr().out
+    # +10, +20, +30 on seeds 1-3 (seed 4 has no accel run): every seed above, so the interval excludes zero
+    assert (
+        "against Hopper-v4__accel (paired, seed by seed; final eval minus accel's):\n"
+        "  Hopper-v4__arm: seed 1: +10, seed 2: +20, seed 3: +30; mean +20, 95% CI [+10, +30]: ends above\n" in out
+    )
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(paired), "--paired", "arm"])  # the base has a seed (4) accel lacks
+    assert summarize.main() == 0
+    assert "  Hopper-v4__accel: seed 1: -10, seed 2: -20, seed 3: -30; mean -20, 95% CI [-30, -10]: ends below\n" in (
+        capsys.readouterr().out
+    )
+    # Unpaired, the seeds' spread (1000 to 1800) swamps the same +20: within noise.
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(paired), "--unpaired", "accel"])
+    assert summarize.main() == 0
+    out = capsys.readouterr().out
+    assert "  Hopper-v4__arm: +15 (4 against 3 seeds), 95% CI [" in out and out.endswith(": level (difference within noise)\n")
+
+
+def test_summarize_dip_against_the_source_accelerator_and_the_stage2_rule(paired, monkeypatch, capsys):
+    from benchmarks import summarize
+
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(paired), "--paired", "accel", "--threshold", "300"])
+    assert summarize.main() == 0
+    out = capsys.readouterr().out
+    # accel: its own accelerator's last eval at or before the switch (500 at 300); the transformer's switch eval 400
+    assert (
+        "  seed 1: switch at 300, transformer eval 400, accelerator's last eval 500 at 300; lowest transformer eval in the "
+        "next 10000 steps 380 at 400 (95% of the transformer's switch eval, 76% of the accelerator's); rule: met\n" in out
+    )
+    # arm: no accelerator evals of its own; the accel run of the same seed (--source defaults to the --paired base)
+    assert (
+        "  seed 3: switch at 300, transformer eval 400, accelerator's last eval 500 at 300 (from Hopper-v4__accel seed 3); "
+        "lowest transformer eval in the next 10000 steps 340 at 400 (85% of the transformer's switch eval, 68% of the "
+        "accelerator's); rule: not met\n" in out
+    )
+    assert "seed 4: switch at 300, transformer eval 400, no accelerator eval (none in this run; see --source)" in out
+    rule = "stage-2 rule (lowest transformer eval in the first 10000 stage-2 steps at least 90% of its switch eval): "
+    assert out.count(rule + "met on 3 of 3 seeds, every seed") == 1  # accel
+    assert out.count(rule + "met on 3 of 4 seeds, not every seed") == 1  # arm: seed 3 falls to 85%
+    # Time to the threshold: CPU hours where the run logs charts/cpu_time (interpolated at the eval's step), else said.
+    assert "Hopper-v4__arm seed 1: first transformer eval at or above it: step 400, 0.02 h wall, 0.35 h CPU" in out
+    assert "Hopper-v4__accel seed 1: first transformer eval at or above it: step 300, 0.03 h wall, no CPU-time scalar" in out
+    assert "seed 1: 1010 at 500 (0.03 h wall, 0.45 h CPU)" in out
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(paired), "--source", "nonexistent"])
+    assert summarize.main() == 0
+    assert "(from Hopper-v4__accel" not in capsys.readouterr().out
