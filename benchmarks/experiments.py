@@ -89,6 +89,17 @@ def experiments() -> dict[str, list[Run]]:
                 Run(td3, env, "paper_stage2", s, ["--stage2-actor-lr", "3e-4", "--stage2-carry-transitions", "0"], after=stage1(s)),
                 Run(td3, env, "buffer20k", s, ["--stage2-buffer-size", "20000"], after=stage1(s)),
             )] for name, env, seed_list in (("halfcheetah_td3", hc, (4, 5)), ("hopper_td3", "Hopper-v4", seeds(3)))},
+        # The same three rules for SAC on HalfCheetah at a CPU scale: the paper's SAC transformer (C 5, 2 layers) runs
+        # stage 2 at about 4 SPS on one core (speed.md), 3.5 h per 50k-step arm, so here the transformer is TD3's size
+        # (C 3, 1 layer) and stage 2 is 20k steps (the rule's first 10k densely evaluated). Today's SAC default is the
+        # paper's 1M buffer carrying all 100k stage-1 transitions; the paper's stage 2 is that buffer empty at lr 3e-4.
+        "stage2_rule_halfcheetah_sac": [
+            run for s in seeds(3) for run in (
+                Run(sac, hc, "sac_accel", s, ["--stage1-steps", "100000", "--stage2-steps", "20000", "--context-len", "3",
+                                              "--n-layers", "1", *HALFCHEETAH_TD3]),
+                Run(sac, hc, "sac_paper_stage2", s, ["--stage2-actor-lr", "3e-4", "--stage2-carry-transitions", "0"], after=("sac_accel", s)),
+                Run(sac, hc, "sac_buffer20k", s, ["--stage2-buffer-size", "20000"], after=("sac_accel", s)),
+            )],
         # 4. RQ4, SAC on ManiSkill PullCube-v1 state, one physx_cpu env: the MLP SAC alone and the accelerated run. Stage 2
         # is 10k steps (the dense evaluations of the hand-over), what fitted one session beside the other runs; with
         # updates it ran at about 14 env steps per second on one core, so the paper's 100k would add some 2 h per seed.
