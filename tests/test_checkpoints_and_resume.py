@@ -138,6 +138,7 @@ def test_resume_restores_networks_optimizers_rng_buffer_and_run_length(script, s
     ck = stage1_with_buffers(script, spec, tmp_path, monkeypatch)
     saved = torch.load(ck, weights_only=True)
     assert saved["run"]["global_step"] == 200 and saved["buffer"]["size"] == 200
+    assert len(saved["buffer"]["actions"]) == 200 and saved["buffer"]["capacity"] == 1000  # the filled slots only
     for name in script.Learner.OPTIMIZERS:
         if name != "ascent_optimizer":  # exists only with --ascent
             assert len(saved["learner"][name]["state"]) > 0, f"{name} saved without its state"
@@ -366,8 +367,9 @@ def test_a_stage2_resume_keeps_the_carried_transitions(script, gym_spec, tmp_pat
 
 
 def eval_scalars(run_dirs):
-    """{(tag, step): value} of every eval/ scalar over the pieces of one run."""
-    return {(tag, s): v for d in run_dirs for tag, events in scalars(d).items() if tag.startswith("eval/") for s, v in events}
+    """{(tag, step): value} of every eval/ scalar and every training episode's return and length over a run's pieces."""
+    logged = ("eval/", "charts/episodic_")
+    return {(tag, s): v for d in run_dirs for tag, events in scalars(d).items() if tag.startswith(logged) for s, v in events}
 
 
 @pytest.mark.slow
@@ -405,6 +407,25 @@ def test_a_run_stopped_twice_mid_episode_and_resumed_is_the_same_run_bit_for_bit
     assert_state_equal(b["buffer"], a["buffer"], "buffer")
     assert {**b["run"], "cpu_seconds": 0} == {**a["run"], "cpu_seconds": 0}
     assert eval_scalars(pieces) == eval_scalars([alone]) and len(eval_scalars([alone])) >= 8
+    assert sorted(os.listdir(os.path.join(alone, "checkpoints"))) == ["final.pt", "stage1.pt"]  # final.pt replaced latest.pt
+
+
+@pytest.mark.slow
+def test_stage2_started_from_stage1_pt_repeats_the_run_left_alone(script, gym_spec, tmp_path, monkeypatch):
+    """The switch evaluation a stage1.pt start adds reuses stage 1's last episodes: no later evaluation seed shifts."""
+    argv = ["--env-id", gym_spec["gym_env"], "--stage1-steps", "300", "--stage2-steps", "300", *gym_spec["tiny"],
+            "--eval-frequency", "150"]  # fmt: skip
+    (tmp_path / "alone").mkdir()
+    code, alone = run_script(script, argv, tmp_path / "alone", monkeypatch)
+    assert code == 0
+    (tmp_path / "stage2").mkdir()
+    ck = os.path.join(alone, "checkpoints", "stage1.pt")
+    code, stage2 = run_script(script, ["--checkpoint", ck], tmp_path / "stage2", monkeypatch)
+    assert code == 0
+    first, again = eval_scalars([alone]), eval_scalars([stage2])
+    after = {k: v for k, v in first.items() if k[1] > 300 or k == ("eval/transformer_return", 300)}  # the switch eval too
+    assert again == after and len(again) >= 4
+    assert_state_equal(load_checkpoint_file(stage2, "final")["learner"], load_checkpoint_file(alone, "final")["learner"])
 
 
 @pytest.mark.slow

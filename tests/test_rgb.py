@@ -753,7 +753,7 @@ def test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_b
         proc.kill()
     err = "".join(iter(errors.get, None))
     assert proc.returncode == 143, err
-    path = err.split("resume with: python sac_accel_rgb.py --checkpoint ")[1].split()[0]
+    path = err.split("resume with: python ")[1].split(" --checkpoint ")[1].split()[0]
     saved = torch.load(os.path.join(tmp_path, path), weights_only=True)
     step, saved_rb = saved["run"]["global_step"], saved["buffer"]
     assert 60 <= step < 120 and saved["run"]["stage"] == 1 and saved_rb["size"] == step + step // 50  # + final rows
