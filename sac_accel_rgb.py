@@ -399,7 +399,9 @@ class ReplayBuffer:
 
     def add(self, obs: Obs, final_obs: Obs, actions, rewards, terminations, done, episode_ids, episode_steps) -> None:
         """A row of o_t; at an episode end also a row of final_obs (a host sync, as in ManiSkill's auto-reset)."""
-        rows = [(obs, episode_steps, True)] + [(final_obs, episode_steps + 1, False)] * bool(done.any())
+        if 0 < (ended := int(done.sum())) < self.num_envs:  # a final row for all N envs holds only where all N ended
+            raise RuntimeError(f"{ended} of {self.num_envs} envs ended an episode: the RGB buffer needs them to end together")
+        rows = [(obs, episode_steps, True)] + [(final_obs, episode_steps + 1, False)] * bool(ended)
         for row, steps, opens in rows:
             N, previous = self.num_envs, (self.pos - self.num_envs) % self.capacity
             self.sampleable[previous : previous + N] = self.open  # an open step's o_{t+1} is this row
@@ -429,7 +431,7 @@ class ReplayBuffer:
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
         for k in self.KEYS:
             getattr(self, k)[:count] = getattr(source, k)[slots]
-        self.pos, self.size, self.open = count % self.capacity, count, source.open
+        self.pos, self.size, self.open = count % self.capacity, count, source.open and count > 0  # none: no step awaits
         return count
 
 
@@ -566,7 +568,7 @@ def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunStat
 
 @dataclass
 class RunState:  # shared
-    """The run's counters: with the networks, optimizers, RNG and (optionally) buffers, all a checkpoint holds."""
+    """The run's counters: with the networks, optimizers, RNG, buffer and episodes in flight, all a checkpoint holds."""
 
     global_step: int = 0
     stage: int = 1
@@ -792,7 +794,8 @@ class LossMonitor:  # shared
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
-    """Step the training envs: one transfer carries the actions and the loss sums, so no update ever runs on a NaN."""
+    """Step the training envs: one transfer carries the actions and the loss sums, so a non-finite loss stops the run
+    at the next env step (after at most that step's updates) without a sync of its own."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
     monitor.check(host[actions.numel() :])
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
@@ -1094,7 +1097,7 @@ def load_checkpoint(path: str) -> dict:  # shared
 
 
 def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout, episodes=None):  # shared
-    """Networks, optimizers, counters, RNG and the replay buffer, written atomically: a resume continues the run exactly."""
+    """Networks, optimizers, counters, RNG, the buffer's filled slots and the episodes in flight, written atomically."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
     rng = {"torch": torch.get_rng_state()}

@@ -556,7 +556,7 @@ def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunStat
 
 @dataclass
 class RunState:  # shared
-    """The run's counters: with the networks, optimizers, RNG and (optionally) buffers, all a checkpoint holds."""
+    """The run's counters: with the networks, optimizers, RNG, buffer and episodes in flight, all a checkpoint holds."""
 
     global_step: int = 0
     stage: int = 1
@@ -789,7 +789,8 @@ class LossMonitor:  # shared
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
-    """Step the training envs: one transfer carries the actions and the loss sums, so no update ever runs on a NaN."""
+    """Step the training envs: one transfer carries the actions and the loss sums, so a non-finite loss stops the run
+    at the next env step (after at most that step's updates) without a sync of its own."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
     monitor.check(host[actions.numel() :])
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
@@ -1056,7 +1057,7 @@ def load_checkpoint(path: str) -> dict:  # shared
 
 
 def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb, rollout: Rollout, episodes=None):  # shared
-    """Networks, optimizers, counters, RNG and the replay buffer, written atomically: a resume continues the run exactly."""
+    """Networks, optimizers, counters, RNG, the buffer's filled slots and the episodes in flight, written atomically."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
     rng = {"torch": torch.get_rng_state()}

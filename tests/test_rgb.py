@@ -945,3 +945,22 @@ def test_non_finite_loss_stops_the_rgb_run_without_saving_the_poisoned_state(man
     assert saved["run"]["global_step"] == step - 1  # the state before the NaN update
     for module in rgb.Learner.MODULES:
         assert all(torch.isfinite(v).all() for v in saved["learner"][module].values()), module
+
+
+def test_envs_that_end_their_episodes_at_different_steps_are_refused():
+    rb = make_buffer(capacity=100, num_envs=2)
+    with pytest.raises(RuntimeError, match="1 of 2 envs ended an episode"):
+        rb.add(frames_of([1, 2]), frames_of([3, 4]), torch.zeros(2, ACT_DIM), torch.zeros(2), torch.zeros(2),
+               torch.tensor([True, False]), torch.tensor([0, 1]), torch.tensor([0, 0]))  # fmt: skip
+    assert rb.size == 0
+
+
+def test_a_carry_smaller_than_one_row_leaves_the_stage2_buffer_empty_and_nothing_sampleable():
+    source = make_buffer(capacity=100, num_envs=4)
+    source.add(frames_of([1, 2, 3, 4]), frames_of([5, 6, 7, 8]), torch.zeros(4, ACT_DIM), torch.zeros(4), torch.zeros(4),
+               torch.tensor([False] * 4), torch.arange(4), torch.zeros(4, dtype=torch.long))  # fmt: skip
+    rb = make_buffer(capacity=100, num_envs=4)
+    assert rb.copy_newest(source, 3) == 0 and not rb.open
+    rb.add(frames_of([5, 6, 7, 8]), frames_of([9, 10, 11, 12]), torch.zeros(4, ACT_DIM), torch.zeros(4), torch.zeros(4),
+           torch.tensor([False] * 4), torch.arange(4), torch.ones(4, dtype=torch.long))  # fmt: skip
+    assert rb.sampleable.sum() == 0  # no all-zero rows of episode -1 became transitions

@@ -1710,6 +1710,22 @@ MUTATIONS = [
         new="        if False:",
         tests=(RESUME + "test_a_run_stopped_twice_mid_episode_and_resumed_is_the_same_run_bit_for_bit",),
     ),
+    Mutation(
+        "M195",
+        "the RGB buffer takes staggered episode ends (a final row for envs that did not end)",
+        old='            raise RuntimeError(f"{ended} of {self.num_envs} envs ended an episode: the RGB buffer needs them to end together")\n',
+        new="            pass\n",
+        tests=(RGB + "test_envs_that_end_their_episodes_at_different_steps_are_refused",),
+        scripts=RGB_ONLY,
+    ),
+    Mutation(
+        "M196",
+        "a carry of less than one row leaves the RGB stage-2 buffer open (zero rows become transitions)",
+        old="source.open and count > 0  # none: no step awaits",
+        new="source.open  # none: no step awaits",
+        tests=(RGB + "test_a_carry_smaller_than_one_row_leaves_the_stage2_buffer_empty_and_nothing_sampleable",),
+        scripts=RGB_ONLY,
+    ),
 ]
 
 
