@@ -180,7 +180,7 @@ def test_a_resume_mid_episode_never_pairs_a_frame_with_the_next_episodes_first(t
     if through == "load_buffer":
         rgb.load_buffer(resumed, saved)
     else:  # stage 2 from a stage-1 checkpoint: its carry is loaded, then copied into the stage-2 buffer
-        carry = rgb.load_buffer(make_buffer(capacity=len(saved["actions"]), num_envs=1), saved)
+        carry = rgb.load_buffer(make_buffer(capacity=saved["capacity"], num_envs=1), saved)
         resumed.copy_newest(carry, 100)
     add_steps(resumed, [200, 201, 202, 203], episode_id=2, first_step=0, final=209)  # the resumed env's new episode
     add_steps(resumed, [300], episode_id=3, first_step=0)
@@ -881,7 +881,9 @@ def test_stage2_from_a_mid_episode_stage1_checkpoint_pairs_no_frame_with_another
     entry = Capture(monkeypatch, rgb, "run_stage2", lambda s: s)
     code, run_dir = run_script(rgb, ["--checkpoint", ck, "--stage2-steps", "10"], tmp_path, monkeypatch)
     assert code == 0
-    assert capacities == [len(carry["actions"]), 500]  # the saved stage-1 buffer at its size, then the stage-2 one
+    assert (
+        capacities == [carry["capacity"], 500] and len(carry["actions"]) == 61
+    )  # the saved buffer at its size; filled slots saved
     rb = entry.calls[0].rb
     assert len(assert_no_slot_pairs_two_episodes(rb)) == 60 - 1 + 10 - 1  # all but the two newest steps of a rollout
     assert rb.episode_ids[61:71].min() > rb.episode_ids[:61].max()  # the resumed envs' new episode
