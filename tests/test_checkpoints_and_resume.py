@@ -382,7 +382,7 @@ def test_a_run_stopped_twice_mid_episode_and_resumed_is_the_same_run_bit_for_bit
     # Pendulum's episodes are 200 steps, HalfCheetah's 1000: both stops fall inside an episode, the first one between
     # two BC rounds (T holds 50 windows), the second in stage 2.
     argv = ["--env-id", gym_spec[family], "--stage1-steps", "400", "--stage2-steps", "300", *gym_spec["tiny"],
-            "--eval-frequency", "150", "--checkpoint-frequency", "100000"]  # fmt: skip
+            "--eval-frequency", "150", "--checkpoint-frequency", "200"]  # fmt: skip
     (tmp_path / "alone").mkdir()
     code, alone = run_script(script, argv, tmp_path / "alone", monkeypatch)
     assert code == 0

@@ -86,7 +86,7 @@ def test_same_seed_same_logged_numbers(script, spec, tmp_path, monkeypatch):
         (tmp_path / name).mkdir()
         code, run_dir = run_script(script, [*argv, "--seed", seed], tmp_path / name, monkeypatch)
         assert code == 0
-        runs.append({k: v for k, v in scalars(run_dir).items() if k != "charts/SPS"})
+        runs.append({k: v for k, v in scalars(run_dir).items() if k not in ("charts/SPS", "charts/cpu_time")})  # timing tags
     assert runs[0].keys() == runs[1].keys() and "losses/qf_loss" in runs[0]
     assert runs[0] == runs[1]
     assert runs[2]["losses/qf_loss"] != runs[0]["losses/qf_loss"]  # the comparison above can fail

@@ -640,7 +640,7 @@ def test_same_seed_same_rgb_run(maniskill_ok, tmp_path, monkeypatch):
     a, b = runs
     assert a.keys() == b.keys() and "losses/qf_loss" in a and "losses/bc_loss" in a
     for tag in a:
-        if tag != "charts/SPS":
+        if tag not in ("charts/SPS", "charts/cpu_time"):  # timing tags
             assert a[tag] == b[tag], tag
 
 
