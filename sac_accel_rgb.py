@@ -1078,6 +1078,11 @@ def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # s
     imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 
 
+def first_line(e: Exception) -> str:  # shared
+    """An exception's message in one line: its first, or its type's name where it has none (an empty EOFError)."""
+    return (str(e).splitlines() or [type(e).__name__])[0]
+
+
 def load_checkpoint(path: str) -> dict:  # shared
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint not found: {path}")
@@ -1086,7 +1091,7 @@ def load_checkpoint(path: str) -> dict:  # shared
             damaged = archive.testzip()
         state = None if damaged else torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise UsageError(f"cannot read checkpoint {path}: {(str(e).splitlines() or [type(e).__name__])[0]}")
+        raise UsageError(f"cannot read checkpoint {path}: {first_line(e)}")
     if damaged:
         raise UsageError(f"checkpoint {path} is damaged: its entry {damaged} fails its CRC-32 check")
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
@@ -1122,7 +1127,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
         with contextlib.suppress(OSError):
             os.remove(tmp)
         kept = max(glob.glob(os.path.join(folder, "*.pt")), key=os.path.getmtime, default=None)
-        raise CheckpointError(f"cannot write {path} ({(str(e).splitlines() or [type(e).__name__])[0]}): it needs about "
+        raise CheckpointError(f"cannot write {path} ({first_line(e)}): it needs about "
                               f"{nbytes(state) / 2**20:.1f} MiB, {shutil.disk_usage(folder).free / 2**20:.1f} MiB are free on "
                               f"its disk; " + (f"{kept} is intact, resume with: {resume_command(kept)}" if kept
                               else "no earlier checkpoint of this run exists"))  # fmt: skip
@@ -1174,7 +1179,7 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # s
                 for group, lr in zip(getattr(part, "param_groups", []), rates):
                     group["lr"] = lr
     except (RuntimeError, KeyError, ValueError) as e:
-        raise UsageError(f"{path} does not match this script's networks ({str(e).splitlines()[0]})")
+        raise UsageError(f"{path} does not match this script's networks ({first_line(e)})")
 
 
 def buffer_state(rb: ReplayBuffer) -> dict:  # shared

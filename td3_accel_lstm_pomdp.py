@@ -1067,6 +1067,11 @@ def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # s
     imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 
 
+def first_line(e: Exception) -> str:  # shared
+    """An exception's message in one line: its first, or its type's name where it has none (an empty EOFError)."""
+    return (str(e).splitlines() or [type(e).__name__])[0]
+
+
 def load_checkpoint(path: str) -> dict:  # shared
     if not os.path.isfile(path):
         raise UsageError(f"checkpoint not found: {path}")
@@ -1075,7 +1080,7 @@ def load_checkpoint(path: str) -> dict:  # shared
             damaged = archive.testzip()
         state = None if damaged else torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise UsageError(f"cannot read checkpoint {path}: {(str(e).splitlines() or [type(e).__name__])[0]}")
+        raise UsageError(f"cannot read checkpoint {path}: {first_line(e)}")
     if damaged:
         raise UsageError(f"checkpoint {path} is damaged: its entry {damaged} fails its CRC-32 check")
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
@@ -1111,7 +1116,7 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
         with contextlib.suppress(OSError):
             os.remove(tmp)
         kept = max(glob.glob(os.path.join(folder, "*.pt")), key=os.path.getmtime, default=None)
-        raise CheckpointError(f"cannot write {path} ({(str(e).splitlines() or [type(e).__name__])[0]}): it needs about "
+        raise CheckpointError(f"cannot write {path} ({first_line(e)}): it needs about "
                               f"{nbytes(state) / 2**20:.1f} MiB, {shutil.disk_usage(folder).free / 2**20:.1f} MiB are free on "
                               f"its disk; " + (f"{kept} is intact, resume with: {resume_command(kept)}" if kept
                               else "no earlier checkpoint of this run exists"))  # fmt: skip
@@ -1163,7 +1168,7 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # s
                 for group, lr in zip(getattr(part, "param_groups", []), rates):
                     group["lr"] = lr
     except (RuntimeError, KeyError, ValueError) as e:
-        raise UsageError(f"{path} does not match this script's networks ({str(e).splitlines()[0]})")
+        raise UsageError(f"{path} does not match this script's networks ({first_line(e)})")
 
 
 def buffer_state(rb: ReplayBuffer) -> dict:  # shared
@@ -1179,21 +1184,14 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
     return rb
 
 
-STATELESS_WRAPPERS = (
-    gym.Wrapper,
-    gym.wrappers.OrderEnforcing,
-    gym.wrappers.PassiveEnvChecker,
-    gym.wrappers.TransformObservation,
-)
-
-
 def simulator(env: gym.Env):  # shared
     """(the unwrapped env, its TimeLimit wrappers, MuJoCo or None) where the whole state of the env can be read back:
     gymnasium's own MuJoCo envs (mj_getState's integration state) and classic-control envs (their numpy `state`,
     Pendulum), behind wrappers with no state but TimeLimit's step count; else None (custom and ManiSkill envs)."""
+    stateless = (gym.Wrapper, gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker, gym.wrappers.TransformObservation)
     limits = []
     while isinstance(env, gym.Wrapper):
-        if not isinstance(env, gym.wrappers.TimeLimit) and type(env) not in STATELESS_WRAPPERS:
+        if not isinstance(env, gym.wrappers.TimeLimit) and type(env) not in stateless:
             return None
         limits, env = limits + [env] * isinstance(env, gym.wrappers.TimeLimit), env.env
     mj = sys.modules.get("mujoco")
@@ -1213,11 +1211,14 @@ def episodes_in_flight(envs: VecEnv, rollout: Rollout, trajectories) -> Optional
         return None
     sims = []
     for env, limits, mj in parts:
-        if mj is not None:
-            mj.mj_getState(env.model, env.data, sim := np.empty(mj.mj_stateSize(env.model, mj.mjtState.mjSTATE_INTEGRATION)),
-                           mj.mjtState.mjSTATE_INTEGRATION)  # fmt: skip
-        sims.append(dict(sim=torch.as_tensor(sim if mj is not None else np.array(env.state)), rng=env.np_random.bit_generator.state,
-                         elapsed=[limit._elapsed_steps for limit in limits]))  # fmt: skip
+        if mj is None:
+            sim = np.array(env.state)
+        else:
+            spec = mj.mjtState.mjSTATE_INTEGRATION
+            mj.mj_getState(env.model, env.data, sim := np.empty(mj.mj_stateSize(env.model, spec)), spec)
+        sims.append(
+            dict(sim=torch.as_tensor(sim), rng=env.np_random.bit_generator.state, elapsed=[t._elapsed_steps for t in limits])
+        )
     return dict(envs=sims, returns=torch.as_tensor(envs.returns), lengths=torch.as_tensor(envs.lengths), obs=rollout.obs,
                 windows=rollout.window.windows, episode_ids=rollout.episode_ids, episode_steps=rollout.episode_steps,
                 bc_windows=trajectories.windows[: trajectories.size].clone(), bc_labels=trajectories.labels[: trajectories.size].clone())  # fmt: skip
