@@ -518,7 +518,7 @@ MUTATIONS = [
     Mutation(
         "M49",
         "o_{t+1} of an episode's last step is read from the next slot (the reset frame): no row of final frames",
-        old="[(final_obs, episode_steps + 1, False)] * bool(done.any())",
+        old="[(final_obs, episode_steps + 1, False)] * bool(ended)",
         new="[(final_obs, episode_steps + 1, False)] * 0",
         tests=(RGB + "test_final_frame_survives_the_reset_and_next_obs_is_the_next_slot",),
         scripts=RGB_ONLY,
