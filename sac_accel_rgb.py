@@ -153,8 +153,9 @@ def gaussian_head(out: torch.Tensor, log_std_min: float = -5.0, log_std_max: flo
 
 
 def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
-    """a = tanh(u), u = mean + std * eps (reparameterised), and log pi(a) [B] with the tanh correction (CleanRL's
-    formula, its 1e-6 included). Written out: torch.distributions.Normal checks its arguments, a host sync per call."""
+    """a = tanh(u), u = mean + std * eps (reparameterised), and log pi(a) [B] = log N(u) - sum log(1 - a^2 + 1e-6): the
+    tanh correction for actions in [-1, 1] (VecEnv rescales them), equal to CleanRL's log(scale * (1 - a^2) + 1e-6)
+    for bounds of +-1. Written out: torch.distributions.Normal checks its arguments, a host sync per call."""
     eps = torch.randn_like(mean)
     action = torch.tanh(mean + log_std.exp() * eps)
     log_prob = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi) - torch.log(1 - action.pow(2) + 1e-6)
@@ -162,7 +163,8 @@ def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tens
 
 
 class Encoder(nn.Module):
-    """ManiSkill's SAC-RGBD baseline CNN, uint8 [B, H, W, 3] -> [B, features]; 64x64 and 128x128 end on a 4x4x64 map."""
+    """The layers of ManiSkill's SAC-RGBD baseline CNN (with PyTorch's default init: the baseline zeroes its biases),
+    uint8 [B, H, W, 3] -> [B, features]; 64x64 and 128x128 end on a 4x4x64 map."""
 
     def __init__(self, camera_size: int, features: int):
         super().__init__()
@@ -190,8 +192,9 @@ class Actor(nn.Module):
         return gaussian_head(self.net(obs))
 
 
-class QNetwork(nn.Module):  # shared
-    """Critic Q_phi(o_t, a) on the last observation of a window."""
+# own version: the critics read o_t encoded by the CNN, not windows
+class QNetwork(nn.Module):
+    """Critic Q_phi(o_t, a) on the encoded o_t: [CNN features, state]."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
@@ -203,8 +206,11 @@ class QNetwork(nn.Module):  # shared
 
 
 def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py)."""
+    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
+    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
     *lower, top = encoder.layers
+    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
+        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
     for layer in lower:
         x = layer(x, src_mask=causal_mask, is_causal=True)
     h = top.norm1(x)
@@ -445,37 +451,49 @@ def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: to
     return loss.detach()
 
 
-def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, args: Args, next_frames=None):
-    """Returns the loss, Q1's values and the encoded o_t (detached, for the actor step); next_frames: w_{t+1} embedded."""
-    # Alg. 1 lines 10-13 / Alg. 2 lines 5-8, for SAC: clipped double-Q soft target, a' sampled from the policy.
-    with torch.no_grad():
-        next_encoded = learner.encode(batch.next_obs)
-        next_out = policy(batch.next_windows, next_frames) if policy is learner.transformer else policy(next_encoded)
-        next_actions, next_log_pi = sample_action(*next_out)
-        next_q = torch.min(learner.qf1_target(next_encoded, next_actions), learner.qf2_target(next_encoded, next_actions))
-        next_q = next_q - learner.temperature() * next_log_pi
-        # Truncation is not termination: only true terminal states stop the bootstrap.
-        target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
-    encoded = learner.encode(batch.obs)  # with gradients: the critic loss trains the encoder
-    qf1_values = learner.qf1(encoded, batch.actions)
-    qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(encoded, batch.actions), target_q)
-    return gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer), qf1_values.detach(), encoded.detach()
-
-
-def sac_actor_loss(learner: Learner, actor: nn.Module, encoded: torch.Tensor, actor_input):
-    """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)] (alpha fixed) and log pi; encoded: o_t, detached."""
-    actions, log_pi = sample_action(*actor(actor_input))
+def sac_actor_loss(learner: Learner, output: tuple[torch.Tensor, torch.Tensor], encoded: torch.Tensor):
+    """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)] (a reparameterised, alpha fixed) from the actor's
+    output, and log pi; encoded: o_t as the critics read it."""
+    actions, log_pi = sample_action(*output)
     q = torch.min(learner.qf1(encoded, actions), learner.qf2(encoded, actions))
     return (learner.temperature().detach() * log_pi - q).mean(), log_pi
 
 
-def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, encoded: torch.Tensor, actor_input) -> dict:
-    # Alg. 1 lines 17-18 / Alg. 2 lines 10-11: policy, then temperature step on the same sample (SB3; CleanRL resamples).
-    actor_loss, log_pi = sac_actor_loss(learner, actor, encoded, actor_input)
-    actor_loss = gradient_step(learner, "actor_loss", actor_loss, optimizer)
+# own version: images: the critics and pi_phi read o_t through the critic CNN, pi_theta its windows through its own
+def sac_update(learner: Learner, actor: str, batch: Batch, args: Args, frames: Optional[torch.Tensor] = None) -> dict:
+    """One SAC update, for the actor named `actor` with its Adam: "actor" (pi_phi, stage 1) or "transformer" (pi_theta,
+    stage 2, with `frames`: w_t's frames embedded by its own CNN). The critics, the actor, the temperature and the critic
+    targets, each once. The critic CNN is trained by the critic loss alone: pi_phi reads its encoding detached."""
+    policy, optimizer = getattr(learner, actor), getattr(learner, f"{actor}_optimizer")
+    # Alg. 1, lines 10-13 / Alg. 2, lines 5-8, for SAC: the clipped double-Q soft target, a' sampled from the policy.
+    with torch.no_grad():
+        next_encoded = learner.encode(batch.next_obs)
+        if frames is None:
+            next_output = policy(next_encoded)
+        else:  # w_{t+1}'s frames: w_t's shifted by one, then o_{t+1}'s
+            next_frames = torch.cat([frames[:, 1:], policy.embed_frames(batch.next_obs.rgb)[:, None]], 1)
+            next_output = policy(batch.next_windows, next_frames)
+        next_actions, next_log_pi = sample_action(*next_output)
+        next_q = torch.min(learner.qf1_target(next_encoded, next_actions), learner.qf2_target(next_encoded, next_actions))
+        next_q = next_q - learner.temperature() * next_log_pi
+        target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q  # truncated episodes bootstrap
+    encoded = learner.encode(batch.obs)  # with gradients: the critic loss trains the encoder
+    qf1_values = learner.qf1(encoded, batch.actions)
+    qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(encoded, batch.actions), target_q)
+    stats = {"qf_loss": gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer), "qf1_values": qf1_values.detach()}
+    # Alg. 1, lines 17-20 / Alg. 2, lines 10-13, for SAC: the policy step (dropout on), the temperature step toward
+    # the target entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one), the critic targets.
+    policy.train()
+    encoded = encoded.detach()
+    output = policy(encoded) if frames is None else policy(batch.windows, frames)
+    actor_loss, log_pi = sac_actor_loss(learner, output, encoded)
+    stats["actor_loss"] = gradient_step(learner, "actor_loss", actor_loss, optimizer)
+    policy.eval()
     alpha_loss = (-learner.temperature() * (log_pi.detach() + learner.target_entropy)).mean()
-    alpha_loss = gradient_step(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
-    return {"actor_loss": actor_loss, "alpha_loss": alpha_loss, "alpha": learner.temperature().detach()}
+    stats["alpha_loss"] = gradient_step(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
+    stats["alpha"] = learner.temperature().detach()
+    soft_update(learner, ("qf1", "qf2"), args.tau)
+    return stats  # tensors, reduced only when logged
 
 
 def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:  # shared
@@ -622,10 +640,8 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         # Alg. 1, lines 10-13 and 17-20: the accelerator's SAC update.
         if step > args.learning_starts and rb.size >= args.batch_size:
             for _ in updates_due(run, args.utd * N):
-                batch = rb.sample(args.batch_size, 1)
-                latest["qf_loss"], latest["qf1_values"], encoded = sac_critic_update(learner, batch, learner.actor, args)
-                latest.update(sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded))
-                soft_update(learner, ("qf1", "qf2"), args.tau)
+                batch = rb.sample(args.batch_size, context_len=1)  # pi_phi and the critics read o_t alone
+                latest.update(sac_update(learner, "actor", batch, args))
 
         # Alg. 1, lines 14-16: a behaviour-cloning round on T (Alg. 3), then T is cleared.
         if args.bc_epochs > 0 and crossed(step - N, step, args.bc_frequency) and trajectories.size > 0:
@@ -679,7 +695,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             else:
                 actions, _ = sample_action(*transformer(rollout.window.windows))
         next_obs, final_obs, rewards, terminations, done, finished = env_step(envs, learner.monitor, actions)
-        # Alg. 2, line 4: store one transition per slot; windows are gathered by index at sample time.
+        # Alg. 2, line 4: store the transition (an episode end also writes its final frame's row); windows by index.
         rb.add(rollout.obs, final_obs, actions, rewards, terminations, done, rollout.episode_ids, rollout.episode_steps)
         rollout.advance(next_obs, done)
         run.global_step = step = step + N
@@ -690,16 +706,8 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                frames = transformer.embed_frames(batch.windows.rgb)
-                with torch.no_grad():
-                    next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
-                qf_loss, qf1_values, encoded = sac_critic_update(learner, batch, transformer, args, next_frames)
-                latest.update(qf_loss=qf_loss, qf1_values=qf1_values)
-                transformer.train()  # dropout in updates only
-                actor = partial(transformer, frames=frames)
-                latest.update(sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows))
-                transformer.eval()
-                soft_update(learner, ("qf1", "qf2"), args.tau)
+                frames = transformer.embed_frames(batch.windows.rgb)  # each frame once; w_{t+1} shares C - 1 of them
+                latest.update(sac_update(learner, "transformer", batch, args, frames))
         log.losses(latest, step, run.stage)
 
         # Evaluation: dense right after the switch, where the hand-over dip happens.

@@ -218,8 +218,9 @@ def gaussian_head(out: torch.Tensor, log_std_min: float = -5.0, log_std_max: flo
 
 
 def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
-    """a = tanh(u), u = mean + std * eps (reparameterised), and log pi(a) [B] with the tanh correction (CleanRL's
-    formula, its 1e-6 included). Written out: torch.distributions.Normal checks its arguments, a host sync per call."""
+    """a = tanh(u), u = mean + std * eps (reparameterised), and log pi(a) [B] = log N(u) - sum log(1 - a^2 + 1e-6): the
+    tanh correction for actions in [-1, 1] (VecEnv rescales them), equal to CleanRL's log(scale * (1 - a^2) + 1e-6)
+    for bounds of +-1. Written out: torch.distributions.Normal checks its arguments, a host sync per call."""
     eps = torch.randn_like(mean)
     action = torch.tanh(mean + log_std.exp() * eps)
     log_prob = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi) - torch.log(1 - action.pow(2) + 1e-6)
@@ -227,32 +228,36 @@ def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tens
 
 
 class Actor(nn.Module):
-    """The accelerator's actor pi_phi: o_t -> (pre-tanh mean, log-std) of a tanh-squashed Gaussian over [-1, 1]."""
+    """The accelerator's actor pi_phi: o_t, the last observation of a window [B, C, obs_dim] -> (pre-tanh mean, log-std)
+    of a tanh-squashed Gaussian over [-1, 1]."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(obs_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
                                  nn.Linear(hidden_dim, 2 * act_dim))  # fmt: skip
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return gaussian_head(self.net(obs))
+    def forward(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return gaussian_head(self.net(windows[:, -1]))
 
 
 class QNetwork(nn.Module):  # shared
-    """Critic Q_phi(o_t, a) on the last observation of a window."""
+    """Critic Q_phi(o_t, a): o_t, the last observation of a window [B, C, obs_dim]."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
                                  nn.ReLU(), nn.Linear(hidden_dim, 1))  # fmt: skip
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, actions], 1)).squeeze(1)
+    def forward(self, windows: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([windows[:, -1], actions], 1)).squeeze(1)
 
 
 def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py)."""
+    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
+    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
     *lower, top = encoder.layers
+    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
+        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
     for layer in lower:
         x = layer(x, src_mask=causal_mask, is_causal=True)
     h = top.norm1(x)
@@ -340,7 +345,7 @@ class Learner:
         self.transformer.eval()
         transformer, actor = self.transformer, self.actor
         policies = {"transformer": lambda w: torch.tanh(transformer(w)[0])} if bc_steps > 0 or not stage1 else {}
-        return {**policies, "accelerator": lambda w: torch.tanh(actor(w[:, -1])[0])} if stage1 else policies
+        return {**policies, "accelerator": lambda w: torch.tanh(actor(w)[0])} if stage1 else policies
 
 
 def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
@@ -470,35 +475,38 @@ def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: to
     return loss.detach()
 
 
-def sac_critic_update(learner: Learner, batch: Batch, policy: nn.Module, next_actor_input: torch.Tensor, args: Args):
-    # Alg. 1 lines 10-13 / Alg. 2 lines 5-8, for SAC: clipped double-Q soft target, a' sampled from the policy.
-    with torch.no_grad():
-        next_actions, next_log_pi = sample_action(*policy(next_actor_input))
-        next_q = torch.min(learner.qf1_target(batch.next_obs, next_actions), learner.qf2_target(batch.next_obs, next_actions))
-        next_q = next_q - learner.temperature() * next_log_pi
-        # Truncation is not termination: only true terminal states stop the bootstrap.
-        target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
-    qf1_values = learner.qf1(batch.obs, batch.actions)
-    qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(batch.obs, batch.actions), target_q)
-    qf_loss = gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer)
-    return {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}  # reduced only when logged
-
-
-def sac_actor_loss(learner: Learner, actor: nn.Module, obs: torch.Tensor, actor_input: torch.Tensor):
-    """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)] (a reparameterised, alpha fixed), and log pi."""
-    actions, log_pi = sample_action(*actor(actor_input))
-    q = torch.min(learner.qf1(obs, actions), learner.qf2(obs, actions))
+def sac_actor_loss(learner: Learner, actor: nn.Module, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """SAC's policy loss E[alpha log pi(a|w) - min_i Q_i(o_t, a)] (a reparameterised, alpha fixed), and log pi."""
+    actions, log_pi = sample_action(*actor(windows))
+    q = torch.min(learner.qf1(windows, actions), learner.qf2(windows, actions))
     return (learner.temperature().detach() * log_pi - q).mean(), log_pi
 
 
-def sac_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch, actor_input: torch.Tensor) -> dict:
-    # Alg. 1 lines 17-18 / Alg. 2 lines 10-11, for SAC: the policy step, then the temperature step toward the target
-    # entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one).
-    actor_loss, log_pi = sac_actor_loss(learner, actor, batch.obs, actor_input)
-    actor_loss = gradient_step(learner, "actor_loss", actor_loss, optimizer)
+def sac_update(learner: Learner, actor: str, batch: Batch, args: Args) -> dict:
+    """One SAC update, for the actor named `actor` with its Adam: "actor" (pi_phi, stage 1) or "transformer" (pi_theta,
+    stage 2). The critics, the actor, the temperature and the critic targets, each once."""
+    policy, optimizer = getattr(learner, actor), getattr(learner, f"{actor}_optimizer")
+    # Alg. 1, lines 10-13 / Alg. 2, lines 5-8, for SAC: the clipped double-Q soft target, a' sampled from the policy.
+    with torch.no_grad():
+        next_actions, next_log_pi = sample_action(*policy(batch.next_windows))
+        next_windows = batch.next_windows
+        next_q = torch.min(learner.qf1_target(next_windows, next_actions), learner.qf2_target(next_windows, next_actions))
+        next_q = next_q - learner.temperature() * next_log_pi
+        target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q  # truncated episodes bootstrap
+    qf1_values = learner.qf1(batch.windows, batch.actions)
+    qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(batch.windows, batch.actions), target_q)
+    stats = {"qf_loss": gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer), "qf1_values": qf1_values.detach()}
+    # Alg. 1, lines 17-20 / Alg. 2, lines 10-13, for SAC: the policy step (dropout on), the temperature step toward
+    # the target entropy on the same sample (Stable-Baselines3's way; CleanRL draws a second one), the critic targets.
+    policy.train()
+    actor_loss, log_pi = sac_actor_loss(learner, policy, batch.windows)
+    stats["actor_loss"] = gradient_step(learner, "actor_loss", actor_loss, optimizer)
+    policy.eval()
     alpha_loss = (-learner.temperature() * (log_pi.detach() + learner.target_entropy)).mean()
-    alpha_loss = gradient_step(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
-    return {"actor_loss": actor_loss, "alpha_loss": alpha_loss, "alpha": learner.temperature().detach()}
+    stats["alpha_loss"] = gradient_step(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
+    stats["alpha"] = learner.temperature().detach()
+    soft_update(learner, ("qf1", "qf2"), args.tau)
+    return stats  # tensors, reduced only when logged
 
 
 def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) -> torch.Tensor:  # shared
@@ -525,7 +533,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             bc_loss = bc_loss_of(transformer(w), y)
             losses.append(gradient_step(learner, "bc_loss", bc_loss, learner.transformer_optimizer))
             if args.ascent:  # Alg. 4, lines 2-5, for SAC: a step on SAC's actor loss of pi_theta(w), same minibatch
-                ascent_loss, _ = sac_actor_loss(learner, transformer, w[:, -1], w)
+                ascent_loss, _ = sac_actor_loss(learner, transformer, w)
                 ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
     transformer.eval()
     trajectories.size = 0  # Alg. 1, line 15: cleared, T holds only fresh data
@@ -629,7 +637,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         step = run.global_step
         # Alg. 1, lines 5-6: uniform random actions first, then a sample of pi_phi(.|o_t).
         with torch.no_grad():
-            mean, log_std = learner.actor(rollout.obs)
+            mean, log_std = learner.actor(rollout.window.windows)
             actions = sample_action(mean, log_std)[0] if step >= args.learning_starts else torch.rand_like(mean) * 2 - 1
         next_obs, final_obs, rewards, terminations, done, finished = env_step(envs, learner.monitor, actions)
         # Alg. 1, line 7: store the transition; o_{t+1} is the true final observation at an episode end.
@@ -639,7 +647,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             if args.bc_state_noise > 0:
                 noised = rollout.window.windows + torch.randn_like(rollout.window.windows) * args.bc_state_noise
                 with torch.no_grad():
-                    trajectories.add(noised, torch.cat(learner.actor(noised[:, -1]), 1))
+                    trajectories.add(noised, torch.cat(learner.actor(noised), 1))
             else:
                 trajectories.add(rollout.window.windows, torch.cat([mean, log_std], 1))
         rollout.advance(next_obs, done)
@@ -649,10 +657,8 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         # Alg. 1, lines 10-13 and 17-20: the accelerator's SAC update.
         if step > args.learning_starts and rb.size >= args.batch_size:
             for _ in updates_due(run, args.utd * N):
-                batch = rb.sample(args.batch_size, 1)
-                latest.update(sac_critic_update(learner, batch, learner.actor, batch.next_obs, args))
-                latest.update(sac_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs))
-                soft_update(learner, ("qf1", "qf2"), args.tau)
+                batch = rb.sample(args.batch_size, context_len=1)  # pi_phi and the critics read o_t alone
+                latest.update(sac_update(learner, "actor", batch, args))
 
         # Alg. 1, lines 14-16: a behaviour-cloning round on T (Alg. 3), then T is cleared.
         if args.bc_epochs > 0 and crossed(step - N, step, args.bc_frequency) and trajectories.size > 0:
@@ -717,12 +723,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                transformer, optimizer = learner.transformer, learner.transformer_optimizer
-                latest.update(sac_critic_update(learner, batch, transformer, batch.next_windows, args))
-                transformer.train()  # dropout in updates only
-                latest.update(sac_actor_update(learner, transformer, optimizer, batch, batch.windows))
-                transformer.eval()
-                soft_update(learner, ("qf1", "qf2"), args.tau)
+                latest.update(sac_update(learner, "transformer", batch, args))
         log.losses(latest, step, run.stage)
 
         # Evaluation: dense right after the switch, where the hand-over dip happens.

@@ -71,7 +71,7 @@ class Args:
     hidden_dim: int = 256  # units of each LSTM layer (actor and each critic) and width of the critics' two MLP layers
     lstm_layers: int = 2  # stacked LSTM layers of the accelerator's actor and of each critic
     lstm_dropout: float = 0.05  # dropout between the LSTM layers, only inside updates
-    max_grad_norm: float = 1e5  # gradient-norm clip of every TD3 critic and actor step, both stages (the paper's 1e5: off)
+    max_grad_norm: float = 1e5  # gradient-norm clip of each TD3 critic and actor step (the paper's; a no-op below it)
 
     # the transformer actor
     context_len: int = 5  # context length C: observations per window, of the LSTM accelerator and of the transformer
@@ -228,8 +228,11 @@ class QNetwork(nn.Module):
 
 
 def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py)."""
+    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
+    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
     *lower, top = encoder.layers
+    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
+        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
     for layer in lower:
         x = layer(x, src_mask=causal_mask, is_causal=True)
     h = top.norm1(x)
@@ -277,15 +280,15 @@ class Learner:
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
         lstm = (obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout)
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
-        # Alg. 1, lines 1-2: the LSTM actor and twin critics, the transformer, all with targets. Dropout only in updates:
-        # the actors act in eval mode; the critics stay in train mode (cuDNN's LSTM backward needs it, also through Q1).
+        # Alg. 1, lines 1-2: the LSTM actor and twin critics, the transformer, all with targets. The actors act in eval
+        # mode. The online critics stay in train mode: cuDNN's LSTM backward needs it, and Q1 then scores the actor's
+        # action with the dropout its own loss is fit with (as dropout critics do in DroQ); the targets run in eval mode.
         self.actor, self.actor_target = (Actor(*lstm).to(device).eval() for _ in range(2))
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*lstm).to(device) for _ in range(4))
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
         for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
             getattr(self, f"{name}_target").load_state_dict(getattr(self, name).state_dict())
             getattr(self, f"{name}_target").requires_grad_(False).eval()
-        self.max_grad_norm = args.max_grad_norm  # of every TD3 critic and actor step
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
         self.q_optimizer = adam([*self.qf1.parameters(), *self.qf2.parameters()], args.learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
@@ -439,29 +442,35 @@ def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: to
     return loss.detach()
 
 
-def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, next_actor_input: torch.Tensor, args: Args):
-    # Alg. 1 lines 10-13 / Alg. 2 lines 5-8: clipped double-Q target with policy smoothing; the critics read windows.
+# own version: the critics encode w_t by LSTM (Q1's encoding for the actor step without a graph); steps clip the gradient
+def td3_update(learner: Learner, actor: str, batch: Batch, update_count: int, args: Args) -> dict:
+    """One TD3 update, for the actor named `actor` with its target and Adam: "actor" (pi_phi, stage 1) or "transformer"
+    (pi_theta, stage 2). The critics every time, the actor and the targets every policy_frequency-th time."""
+    policy, policy_target, optimizer = (getattr(learner, actor + part) for part in ("", "_target", "_optimizer"))
+    # Alg. 1, lines 10-13 / Alg. 2, lines 5-8: the clipped double-Q target with target policy smoothing.
     with torch.no_grad():
         noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
-        next_actions = (target_actor(next_actor_input) + noise).clamp(-1, 1)
+        next_actions = (policy_target(batch.next_windows) + noise).clamp(-1, 1)
         next_windows = batch.next_windows
         next_q = torch.min(learner.qf1_target(next_windows, next_actions), learner.qf2_target(next_windows, next_actions))
-        # Truncation is not termination: only true terminal states stop the bootstrap.
-        target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
+        target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q  # truncated episodes bootstrap
     qf1_values = learner.qf1(batch.windows, batch.actions)
     qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(batch.windows, batch.actions), target_q)
-    qf_loss = gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer, learner.max_grad_norm)
-    return {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}  # reduced only when logged
-
-
-def td3_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch, actor_input: torch.Tensor) -> dict:
-    # Alg. 1 lines 17-18 / Alg. 2 lines 10-11: deterministic policy gradient through Q1. The critic's window encoding
-    # does not depend on the actor: without a graph the backward pass skips the critic's LSTM, the gradient is the same.
-    actions = actor(actor_input)
-    with torch.no_grad():
-        critic_features = learner.qf1.features(batch.windows)
-    actor_loss = -learner.qf1.value(critic_features, actions).mean()
-    return {"actor_loss": gradient_step(learner, "actor_loss", actor_loss, optimizer, learner.max_grad_norm)}
+    qf_loss = gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer, args.max_grad_norm)
+    stats = {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}
+    if update_count % args.policy_frequency == 0:
+        # Alg. 1, lines 17-20 / Alg. 2, lines 10-13: the deterministic policy gradient through Q1 (dropout on), then
+        # the soft target updates. Q1's encoding of w_t does not depend on the actor: without a graph, the backward
+        # pass skips the critic's LSTM and the gradient is the same.
+        policy.train()  # (cuDNN's LSTM backward also needs train mode)
+        actions = policy(batch.windows)
+        with torch.no_grad():
+            critic_features = learner.qf1.features(batch.windows)
+        actor_loss = -learner.qf1.value(critic_features, actions).mean()
+        stats["actor_loss"] = gradient_step(learner, "actor_loss", actor_loss, optimizer, args.max_grad_norm)
+        policy.eval()
+        soft_update(learner, ("qf1", "qf2", actor), args.tau)
+    return stats  # tensors, reduced only when logged
 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
@@ -616,12 +625,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         if step > args.learning_starts and rb.size >= args.batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.batch_size, args.context_len)
-                latest.update(td3_critic_update(learner, batch, learner.actor_target, batch.next_windows, args))
-                if run.update_count % args.policy_frequency == 0:
-                    learner.actor.train()  # dropout between LSTM layers in updates only (and cuDNN's backward needs it)
-                    latest.update(td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.windows))
-                    learner.actor.eval()
-                    soft_update(learner, ("qf1", "qf2", "actor"), args.tau)
+                latest.update(td3_update(learner, "actor", batch, run.update_count, args))
 
         # Alg. 1, lines 14-16: a behaviour-cloning round on T (Alg. 3), then T is cleared.
         if args.bc_epochs > 0 and crossed(step - N, step, args.bc_frequency) and trajectories.size > 0:
@@ -687,13 +691,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                transformer, optimizer = learner.transformer, learner.transformer_optimizer
-                latest.update(td3_critic_update(learner, batch, learner.transformer_target, batch.next_windows, args))
-                if run.update_count % args.policy_frequency == 0:
-                    transformer.train()  # dropout in updates only
-                    latest.update(td3_actor_update(learner, transformer, optimizer, batch, batch.windows))
-                    transformer.eval()
-                    soft_update(learner, ("transformer", "qf1", "qf2"), args.tau)
+                latest.update(td3_update(learner, "transformer", batch, run.update_count, args))
         log.losses(latest, step, run.stage)
 
         # Evaluation: dense right after the switch, where the hand-over dip happens.
@@ -940,7 +938,7 @@ def validate(a: Args) -> None:  # shared
             raise UsageError(message)
 
 
-# own version: gymnasium envs only, the POMDP mask of a table id before any env is made (and warns)
+# own version: gymnasium envs only, the POMDP mask of a table id checked before any env is made
 def own_checks(a: Args) -> list[tuple[bool, str]]:
     """This script's checks beyond validate's: (condition that must hold, the line that says why not)."""
     if a.env_id in POMDP_LAYOUTS:  # raises its own UsageError

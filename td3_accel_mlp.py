@@ -221,32 +221,35 @@ def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: to
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
 class Actor(nn.Module):
-    """The accelerator's actor pi_phi: o_t -> a in [-1, 1]."""
+    """The accelerator's actor pi_phi: o_t, the last observation of a window [B, C, obs_dim] -> a in [-1, 1]."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(obs_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim), nn.ReLU(),
                                  nn.Linear(hidden_dim, act_dim), nn.Tanh())  # fmt: skip
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
+    def forward(self, windows: torch.Tensor) -> torch.Tensor:
+        return self.net(windows[:, -1])
 
 
 class QNetwork(nn.Module):  # shared
-    """Critic Q_phi(o_t, a) on the last observation of a window."""
+    """Critic Q_phi(o_t, a): o_t, the last observation of a window [B, C, obs_dim]."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(obs_dim + act_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
                                  nn.ReLU(), nn.Linear(hidden_dim, 1))  # fmt: skip
 
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, actions], 1)).squeeze(1)
+    def forward(self, windows: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([windows[:, -1], actions], 1)).squeeze(1)
 
 
 def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py)."""
+    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
+    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
     *lower, top = encoder.layers
+    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
+        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
     for layer in lower:
         x = layer(x, src_mask=causal_mask, is_causal=True)
     h = top.norm1(x)
@@ -296,7 +299,7 @@ class Learner:
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
         # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets. Dropout only in
         # updates: the transformer acts in eval mode.
-        self.actor, self.actor_target = (Actor(*mlp).to(device) for _ in range(2))
+        self.actor, self.actor_target = (Actor(*mlp).to(device).eval() for _ in range(2))
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*mlp).to(device) for _ in range(4))
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
         for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
@@ -320,8 +323,10 @@ class Learner:
         """Deterministic policies on windows [N, C, obs_dim]: the transformer (once BC has trained it, or in stage 2)
         and, in stage 1, the accelerator on the window's last observation."""
         self.transformer.eval()
-        actor, policies = self.actor, {"transformer": self.transformer} if bc_steps > 0 or not stage1 else {}
-        return {**policies, "accelerator": lambda windows: actor(windows[:, -1])} if stage1 else policies
+        policies = {"transformer": self.transformer} if bc_steps > 0 or not stage1 else {}
+        if stage1:
+            policies["accelerator"] = self.actor
+        return policies
 
 
 def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
@@ -451,24 +456,29 @@ def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: to
     return loss.detach()
 
 
-def td3_critic_update(learner: Learner, batch: Batch, target_actor: nn.Module, next_actor_input: torch.Tensor, args: Args):
-    # Alg. 1 lines 10-13 / Alg. 2 lines 5-8: clipped double-Q target with policy smoothing.
+def td3_update(learner: Learner, actor: str, batch: Batch, update_count: int, args: Args) -> dict:  # shared
+    """One TD3 update, for the actor named `actor` with its target and Adam: "actor" (pi_phi, stage 1) or "transformer"
+    (pi_theta, stage 2). The critics every time, the actor and the targets every policy_frequency-th time."""
+    policy, policy_target, optimizer = (getattr(learner, actor + part) for part in ("", "_target", "_optimizer"))
+    # Alg. 1, lines 10-13 / Alg. 2, lines 5-8: the clipped double-Q target with target policy smoothing.
     with torch.no_grad():
         noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
-        next_actions = (target_actor(next_actor_input) + noise).clamp(-1, 1)
-        next_q = torch.min(learner.qf1_target(batch.next_obs, next_actions), learner.qf2_target(batch.next_obs, next_actions))
-        # Truncation is not termination: only true terminal states stop the bootstrap.
-        target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
-    qf1_values = learner.qf1(batch.obs, batch.actions)
-    qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(batch.obs, batch.actions), target_q)
-    qf_loss = gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer)
-    return {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}  # reduced only when logged
-
-
-def td3_actor_update(learner: Learner, actor: nn.Module, optimizer, batch: Batch, actor_input: torch.Tensor) -> dict:
-    # Alg. 1 lines 17-18 / Alg. 2 lines 10-11: deterministic policy gradient through Q1.
-    actor_loss = -learner.qf1(batch.obs, actor(actor_input)).mean()
-    return {"actor_loss": gradient_step(learner, "actor_loss", actor_loss, optimizer)}
+        next_actions = (policy_target(batch.next_windows) + noise).clamp(-1, 1)
+        next_windows = batch.next_windows
+        next_q = torch.min(learner.qf1_target(next_windows, next_actions), learner.qf2_target(next_windows, next_actions))
+        target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q  # truncated episodes bootstrap
+    qf1_values = learner.qf1(batch.windows, batch.actions)
+    qf_loss = F.mse_loss(qf1_values, target_q) + F.mse_loss(learner.qf2(batch.windows, batch.actions), target_q)
+    stats = {"qf_loss": gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer), "qf1_values": qf1_values.detach()}
+    if update_count % args.policy_frequency == 0:
+        # Alg. 1, lines 17-20 / Alg. 2, lines 10-13: the deterministic policy gradient through Q1 (dropout on), then
+        # the soft target updates.
+        policy.train()
+        actor_loss = -learner.qf1(batch.windows, policy(batch.windows)).mean()
+        stats["actor_loss"] = gradient_step(learner, "actor_loss", actor_loss, optimizer)
+        policy.eval()
+        soft_update(learner, ("qf1", "qf2", actor), args.tau)
+    return stats  # tensors, reduced only when logged
 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
@@ -490,7 +500,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
             losses.append(gradient_step(learner, "bc_loss", bc_loss, learner.transformer_optimizer))
             soft_update(learner, ("transformer",), args.tau)  # Alg. 3, line 5
             if args.ascent:  # Alg. 4, lines 2-5: ascend Q1(o_t, pi_theta(w)) on the same minibatch
-                ascent_loss = -learner.qf1(w[:, -1], transformer(w)).mean()
+                ascent_loss = -learner.qf1(w, transformer(w)).mean()
                 ascent_losses.append(gradient_step(learner, "ascent_loss", ascent_loss, learner.ascent_optimizer))
                 soft_update(learner, ("transformer",), args.tau)
     transformer.eval()
@@ -600,7 +610,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             if random_phase:
                 actions = torch.rand(N, envs.act_dim, device=envs.device) * 2 - 1
             else:
-                clean_actions = learner.actor(rollout.obs)
+                clean_actions = learner.actor(rollout.window.windows)
                 actions = (clean_actions + torch.randn_like(clean_actions) * args.exploration_noise).clamp(-1, 1)
         next_obs, final_obs, rewards, terminations, done, finished = env_step(envs, learner.monitor, actions)
         # Alg. 1, line 7: store the transition; o_{t+1} is the true final observation at an episode end.
@@ -610,7 +620,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             if args.bc_state_noise > 0:
                 noised = rollout.window.windows + torch.randn_like(rollout.window.windows) * args.bc_state_noise
                 with torch.no_grad():
-                    trajectories.add(noised, learner.actor(noised[:, -1]))
+                    trajectories.add(noised, learner.actor(noised))
             else:
                 trajectories.add(rollout.window.windows, clean_actions)
         rollout.advance(next_obs, done)
@@ -620,11 +630,8 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
         # Alg. 1, lines 10-13 and 17-20: the accelerator's TD3 update.
         if step > args.learning_starts and rb.size >= args.batch_size:
             for _ in updates_due(run, args.utd * N):
-                batch = rb.sample(args.batch_size, 1)
-                latest.update(td3_critic_update(learner, batch, learner.actor_target, batch.next_obs, args))
-                if run.update_count % args.policy_frequency == 0:
-                    latest.update(td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs))
-                    soft_update(learner, ("qf1", "qf2", "actor"), args.tau)
+                batch = rb.sample(args.batch_size, context_len=1)  # pi_phi and the critics read o_t alone
+                latest.update(td3_update(learner, "actor", batch, run.update_count, args))
 
         # Alg. 1, lines 14-16: a behaviour-cloning round on T (Alg. 3), then T is cleared.
         if args.bc_epochs > 0 and crossed(step - N, step, args.bc_frequency) and trajectories.size > 0:
@@ -690,13 +697,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                transformer, optimizer = learner.transformer, learner.transformer_optimizer
-                latest.update(td3_critic_update(learner, batch, learner.transformer_target, batch.next_windows, args))
-                if run.update_count % args.policy_frequency == 0:
-                    transformer.train()  # dropout in updates only
-                    latest.update(td3_actor_update(learner, transformer, optimizer, batch, batch.windows))
-                    transformer.eval()
-                    soft_update(learner, ("transformer", "qf1", "qf2"), args.tau)
+                latest.update(td3_update(learner, "transformer", batch, run.update_count, args))
         log.losses(latest, step, run.stage)
 
         # Evaluation: dense right after the switch, where the hand-over dip happens.

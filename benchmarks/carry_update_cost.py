@@ -1,7 +1,8 @@
-"""Milliseconds per stage-2 gradient step of td3_accel_mlp.py (HalfCheetah-v4 sizes, batch 256, C 3, one critic
-and one actor step) sampling from a stage-2 buffer of 1.5k transitions (an empty start after 1.5k steps) and of
-51.5k (the default carry of 50k, plus the same 1.5k): what the carry costs per update. Interleaved repeats, in
-one process, on random observations; windows gathered by index from 1000-step episodes.
+"""Milliseconds per stage-2 gradient step of td3_accel_mlp.py (HalfCheetah-v4 sizes, batch 256, C 3; one td3_update
+with its critic and its actor step, and the soft target updates that follow the actor step) sampling from a stage-2
+buffer of 1.5k transitions (an empty start after 1.5k steps) and of 51.5k (the default carry of 50k, plus the same
+1.5k): what the carry costs per update. Interleaved repeats, in one process, on random observations; windows
+gathered by index from 1000-step episodes.
 
     OMP_NUM_THREADS=1 python benchmarks/carry_update_cost.py --repeats 6
 """
@@ -47,8 +48,7 @@ def main():
             start = time.perf_counter()
             for _ in range(a.updates):
                 batch = rb.sample(args.stage2_batch_size, args.context_len)
-                td3.td3_critic_update(learner, batch, learner.transformer_target, batch.next_windows, args)
-                td3.td3_actor_update(learner, learner.transformer, learner.transformer_optimizer, batch, batch.windows)
+                td3.td3_update(learner, "transformer", batch, args.policy_frequency, args)  # critic and actor step
             times[name].append((time.perf_counter() - start) / a.updates * 1e3)
     learner.monitor.check()
     for name, ms in times.items():

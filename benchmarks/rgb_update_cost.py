@@ -1,8 +1,8 @@
 """Seconds per gradient step of sac_accel_rgb.py at its default sizes (64x64 frames, C 5, batch 256), on random
 frames, for the path the script runs and the path it ran before (each window slot through the transformer's CNN
 on its own; kept here only), timed in the same process: a stage-1 SAC step (critic with the CNN encoder, then actor
-and temperature; the same in both), a stage-2 SAC step (the transformer actor on w_t, the critic target on w_{t+1})
-and a BC step (Alg. 3, on a minibatch of T's overlapping windows). Then what the costs mean for the stage-1 loop
+and temperature, then the critic targets' soft update; the same in both), a stage-2 SAC step (the transformer actor
+on w_t, the critic target on w_{t+1}) and a BC step (Alg. 3, on a minibatch of T's overlapping windows). Then what the costs mean for the stage-1 loop
 against the same loop without BC (a bare CNN SAC loop of ManiSkill's sac_rgbd.py shape), with the env's step rate
 measured here: seconds per env step = 1 / env_sps + utd * SAC step + bc_epochs * ceil(T / 256) BC steps / T.
 
@@ -11,13 +11,13 @@ measured here: seconds per env step = 1 / env_sps + utd * SAC step + bc_epochs *
 """
 
 import argparse
-import functools
 import math
 import os
 import sys
 import time
 
 import torch
+import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sac_accel_rgb as rgb  # noqa: E402
@@ -73,27 +73,33 @@ def main():
     bc_windows = rgb.Obs(frame_pool[inverse], torch.randn(args.bc_batch_size, C, state_dim, device=device))
     labels = torch.randn(args.bc_batch_size, 2 * act_dim, device=device)
 
-    def stage1_step():
-        _, _, encoded = rgb.sac_critic_update(learner, batch, learner.actor, args)
-        rgb.sac_actor_update(learner, learner.actor, learner.actor_optimizer, encoded, encoded)
+    def stage1_step():  # the stage-1 update of the script's run_stage1 (its batch's windows go unread)
+        rgb.sac_update(learner, "actor", batch, args)
 
-    def stage2_before():  # the stage-2 update before encode-once: every slot of w_{t+1} and of w_t through the CNN
-        _, _, encoded = rgb.sac_critic_update(learner, batch, transformer, args)
+    def stage2_before():  # the stage-2 update before encode-once (a copy kept here only): every slot of w_{t+1}, then
+        # of w_t, through the transformer's CNN; otherwise sac_update's steps, in its order
+        with torch.no_grad():
+            next_encoded = learner.encode(batch.next_obs)
+            next_actions, next_log_pi = rgb.sample_action(*transformer(batch.next_windows))
+            next_q = torch.min(learner.qf1_target(next_encoded, next_actions), learner.qf2_target(next_encoded, next_actions))
+            next_q = next_q - learner.temperature() * next_log_pi
+            target_q = batch.rewards + args.gamma * (1 - batch.terminations) * next_q
+        encoded = learner.encode(batch.obs)
+        qf_loss = F.mse_loss(learner.qf1(encoded, batch.actions), target_q) + F.mse_loss(
+            learner.qf2(encoded, batch.actions), target_q
+        )
+        rgb.gradient_step(learner, "qf_loss", qf_loss, learner.q_optimizer)
         transformer.train()
-        rgb.sac_actor_update(learner, transformer, learner.transformer_optimizer, encoded, batch.windows)
+        actor_loss, log_pi = rgb.sac_actor_loss(learner, transformer(batch.windows), encoded.detach())
+        rgb.gradient_step(learner, "actor_loss", actor_loss, learner.transformer_optimizer)
         transformer.eval()
-        rgb.soft_update(learner, ("qf1", "qf2"), args.tau)  # as run_stage2 does
+        alpha_loss = (-learner.temperature() * (log_pi.detach() + learner.target_entropy)).mean()
+        rgb.gradient_step(learner, "alpha_loss", alpha_loss, learner.alpha_optimizer)
+        rgb.soft_update(learner, ("qf1", "qf2"), args.tau)
 
     def stage2_now():  # the stage-2 update of the script's run_stage2 (a copy: keep it in step)
         frames = transformer.embed_frames(batch.windows.rgb)
-        with torch.no_grad():
-            next_frames = torch.cat([frames[:, 1:], transformer.embed_frames(batch.next_obs.rgb)[:, None]], 1)
-        _, _, encoded = rgb.sac_critic_update(learner, batch, transformer, args, next_frames)
-        transformer.train()
-        actor = functools.partial(transformer, frames=frames)
-        rgb.sac_actor_update(learner, actor, learner.transformer_optimizer, encoded, batch.windows)
-        transformer.eval()
-        rgb.soft_update(learner, ("qf1", "qf2"), args.tau)
+        rgb.sac_update(learner, "transformer", batch, args, frames)
 
     def bc_step(frames_of):
         def step():

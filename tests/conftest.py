@@ -111,13 +111,22 @@ def td3_soft_updates(stage1, final):
     return {
         ("qf1", "qf2", "actor"): stage1_delayed,
         ("transformer",): stage1["run"]["bc_steps"],
-        ("transformer", "qf1", "qf2"): stage2_delayed,
+        ("qf1", "qf2", "transformer"): stage2_delayed,
     }
 
 
 def sac_soft_updates(stage1, final):
     """SAC: no target actors; the critic targets after every gradient step of both stages."""
     return {("qf1", "qf2"): final["run"]["update_count"]}
+
+
+def td3_critic_step(module, learner, batch, args):
+    """td3_update in critic-only mode: an update_count that is no multiple of policy_frequency, so the delayed actor
+    step and the soft updates wait."""
+    assert args.policy_frequency > 1, "a critic-only TD3 update needs policy_frequency > 1"
+    stats = module.td3_update(learner, "actor", batch, 1, args)
+    assert "actor_loss" not in stats
+    return stats
 
 
 # Every script of the project, with what its tiny end-to-end runs need: `gym_env` is a fast gymnasium env
@@ -132,7 +141,8 @@ def sac_soft_updates(stage1, final):
 #   resume_lr_flags        (flag, value, optimizers it sets): every stage-1 optimizer, each rate a flag
 #   maniskill_defaults     args a ManiSkill run on CPU gets from the env-family defaults
 #   bc_labels(learner, w)  the noise-free label that stage 1 pushes into T for windows w [N, C, obs_dim]
-#   critic_update(module, learner, batch, args)   one accelerator critic update (stage 1)
+#   critic_update(module, learner, batch, args)   one stage-1 update whose critic step is the first thing it does:
+#                          TD3's update in critic-only mode; SAC's whole update (critic step, then actor and temperature)
 SCRIPTS = {
     "td3_accel_mlp": dict(
         gym_env="Pendulum-v1",
@@ -148,10 +158,8 @@ SCRIPTS = {
             ("--bc-learning-rate", "2e-4", ("transformer_optimizer",)),
         ],
         maniskill_defaults=dict(gamma=0.8, tau=0.01, num_envs=1),
-        bc_labels=lambda learner, windows: learner.actor(windows[:, -1]),
-        critic_update=lambda m, learner, batch, args: m.td3_critic_update(
-            learner, batch, learner.actor_target, batch.next_obs, args
-        ),
+        bc_labels=lambda learner, windows: learner.actor(windows[:, -1:]),  # o_t alone: a window of one
+        critic_update=td3_critic_step,
     ),
     "sac_accel_state": dict(
         gym_env="Pendulum-v1",
@@ -169,8 +177,8 @@ SCRIPTS = {
             ("--bc-learning-rate", "2e-4", ("transformer_optimizer",)),
         ],
         maniskill_defaults=dict(gamma=0.99, tau=0.005, num_envs=1, utd=0.5),
-        bc_labels=lambda learner, windows: torch.cat(learner.actor(windows[:, -1]), 1),
-        critic_update=lambda m, learner, batch, args: m.sac_critic_update(learner, batch, learner.actor, batch.next_obs, args),
+        bc_labels=lambda learner, windows: torch.cat(learner.actor(windows[:, -1:]), 1),  # o_t alone: a window of one
+        critic_update=lambda m, learner, batch, args: m.sac_update(learner, "actor", batch, args),
     ),
     "td3_accel_lstm_pomdp": dict(
         gym_env="Pendulum-v1",
@@ -187,9 +195,7 @@ SCRIPTS = {
         ],
         maniskill_defaults=None,
         bc_labels=lambda learner, windows: learner.actor(windows),  # the LSTM labels the whole window
-        critic_update=lambda m, learner, batch, args: m.td3_critic_update(
-            learner, batch, learner.actor_target, batch.next_windows, args
-        ),
+        critic_update=td3_critic_step,
     ),
     "sac_accel_rgb": dict(
         gym_env=None,  # ManiSkill camera tasks only
@@ -209,7 +215,7 @@ SCRIPTS = {
         ],
         maniskill_defaults=dict(gamma=0.99, tau=0.005, num_envs=1, utd=0.25),
         bc_labels=lambda learner, windows: torch.cat(learner.actor(learner.encode(windows[:, -1])), 1),
-        critic_update=lambda m, learner, batch, args: m.sac_critic_update(learner, batch, learner.actor, args),
+        critic_update=lambda m, learner, batch, args: m.sac_update(learner, "actor", batch, args),
     ),
 }
 

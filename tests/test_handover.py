@@ -16,8 +16,8 @@ def test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor
     args = tiny_args(script, stage2_actor_lr=1.234e-4)
     learner = script.Learner(args, obs_dim=5, act_dim=2, device=torch.device("cpu"))
     # give the critic optimizer some state
-    # The critics read o_t, or the window w_t where they are sequence models (the LSTM script's).
-    shape = (8, args.context_len, 5) if script.SCRIPT_NAME == "td3_accel_lstm_pomdp" else (8, 5)
+    # The critics read windows w_t: the LSTM script's all of it, the MLP critics its last observation o_t.
+    shape = (8, args.context_len, 5)
     loss = (
         (learner.qf1(torch.randn(shape), torch.randn(8, 2)) + learner.qf2(torch.randn(shape), torch.randn(8, 2))).pow(2).mean()
     )

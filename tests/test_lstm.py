@@ -176,11 +176,7 @@ def test_accelerator_buffer_windows_never_cross_episodes(tmp_path, monkeypatch):
     CounterEnv (episodes of 5 and 7 steps) and a 60-slot ring, every window is one episode's consecutive
     observations, left-padded, and the critics and the actor train on exactly those windows."""
     seen = {"windows": 0, "critic": 0, "actor": 0}
-    original_sample, original_critic, original_actor = (
-        lstm.ReplayBuffer.sample,
-        lstm.td3_critic_update,
-        lstm.td3_actor_update,
-    )
+    original_sample, original_update = lstm.ReplayBuffer.sample, lstm.td3_update
     batches = []
 
     def spy_sample(self, batch_size, context_len):
@@ -196,19 +192,29 @@ def test_accelerator_buffer_windows_never_cross_episodes(tmp_path, monkeypatch):
         batches.append(batch)
         return batch
 
-    def spy_critic(learner, batch, target_actor, next_actor_input, args):
-        assert batch is batches[-1] and next_actor_input is batch.next_windows and target_actor is learner.actor_target
+    def spy_update(learner, actor, batch, update_count, args):
+        # the accelerator's update on the batch just sampled: the critics read its windows, the target actor its
+        # next windows, and the actor (in the actor step) its windows
+        assert actor == "actor" and batch is batches[-1]
+        reads, handles = set(), []
+        for name in ("actor", "actor_target", "qf1", "qf2"):
+            record = lambda module, a, name=name: reads.add((name, a[0] is batch.windows, a[0] is batch.next_windows))
+            handles.append(getattr(learner, name).register_forward_pre_hook(record))
+        try:
+            stats = original_update(learner, actor, batch, update_count, args)
+        finally:
+            for handle in handles:
+                handle.remove()
+        stepped = "actor_loss" in stats
+        assert reads == {("actor_target", False, True), ("qf1", True, False), ("qf2", True, False)} | (
+            {("actor", True, False)} if stepped else set()
+        )
         seen["critic"] += 1
-        return original_critic(learner, batch, target_actor, next_actor_input, args)
-
-    def spy_actor(learner, actor, optimizer, batch, actor_input):
-        assert actor is learner.actor and actor_input is batch.windows
-        seen["actor"] += 1
-        return original_actor(learner, actor, optimizer, batch, actor_input)
+        seen["actor"] += stepped
+        return stats
 
     monkeypatch.setattr(lstm.ReplayBuffer, "sample", spy_sample)
-    monkeypatch.setattr(lstm, "td3_critic_update", spy_critic)
-    monkeypatch.setattr(lstm, "td3_actor_update", spy_actor)
+    monkeypatch.setattr(lstm, "td3_update", spy_update)
     argv = ["--env-id", "tests.envs:Counter-v0", "--stage1-steps", "200", "--stage2-steps", "0", *TINY,
             "--buffer-size", "60", "--context-len", "4"]  # fmt: skip
     code, run_dir = run_script(lstm, argv, tmp_path, monkeypatch)
@@ -223,7 +229,7 @@ def test_accelerator_buffer_windows_never_cross_episodes(tmp_path, monkeypatch):
 # ---------------------------------------------------------------------------------------
 def test_dropout_only_inside_updates_and_critics_always_train(tmp_path, monkeypatch):
     modes = {"acting": set(), "actor_update": set(), "critic_update": set()}
-    original_env_step, original_actor, original_critic = lstm.env_step, lstm.td3_actor_update, lstm.td3_critic_update
+    original_env_step, original_update = lstm.env_step, lstm.td3_update
 
     live = {}
     Capture(monkeypatch, lstm, "run_stage1", lambda s: live.update(s=s))
@@ -235,17 +241,23 @@ def test_dropout_only_inside_updates_and_critics_always_train(tmp_path, monkeypa
             modes["acting"].add((s.learner.actor.training, s.learner.actor_target.training, s.learner.qf1.training))
         return original_env_step(envs, monitor, actions)
 
-    def spy_actor(learner, actor, *args):
-        modes["actor_update"].add((actor.training, learner.qf1.training))
-        return original_actor(learner, actor, *args)
-
-    def spy_critic(learner, *args):
-        modes["critic_update"].add((learner.qf1.training, learner.qf2.training, learner.qf1_target.training))
-        return original_critic(learner, *args)
+    def spy_update(learner, actor, *args):
+        # The modes while each step runs: the actor's forward happens in the actor step only (its target computes
+        # the critic target); qf1's forward in the critic step only (the actor step reads Q1 by features and value).
+        policy = getattr(learner, actor)
+        record_actor = lambda *_: modes["actor_update"].add((policy.training, learner.qf1.training))
+        record_critic = lambda *_: modes["critic_update"].add(
+            (learner.qf1.training, learner.qf2.training, learner.qf1_target.training)
+        )
+        handles = [policy.register_forward_pre_hook(record_actor), learner.qf1.register_forward_pre_hook(record_critic)]
+        try:
+            return original_update(learner, actor, *args)
+        finally:
+            for handle in handles:
+                handle.remove()
 
     monkeypatch.setattr(lstm, "env_step", spy_env_step)
-    monkeypatch.setattr(lstm, "td3_actor_update", spy_actor)
-    monkeypatch.setattr(lstm, "td3_critic_update", spy_critic)
+    monkeypatch.setattr(lstm, "td3_update", spy_update)
     argv = ["--env-id", "Pendulum-v1", "--stage1-steps", "200", "--stage2-steps", "100", *TINY]
     code, run_dir = run_script(lstm, argv, tmp_path, monkeypatch)
     assert code == 0
@@ -275,9 +287,9 @@ def test_max_grad_norm_clips_every_td3_step():
         optimizer.step = checked_step
 
     batch = rb.sample(16, 4)
-    lstm.td3_critic_update(learner, batch, learner.actor_target, batch.next_windows, args)
-    lstm.td3_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.windows)
-    assert len(norms) == 2 and all(0 < n <= 1e-3 * (1 + 1e-4) for n in norms), norms
+    stats = lstm.td3_update(learner, "actor", batch, args.policy_frequency, args)  # the critic and the actor step
+    assert "actor_loss" in stats
+    assert len(norms) == 2 and all(0 < n <= args.max_grad_norm * (1 + 1e-4) for n in norms), norms
 
 
 # ---------------------------------------------------------------------------------------

@@ -295,24 +295,42 @@ def test_encoder_sits_once_in_the_critics_optimizer_only():
     assert not encoder & set(map(id, learner.actor.parameters()))  # the actor reads features, it owns no encoder
 
 
+def update(learner, actor_name, batch, args):
+    """sac_update as the stage loops call it: stage 1's accelerator ("actor") on the encoded o_t; stage 2's
+    transformer with w_t's frames embedded once by its CNN."""
+    if actor_name == "actor":
+        return rgb.sac_update(learner, "actor", batch, args)
+    return rgb.sac_update(learner, "transformer", batch, args, learner.transformer.embed_frames(batch.windows.rgb))
+
+
 @pytest.mark.parametrize("actor_name", ["actor", "transformer"])
 def test_encoder_is_moved_by_the_critic_loss_and_not_by_the_actor_loss(actor_name):
+    """One sac_update: its critic step (the critics' Adam) moves the encoder; the actor step after it moves the
+    actor and no gradient of the actor, temperature or any later loss reaches the encoder: its gradient stays the
+    critic loss's, and its weights stay as the critic step left them."""
     args, learner = small_learner()
     monitor = rgb.LossMonitor(rgb.LOSS_NAMES, torch.device("cpu"))
     batch = random_batch()
     before = {k: v.clone() for k, v in learner.encoder.state_dict().items()}
-    _, _, encoded = rgb.sac_critic_update(learner, batch, getattr(learner, actor_name), args)
-    moved = {k: v.clone() for k, v in learner.encoder.state_dict().items()}
-    assert any(not torch.equal(before[k], moved[k]) for k in before), "the critic loss did not train the encoder"
     actor = getattr(learner, actor_name)
-    optimizer = learner.actor_optimizer if actor_name == "actor" else learner.transformer_optimizer
     actor_before = [p.clone() for p in actor.parameters()]
-    actor_input = encoded if actor_name == "actor" else batch.windows
-    learner.q_optimizer.zero_grad()  # the critic step's gradients are spent
-    rgb.sac_actor_update(learner, actor, optimizer, encoded, actor_input)
+    moved, critic_grads, gradients_reaching = [], [], []
+    for i, p in enumerate(learner.encoder.parameters()):  # every gradient computed for an encoder weight, of any loss
+        p.register_hook(lambda grad, i=i: gradients_reaching.append(i))
+    learner.q_optimizer.register_step_pre_hook(
+        lambda *_: critic_grads.append([p.grad.clone() for p in learner.encoder.parameters()])
+    )
+    learner.q_optimizer.register_step_post_hook(
+        lambda *_: moved.append({k: v.clone() for k, v in learner.encoder.state_dict().items()})
+    )
+    stats = update(learner, actor_name, batch, args)
+    assert "actor_loss" in stats and len(moved) == len(critic_grads) == 1  # one critic step
+    assert any(not torch.equal(before[k], moved[0][k]) for k in before), "the critic loss did not train the encoder"
     assert any(not torch.equal(a, p) for a, p in zip(actor_before, actor.parameters())), "the actor did not learn"
-    assert all(torch.equal(moved[k], v) for k, v in learner.encoder.state_dict().items()), "the actor loss moved it"
-    assert all(p.grad is None for p in learner.encoder.parameters())  # no gradient reached it at all
+    assert all(torch.equal(moved[0][k], v) for k, v in learner.encoder.state_dict().items()), "the actor loss moved it"
+    # the critic loss's gradient only, once per weight: no other reached it at all
+    assert sorted(gradients_reaching) == list(range(len(list(learner.encoder.parameters()))))
+    assert all(torch.equal(p.grad, g) for p, g in zip(learner.encoder.parameters(), critic_grads[0]))
     monitor.check()
 
 
@@ -428,9 +446,9 @@ def test_critic_target_bootstraps_from_o_t1_and_stops_only_at_terminal_states(ac
     targets, real_mse = [], torch.nn.functional.mse_loss
     monkeypatch.setattr(rgb, "F", types.SimpleNamespace(mse_loss=lambda x, y: targets.append(y) or real_mse(x, y)))
     torch.manual_seed(11)
-    loss, _, _ = rgb.sac_critic_update(learner, batch, getattr(learner, actor_name), args)
+    loss = update(learner, actor_name, batch, args)["qf_loss"]
     torch.manual_seed(11)
-    eps = torch.randn(8, ACT_DIM)  # the update's one draw: a' at o_{t+1}
+    eps = torch.randn(8, ACT_DIM)  # the update's first draw: a' at o_{t+1} (the actor step's sample comes after)
 
     @torch.no_grad()
     def plain_target(next_o, next_w):
@@ -514,7 +532,8 @@ def rgb_run(tmp_path_factory):
     require_vulkan()
     tmp = tmp_path_factory.mktemp("rgb")
     mp = pytest.MonkeyPatch()
-    sessions, pushed, soft_updates, embedded, distinct, in_bc, bc_frames, next_frames_match = [], [], [], [], [], [], [], []
+    sessions, pushed, soft_updates, embedded, distinct, in_bc, bc_frames = [], [], [], [], [], [], []
+    updates, frames_match, next_frames_match = [], [], []
     try:
         Capture(mp, rgb, "run_stage1", sessions.append)
         stage2_entry = Capture(mp, rgb, "run_stage2", learner_snapshot)
@@ -553,16 +572,32 @@ def rgb_run(tmp_path_factory):
             return out
 
         mp.setattr(rgb.TransformerActor, "embed_frames", counting_embed)
-        original_critic_update = rgb.sac_critic_update
+        original_update = rgb.sac_update
 
-        def checked_critic_update(learner, batch, policy, args, next_frames=None):
-            if next_frames is not None:  # stage 2: the shared embedding must be w_{t+1}'s, slot by slot
-                with torch.no_grad():
-                    expected = original_embed(learner.transformer, batch.next_windows.rgb)
-                next_frames_match.append(torch.allclose(next_frames, expected, rtol=1e-4, atol=1e-6))
-            return original_critic_update(learner, batch, policy, args, next_frames)
+        def checked_update(learner, actor, batch, args, frames=None):
+            updates.append((actor, frames is None, batch.windows.rgb.shape[1]))
+            if frames is None:
+                return original_update(learner, actor, batch, args)
+            # Stage 2: the frames given must be w_t's, slot by slot, and those the update assembles for the
+            # transformer's target forward on w_{t+1} must be w_{t+1}'s.
+            with torch.no_grad():
+                frames_match.append(torch.allclose(frames, original_embed(learner.transformer, batch.windows.rgb),
+                                                   rtol=1e-4, atol=1e-6))  # fmt: skip
 
-        mp.setattr(rgb, "sac_critic_update", checked_critic_update)
+            def check_next_frames(module, inputs, kwargs):
+                if inputs[0] is batch.next_windows:
+                    given = inputs[1] if len(inputs) > 1 else kwargs.get("frames")
+                    with torch.no_grad():
+                        expected = original_embed(module, batch.next_windows.rgb)
+                    next_frames_match.append(given is not None and torch.allclose(given, expected, rtol=1e-4, atol=1e-6))
+
+            handle = learner.transformer.register_forward_pre_hook(check_next_frames, with_kwargs=True)
+            try:
+                return original_update(learner, actor, batch, args, frames)
+            finally:
+                handle.remove()
+
+        mp.setattr(rgb, "sac_update", checked_update)
         mp.setattr(rgb, "embed_distinct_frames", counting_distinct)
         out = io.StringIO()
         with contextlib.redirect_stdout(out):
@@ -571,7 +606,8 @@ def rgb_run(tmp_path_factory):
         mp.undo()
     assert code == 0
     return dict(run_dir=run_dir, pushed=pushed, stage2_entry=stage2_entry.calls, out=out.getvalue(), soft_updates=soft_updates,
-                embedded=embedded, distinct=distinct, next_frames_match=next_frames_match)  # fmt: skip
+                embedded=embedded, distinct=distinct, updates=updates, frames_match=frames_match,
+                next_frames_match=next_frames_match)  # fmt: skip
 
 
 def test_rolled_out_windows_hold_c_consecutive_frames_padded_at_the_episode_start(maniskill_ok, rgb_run):
@@ -603,7 +639,11 @@ def test_each_distinct_frame_runs_the_transformers_cnn_once_per_gradient_step(ma
         rgb_run["run_dir"], "stage1")["run"]["update_count"]  # fmt: skip
     assert embedded.count((B * C, True)) == embedded.count((B, False)) == stage2_updates > 0
     assert (B * C, False) not in embedded
+    assert len(rgb_run["frames_match"]) == stage2_updates and all(rgb_run["frames_match"])
     assert len(rgb_run["next_frames_match"]) == stage2_updates and all(rgb_run["next_frames_match"])
+    # stage 1: the accelerator on windows of one observation; stage 2: the transformer on windows of C, with frames
+    assert rgb_run["updates"].count(("actor", True, 1)) == len(rgb_run["updates"]) - stage2_updates > 0
+    assert rgb_run["updates"][-stage2_updates:] == [("transformer", False, C)] * stage2_updates
 
 
 def test_rgb_run_trains_both_stages_and_keeps_the_critics_encoder_at_the_switch(maniskill_ok, rgb_run):

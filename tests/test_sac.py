@@ -38,9 +38,9 @@ def pendulum_run(tmp_path_factory):
         original_add = sac.TrajectoryBuffer.add
 
         def checked_add(self, windows, labels):
-            # the label is the accelerator's mean and log-std on the window's last observation, right now
+            # the label is the accelerator's mean and log-std on the window's last observation (a window of one), right now
             with torch.no_grad():
-                expected = torch.cat(learners[0].actor(windows[:, -1]), 1)
+                expected = torch.cat(learners[0].actor(windows[:, -1:]), 1)
             pushes["max_error"] = max(pushes["max_error"], (labels - expected).abs().max().item())
             pushes["checked"] += 1
             return original_add(self, windows, labels)
@@ -104,13 +104,14 @@ def fixed_batch(obs_dim=3, act_dim=2, n=64):
 def test_temperature_moves_toward_the_target_entropy(log_std_bias, direction):
     """A wide policy (log-std mid-range, entropy above -|A|) lowers alpha; a collapsed one (log-std at its
     minimum, entropy far below -|A|) raises it."""
-    learner = sac.Learner(tiny_args(), obs_dim=3, act_dim=2, device=CPU)
+    args = tiny_args()
+    learner = sac.Learner(args, obs_dim=3, act_dim=2, device=CPU)
     with torch.no_grad():
         learner.actor.net[-1].bias[2:] = log_std_bias  # the log-std half of the head
     batch, monitor = fixed_batch(), sac.LossMonitor(sac.LOSS_NAMES, CPU)
     alphas = [learner.temperature().item()]
-    for _ in range(5):
-        stats = sac.sac_actor_update(learner, learner.actor, learner.actor_optimizer, batch, batch.obs)
+    for _ in range(5):  # whole stage-1 updates: the critic step, then the actor and the temperature step
+        stats = sac.sac_update(learner, "actor", batch, args)
         alphas.append(stats["alpha"].item())
         assert stats["alpha"].item() == learner.temperature().item()
     assert alphas[0] == 1.0
@@ -150,7 +151,7 @@ def test_evaluation_is_deterministic_tanh_of_the_mean():
     windows = torch.randn(8, 3, 3)
     with torch.no_grad():
         assert torch.equal(policies["transformer"](windows), torch.tanh(learner.transformer(windows)[0]))
-        assert torch.equal(policies["accelerator"](windows), torch.tanh(learner.actor(windows[:, -1])[0]))
+        assert torch.equal(policies["accelerator"](windows), torch.tanh(learner.actor(windows[:, -1:])[0]))  # on o_t
     envs = sac.VecEnv("Pendulum-v1", "gymnasium", 1, "", CPU)
     try:
         for policy in policies.values():

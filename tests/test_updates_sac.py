@@ -8,6 +8,12 @@ y = r + gamma (1 - term) (min(Q1', Q2')(o_{t+1}, a') - alpha log pi(a'|.)), a' f
 cloning (with Alg. 4's ascent step), and the transformer's reading of its whole window. The random draws are
 replayed: the same seed before the script's update and before the plain computation gives the same eps.
 
+Both scripts do a SAC update in one call, sac_update(learner, actor, batch, args[, frames]): the critic step, then
+the actor step, the temperature step on the actor's sample and the soft updates of the critic targets. Within it the
+target's draw of a' comes first, the actor's sample second; the actor step reads the critics as the critic step
+left them. The state script's accelerator and critics take windows and read their last observation o_t: the plain
+computations give them o_t alone, as a window of one.
+
 The networks run without dropout (dropout 0) so that train-mode forwards draw no random numbers; the one real
 run (state script, Pendulum) keeps the default dropout and replays the generator state instead.
 """
@@ -140,19 +146,20 @@ class Setup:
         )
 
     def encode(self, learner, obs):
-        """What the accelerator's actor and critics read: o_t (state), or [CNN features of the frame, state]."""
-        return torch.cat([learner.encoder(obs.rgb), obs.state], 1) if self.rgb else obs
+        """What the accelerator's actor and critics read: o_t alone as a window of one (state), or [CNN features of the
+        frame, state]."""
+        return torch.cat([learner.encoder(obs.rgb), obs.state], 1) if self.rgb else obs[:, None]
 
     # --- the script's functions under test ---
-    def critic_update(self, batch, stage):
-        learner = self.learner
-        policy = learner.transformer if stage == 2 else learner.actor
+    def update(self, batch, stage):
+        """The script's whole SAC update, called as its stage loop calls it: stage 1 for the accelerator ("actor"),
+        stage 2 for the transformer (the RGB script's with w_t's frames embedded once by the transformer's CNN)."""
+        learner, args = self.learner, self.args
+        if stage == 1:
+            return self.m.sac_update(learner, "actor", batch, args)
         if self.rgb:
-            out = self.m.sac_critic_update(learner, batch, policy, self.args)
-            return out[0], out[1]
-        next_input = batch.next_windows if stage == 2 else batch.next_obs
-        out = self.m.sac_critic_update(learner, batch, policy, next_input, self.args)
-        return out["qf_loss"], out["qf1_values"]
+            return self.m.sac_update(learner, "transformer", batch, args, learner.transformer.embed_frames(batch.windows.rgb))
+        return self.m.sac_update(learner, "transformer", batch, args)
 
     def actor_and_input(self, learner, batch, stage):
         """The actor of the stage and what it reads: the accelerator o_t (encoded), the transformer w_t."""
@@ -160,21 +167,14 @@ class Setup:
             return learner.transformer, batch.windows
         return learner.actor, self.encode(learner, batch.obs).detach()
 
-    def actor_update(self, batch, stage):
-        learner = self.learner
-        actor, actor_input = self.actor_and_input(learner, batch, stage)
-        optimizer = learner.transformer_optimizer if stage == 2 else learner.actor_optimizer
-        with torch.no_grad():
-            encoded = self.encode(learner, batch.obs)
-        first = encoded if self.rgb else batch  # the RGB script takes the critic step's encoded o_t
-        return self.m.sac_actor_update(learner, actor, optimizer, first, actor_input)
-
     def actor_loss(self, batch, stage):
         learner = self.learner
+        if not self.rgb:  # the state script's actors read windows (the accelerator their last observation)
+            return self.m.sac_actor_loss(learner, learner.transformer if stage == 2 else learner.actor, batch.windows)
         actor, actor_input = self.actor_and_input(learner, batch, stage)
         with torch.no_grad():
             encoded = self.encode(learner, batch.obs)
-        return self.m.sac_actor_loss(learner, actor, encoded, actor_input)
+        return self.m.sac_actor_loss(learner, actor(actor_input), encoded)
 
     def trajectories(self, n, seed):
         m = self.m
@@ -261,6 +261,22 @@ def test_gaussian_head_soft_clamps_the_log_std_into_its_bounds(name):
     assert not torch.allclose(log_std[:32], raw[:32, A:].clamp(-5, 2))
 
 
+def record_critic_step(s):
+    """Hooks on the critics' Adam: the gradients its step applies ({id(parameter): gradient}) and every module's
+    state right after the step, before the actor step of the same sac_update starts. Returns (grads, states,
+    handles)."""
+    grads, states = [], []
+
+    def before_step(opt, args, kwargs):
+        grads.append({id(p): p.grad.clone() for group in opt.param_groups for p in group["params"] if p.grad is not None})
+
+    def after_step(opt, args, kwargs):
+        states.append(snapshot(s.learner, s.all_modules))
+
+    optimizer = s.learner.q_optimizer
+    return grads, states, [optimizer.register_step_pre_hook(before_step), optimizer.register_step_post_hook(after_step)]
+
+
 # ---------------------------------------------------------------------------------------
 # 2 and 6. The critic step: y on o_{t+1} (stage 1: a' from the accelerator; stage 2: the transformer on w_{t+1})
 # ---------------------------------------------------------------------------------------
@@ -275,10 +291,14 @@ def test_critic_update_matches_the_plain_soft_target_loss_gradients_and_step(nam
     held = snapshot(learner, [n for n in s.all_modules if n not in s.critic_modules])
     before = [p.detach().clone() for p in params_of(learner, s.critic_modules)]
 
+    step_grads, after_critic_step, handles = record_critic_step(s)
     torch.manual_seed(7)
-    loss, q1_values = s.critic_update(batch, stage)
+    stats = s.update(batch, stage)  # the critic step first: its checks here, the rest of the update's below
+    for handle in handles:
+        handle.remove()
+    loss, q1_values = stats["qf_loss"], stats["qf1_values"]
     torch.manual_seed(7)
-    eps = torch.randn(B, A)
+    eps = torch.randn(B, A)  # the update's first draw: a' for the target
 
     y = critic_target(s, ref, batch, stage, eps)
     expected = critic_loss(s, ref, batch, y)
@@ -290,52 +310,85 @@ def test_critic_update_matches_the_plain_soft_target_loss_gradients_and_step(nam
         wrong = critic_loss(s, ref, batch, critic_target(s, ref, batch, stage, eps, variant)).item()
         assert abs(wrong - expected.item()) > 1e-3 * abs(expected.item()), variant
 
-    # The gradients of MSE(Q1, y) + MSE(Q2, y), and one Adam step of the critics (and the RGB encoder) alone.
+    # The gradients of MSE(Q1, y) + MSE(Q2, y), and one Adam step of the critics (and the RGB encoder) alone. The
+    # actor step after it moves none of them (so they are checked after the call; their .grad is the critic
+    # step's plus what the actor loss sends through the critics: the step's own gradients are recorded).
+    assert len(step_grads) == len(after_critic_step) == 1  # one step of the critics' Adam in the update
     ref_params = params_of(ref, s.critic_modules)
     grads = torch.autograd.grad(expected, ref_params)
     params = params_of(learner, s.critic_modules)
+    assert set(step_grads[0]) == set(map(id, params))  # it steps the critics (and the encoder) with gradients
     for p, g, p0 in zip(params, grads, before):
-        torch.testing.assert_close(p.grad, g, rtol=1e-4, atol=1e-6)
-        torch.testing.assert_close(p.detach(), adam_first_step(p0, p.grad, s.args.q_learning_rate), **TOL)
+        step_grad = step_grads[0][id(p)]
+        torch.testing.assert_close(step_grad, g, rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(p.detach(), adam_first_step(p0, step_grad, s.args.q_learning_rate), **TOL)
     assert any(not torch.equal(p, p0) for p, p0 in zip(params, before))
-    assert_unchanged(learner, held)  # no actor, target, transformer or temperature moves
+    assert_unchanged(learner, {n: after_critic_step[0][n] for n in s.critic_modules})  # not moved after the step
+    # The critic step moves no actor, target, transformer or temperature: all as before, right after it.
+    for n, state in held.items():
+        for k, v in after_critic_step[0][n].items():
+            assert torch.equal(v, state[k]), f"{n}.{k} moved in the critic step"
 
 
 # ---------------------------------------------------------------------------------------
-# 3. The actor and temperature step
+# 3. The actor and temperature step, after the critic step of the same update; the critic targets' soft update
 # ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("stage", [1, 2])
 @pytest.mark.parametrize("name", SAC_SCRIPTS)
 def test_actor_update_matches_the_plain_actor_and_temperature_losses(name, stage):
+    """The rest of sac_update after its critic step: the actor step from the actor as it was before the call, in
+    train mode (dropout on), on a fresh sample (the update's second draw, after the target's a'), through the critics
+    as the critic step left them, on o_t as the critic step encoded it (the RGB encoder before its step, detached);
+    the temperature step on the same sample; neither moves the critics or the encoder; then the critic targets move by
+    tau toward the critics, and the actor is back in eval mode."""
     s = Setup(name)
     if stage == 2:
         s.to_stage2()
-        s.learner.transformer.train()  # as run_stage2 has it
     learner, batch = s.learner, s.batch()
-    ref = copy.deepcopy(learner)
+    ref = copy.deepcopy(learner)  # before the call: the actor, the temperature, the encoder the critic step read
     actor_name = "transformer" if stage == 2 else "actor"
     actor_lr = s.args.stage2_actor_lr if stage == 2 else s.args.learning_rate
-    held = snapshot(learner, [n for n in s.all_modules if n not in (actor_name, "temperature")])
+    targets = ("qf1_target", "qf2_target")
+    held = snapshot(learner, [n for n in s.all_modules if n not in (actor_name, "temperature", *s.critic_modules, *targets)])
+    targets_before = {t: [p.detach().clone() for p in getattr(learner, t).parameters()] for t in targets}
     actor_before = [p.detach().clone() for p in getattr(learner, actor_name).parameters()]
     log_alpha_before = learner.temperature.log_alpha.detach().clone()
     assert learner.target_entropy == -A  # the documented target entropy -|A|
 
+    _, after_critic_step, handles = record_critic_step(s)
+    actor_modes = []
+    handles.append(
+        getattr(learner, f"{actor_name}_optimizer").register_step_pre_hook(
+            lambda *_: actor_modes.append(getattr(learner, actor_name).training)
+        )
+    )
     torch.manual_seed(13)
-    stats = s.actor_update(batch, stage)
+    stats = s.update(batch, stage)
+    for handle in handles:
+        handle.remove()
+    assert actor_modes == [True] and not getattr(learner, actor_name).training  # dropout in the actor step only
+    assert len(after_critic_step) == 1
     torch.manual_seed(13)
+    torch.randn(B, A)  # the critic target's a', drawn first
     actor, actor_input = s.actor_and_input(ref, batch, stage)
-    mean, log_std = actor(actor_input)
+    mean, log_std = actor.train()(actor_input)
     actions, log_pi = squashed_gaussian(mean, log_std, torch.randn(B, A))
 
-    # Actor: E[alpha log pi - min(Q1, Q2)(o_t, a)], a fresh reparameterised sample, alpha a constant.
+    # Actor: E[alpha log pi - min(Q1, Q2)(o_t, a)], a fresh reparameterised sample, alpha a constant, the critics
+    # after the critic step (the update's own, copied after the call: nothing after the critic step moves them,
+    # checked below).
+    critics = copy.deepcopy(learner)
     with torch.no_grad():
         encoded = s.encode(ref, batch.obs)
     log_alpha = ref.temperature.log_alpha
-    q1, q2 = ref.qf1(encoded, actions), ref.qf2(encoded, actions)
+    q1, q2 = critics.qf1(encoded, actions), critics.qf2(encoded, actions)
     assert (q1 < q2).any() and (q2 < q1).any()  # min(Q1, Q2) is neither critic alone
     q = torch.min(q1, q2)
     actor_loss = (log_alpha.exp().detach() * log_pi - q).mean()
     actor_grads = torch.autograd.grad(actor_loss, list(actor.parameters()))
+    with torch.no_grad():  # the critics before the critic step would give another loss: the batch tells them apart
+        stale_q = torch.min(ref.qf1(encoded, actions), ref.qf2(encoded, actions))
+        assert ((log_alpha.exp() * log_pi - stale_q).mean() - actor_loss).abs() > 1e-3
     # Temperature: E[-alpha (log pi + target entropy)] on the same sample, log pi a constant (the scripts' form,
     # CleanRL's: the gradient in log_alpha is -alpha * (E log pi - |A|)).
     alpha_loss = (-log_alpha.exp() * (log_pi.detach() - A)).mean()
@@ -351,7 +404,15 @@ def test_actor_update_matches_the_plain_actor_and_temperature_losses(name, stage
     expected_log_alpha = adam_first_step(log_alpha_before, alpha_grad, s.args.alpha_learning_rate)
     torch.testing.assert_close(learner.temperature.log_alpha.detach(), expected_log_alpha, **TOL)
     torch.testing.assert_close(stats["alpha"], expected_log_alpha.exp(), **TOL)
-    assert_unchanged(learner, held)  # neither loss moves the critics, their targets, the encoder or the other actor
+    # Neither loss moves the critics or the encoder (as the critic step left them), nor the other actor.
+    assert_unchanged(learner, {n: after_critic_step[0][n] for n in s.critic_modules})
+    assert_unchanged(learner, held)
+    # The soft update: Q' <- Q' + tau (Q - Q'), Q the critics after their step.
+    for t in targets:
+        online = getattr(learner, t.removesuffix("_target")).parameters()
+        expected = [old + s.args.tau * (o.detach() - old) for old, o in zip(targets_before[t], online, strict=True)]
+        for i, (p, e) in enumerate(zip(getattr(learner, t).parameters(), expected, strict=True)):
+            torch.testing.assert_close(p.detach(), e, **TOL, msg=lambda m, t=t, i=i: f"{t} tensor {i}: {m}")
 
 
 @pytest.mark.parametrize("stage", [1, 2])
@@ -514,52 +575,52 @@ def test_transformer_output_depends_on_the_newest_and_the_oldest_slot(name, part
 
 
 # ---------------------------------------------------------------------------------------
-# 2, 3 and 6 in a real run: the state script's stage loops pass o_{t+1} / w_{t+1} to the target and o_t / w_t
-# to the actor step (the RGB script picks them inside sac_critic_update, checked above)
+# 2, 3 and 6 in a real run: the state script's stage loops give the update the batches whose o_{t+1} / w_{t+1} the
+# target reads and whose o_t / w_t the actor step reads (the RGB script picks them inside sac_update, checked above)
 # ---------------------------------------------------------------------------------------
 def test_state_script_stage_loops_give_the_updates_o_t1_and_w_t1(tmp_path, monkeypatch):
+    """Every sac_update of a tiny real run (default dropout), against the plain losses on its batch: stage 1 updates
+    the accelerator ("actor") on windows of one observation, stage 2 the transformer on windows of C; the target's a'
+    is drawn (without dropout) at o_{t+1} or w_{t+1}, the actor step's sample at o_t or w_t after the critic step,
+    with its dropout masks replayed from the generator state."""
     m = importlib.import_module("sac_accel_state")
-    critic_update, actor_update = m.sac_critic_update, m.sac_actor_update
-    calls = {("critic", 1): 0, ("critic", 2): 0, ("actor", 1): 0, ("actor", 2): 0}
+    original = m.sac_update
+    calls = {1: 0, 2: 0}
 
-    def checked_critic(learner, batch, policy, next_input, args):
-        stage = 2 if policy is learner.transformer else 1
-        assert policy is (learner.transformer if stage == 2 else learner.actor)
+    def checked(learner, actor, batch, args):
+        stage = 1 if learner.actor is not None else 2
+        assert actor == ("actor" if stage == 1 else "transformer")
+        assert batch.windows.shape[1] == batch.next_windows.shape[1] == (1 if stage == 1 else args.context_len)
+        policy = getattr(learner, actor)
+        assert stage == 1 or not policy.training  # the transformer draws a' without dropout (the accelerator has none)
         rng = torch.get_rng_state()
         n = batch.rewards.shape[0]
+        o_t, o_t1 = batch.obs[:, None], batch.next_obs[:, None]  # o_t and o_{t+1} alone, windows of one
         with torch.no_grad():
-            # The plain target on this batch, with its own w_{t+1} / o_{t+1}, whatever the loop passes.
-            policy_input = batch.next_windows if stage == 2 else batch.next_obs
-            mean, log_std = policy(policy_input)
+            # The plain target on this batch, with its own w_{t+1} / o_{t+1}.
+            mean, log_std = policy(batch.next_windows if stage == 2 else o_t1)
             next_actions, next_log_pi = squashed_gaussian(mean, log_std, torch.randn(n, mean.shape[1]))
-            q = torch.min(learner.qf1_target(batch.next_obs, next_actions), learner.qf2_target(batch.next_obs, next_actions))
+            q = torch.min(learner.qf1_target(o_t1, next_actions), learner.qf2_target(o_t1, next_actions))
             y = batch.rewards + args.gamma * (1 - batch.terminations) * (q - learner.temperature.log_alpha.exp() * next_log_pi)
-            expected = F.mse_loss(learner.qf1(batch.obs, batch.actions), y) + F.mse_loss(
-                learner.qf2(batch.obs, batch.actions), y
-            )
+            expected_critic = F.mse_loss(learner.qf1(o_t, batch.actions), y) + F.mse_loss(learner.qf2(o_t, batch.actions), y)
+        after_target_draw = torch.get_rng_state()
+        start_policy, alpha = copy.deepcopy(policy), learner.temperature.log_alpha.exp().detach()
         torch.set_rng_state(rng)
-        out = critic_update(learner, batch, policy, next_input, args)
-        torch.testing.assert_close(out["qf_loss"], expected, **TOL)
-        calls["critic", stage] += 1
-        return out
-
-    def checked_actor(learner, actor, optimizer, batch, actor_input):
-        stage = 2 if actor is learner.transformer else 1
-        assert optimizer is (learner.transformer_optimizer if stage == 2 else learner.actor_optimizer)
-        rng = torch.get_rng_state()
-        with torch.no_grad():  # the transformer in train mode, dropout on: its masks are replayed from rng
-            mean, log_std = actor(batch.windows if stage == 2 else batch.obs)
+        stats = original(learner, actor, batch, args)
+        after_update = torch.get_rng_state()
+        torch.set_rng_state(after_target_draw)
+        with torch.no_grad():  # the policy as it was, in train mode: its dropout masks, then its sample, replayed
+            mean, log_std = start_policy.train()(batch.windows if stage == 2 else o_t)
             actions, log_pi = squashed_gaussian(mean, log_std, torch.randn_like(mean))
-            q = torch.min(learner.qf1(batch.obs, actions), learner.qf2(batch.obs, actions))
-            expected = (learner.temperature.log_alpha.exp() * log_pi - q).mean()
-        torch.set_rng_state(rng)
-        stats = actor_update(learner, actor, optimizer, batch, actor_input)
-        torch.testing.assert_close(stats["actor_loss"], expected, **TOL)
-        calls["actor", stage] += 1
+            q = torch.min(learner.qf1(o_t, actions), learner.qf2(o_t, actions))  # the critics after the critic step
+            expected_actor = (alpha * log_pi - q).mean()
+        torch.set_rng_state(after_update)  # the run goes on from the update's own generator state
+        torch.testing.assert_close(stats["qf_loss"], expected_critic, **TOL)
+        torch.testing.assert_close(stats["actor_loss"], expected_actor, **TOL)
+        calls[stage] += 1
         return stats
 
-    monkeypatch.setattr(m, "sac_critic_update", checked_critic)
-    monkeypatch.setattr(m, "sac_actor_update", checked_actor)
+    monkeypatch.setattr(m, "sac_update", checked)
     argv = ["--env-id", "Pendulum-v1", "--stage1-steps", "60", "--stage2-steps", "40", *SAC_TINY]
     argv += ["--learning-starts", "30", "--batch-size", "8", "--stage2-batch-size", "8", "--bc-frequency", "20"]
     argv += ["--bc-batch-size", "8", "--bc-epochs", "1", "--context-len", "3", "--stage2-carry-transitions", "50"]

@@ -6,8 +6,16 @@ with o_{t+1} appended. The expected values are computed here, on deep copies of 
 (F.mse_loss, torch.minimum, torch.clamp, a fresh torch.optim.Adam), never with the script's helper under test.
 The target networks are perturbed away from the online ones, so a helper that reads the wrong one is seen.
 
-The MLP script's critics and accelerator read o_t, its transformer windows; the LSTM script's networks all read
-windows (its critics and actor steps also clip the gradient norm at max_grad_norm, set low here so it acts).
+Both scripts do a TD3 update in one call, td3_update(learner, actor, batch, update_count, args): the critic step
+every time, the actor step and the soft target updates when update_count is a multiple of policy_frequency (2
+here). The critic tests call it with update_count 1 (the critic step alone), the actor test with update_count 2,
+and build the actor step's expected values from the actor as it was before the call and Q1 as the critic step
+left it.
+
+The scripts' networks are given windows. The MLP script's critics and accelerator read o_t, the window's last
+observation: the expected values here give them o_t alone, as a window of one, and the script the whole window.
+Its transformer, and all of the LSTM script's networks, read whole windows (the LSTM script's critic and actor
+steps also clip the gradient norm at args.max_grad_norm, set low here so it acts).
 """
 
 import copy
@@ -18,7 +26,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from tests.conftest import LSTM_TINY, TINY, run_script
+from tests.conftest import LSTM_TINY, TINY, load_checkpoint_file, run_script
 
 TD3_SCRIPTS = ["td3_accel_mlp", "td3_accel_lstm_pomdp"]
 CPU = torch.device("cpu")
@@ -96,12 +104,25 @@ def make_batch(m, seed=5):
 
 
 def critic_input(m, batch):
-    """What the critics read for (s_t, a_t): o_t for the MLP critics, w_t for the LSTM ones."""
-    return batch.windows if is_lstm(m) else batch.obs
+    """What the critics read for (s_t, a_t): o_t alone (a window of one) for the MLP critics, w_t for the LSTM ones."""
+    return batch.windows if is_lstm(m) else batch.obs[:, None]
 
 
 def critic_next_input(m, batch):
-    return batch.next_windows if is_lstm(m) else batch.next_obs
+    return batch.next_windows if is_lstm(m) else batch.next_obs[:, None]
+
+
+def actor_name(stage):
+    """The name td3_update takes: the accelerator's actor in stage 1, the transformer in stage 2."""
+    return "actor" if stage == 1 else "transformer"
+
+
+def critic_step(m, learner, batch, stage, args):
+    """td3_update with an update_count that is no multiple of policy_frequency: the critic step alone."""
+    assert args.policy_frequency == 2
+    stats = m.td3_update(learner, actor_name(stage), batch, 1, args)
+    assert set(stats) == {"qf_loss", "qf1_values"}  # no actor step
+    return stats
 
 
 def stage_target_actor(m, learner, batch, stage):
@@ -236,8 +257,9 @@ def test_critic_update_matches_clipped_double_q_by_hand(m, stage, monkeypatch):
     targets = spy_mse_targets(m, monkeypatch)
     seen, hook = grads_at_step(learner.q_optimizer)
     torch.manual_seed(SEED)
-    qf_loss, qf1_values = m.td3_critic_update(learner, batch, target_actor, next_actor_input, args).values()
+    stats = critic_step(m, learner, batch, stage, args)
     hook.remove()
+    qf_loss, qf1_values = stats["qf_loss"], stats["qf1_values"]
 
     assert len(targets) == 2
     for target in targets:
@@ -247,7 +269,7 @@ def test_critic_update_matches_clipped_double_q_by_hand(m, stage, monkeypatch):
     assert len(seen) == 1
     assert_params_close(seen[0], grads, "critic gradient")
     assert_params_close([*learner.qf1.parameters(), *learner.qf2.parameters()], params, "critic after the step")
-    assert_unchanged(learner, others)  # targets, actors, transformer: not touched by a critic update
+    assert_unchanged(learner, others)  # targets, actors, transformer: not touched by a critic-only update
 
 
 @pytest.mark.parametrize("stage", [1, 2])
@@ -259,10 +281,9 @@ def test_critic_target_discounts_by_gamma_and_stops_at_terminations(m, stage, mo
     for gamma in (0.0, 0.5, 0.9):
         args = make_args(m, gamma=gamma)
         learner = make_learner(m, args, stage)
-        target_actor, next_actor_input = stage_target_actor(m, learner, batch, stage)
         targets = spy_mse_targets(m, monkeypatch)
         torch.manual_seed(SEED)
-        m.td3_critic_update(learner, batch, target_actor, next_actor_input, args)
+        critic_step(m, learner, batch, stage, args)
         ys[gamma] = targets[0]
     torch.testing.assert_close(ys[0.0], batch.rewards, rtol=0, atol=ATOL)
     alive = batch.terminations == 0
@@ -273,19 +294,51 @@ def test_critic_target_discounts_by_gamma_and_stops_at_terminations(m, stage, mo
 
 
 # ---------------------------------------------------------------------------------------
-# 2. The actor update: -Q1(s, pi(s)).mean(), only the actor steps
+# 2. The actor update: -Q1(s, pi(s)).mean(), only the actor steps; then the soft target updates
 # ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("stage", [1, 2])
 def test_actor_update_ascends_q1_and_changes_only_the_actor(m, stage):
+    """td3_update at an update_count that is a multiple of policy_frequency: after the critic step, the actor step on
+    -Q1(s, pi(s)).mean() with Q1 as the critic step left it (dropout on: the actor in train mode) moves the actor
+    alone, neither the critics nor their Adam; then qf1, qf2 and that actor's target move by tau toward the online
+    networks, and the actor is back in eval mode."""
     args = make_args(m)
     learner = make_learner(m, args, stage)
     batch = make_batch(m)
     actor, optimizer, actor_input = stage_actor(m, learner, batch, stage)
-    actor_name = "actor" if stage == 1 else "transformer"
-    if stage == 2:
-        learner.transformer.train()  # as run_stage2 does (dropout 0 here)
+    name = actor_name(stage)
+    targets = ("qf1_target", "qf2_target", f"{name}_target")
+    start_actor = copy.deepcopy(actor)  # the actor step starts from the actor as it is before the call
+    before = snapshot(learner, learner.MODULES)
+    targets_before = {t: [p.detach().clone() for p in getattr(learner, t).parameters()] for t in targets}
 
-    own_actor, own_qf1 = copy.deepcopy(actor), copy.deepcopy(learner.qf1)
+    after_critic_step, actor_modes = [], []
+    post_hook = learner.q_optimizer.register_step_post_hook(
+        lambda *_: after_critic_step.append(snapshot(learner, learner.MODULES))
+    )
+    mode_hook = optimizer.register_step_pre_hook(lambda *_: actor_modes.append(actor.training))
+    seen, hook = grads_at_step(optimizer)
+    torch.manual_seed(SEED)
+    stats = m.td3_update(learner, name, batch, args.policy_frequency, args)
+    for h in (post_hook, mode_hook, hook):
+        h.remove()
+    assert set(stats) == {"qf_loss", "qf1_values", "actor_loss"}
+    assert actor_modes == [True] and not actor.training  # dropout in the actor step only
+
+    # The critic step came first and moved the critics alone; the actor step then moved neither them nor the
+    # critics' Adam (one step of it in the whole call).
+    assert len(after_critic_step) == 1
+    critic_step_state = after_critic_step[0]
+    assert any(not torch.equal(v, before["qf1"][k]) for k, v in critic_step_state["qf1"].items())
+    for n in before:
+        if n not in ("qf1", "qf2"):
+            for k, v in critic_step_state[n].items():
+                assert torch.equal(v, before[n][k]), f"{n}.{k} moved in the critic step"
+    assert_unchanged(learner, {n: critic_step_state[n] for n in ("qf1", "qf2")})  # not by the actor step
+    assert all(state["step"].item() == 1 for state in learner.q_optimizer.state_dict()["state"].values())
+
+    # The actor step by hand: from the actor before the call, through Q1 after the critic step (= Q1 now).
+    own_actor, own_qf1 = copy.deepcopy(start_actor).train(), copy.deepcopy(learner.qf1)
     q = own_qf1(critic_input(m, batch), own_actor(actor_input))
     loss = -q.mean()
     loss.backward()
@@ -294,23 +347,28 @@ def test_actor_update_ascends_q1_and_changes_only_the_actor(m, stage):
         assert clip_by_hand(params, args.max_grad_norm) > args.max_grad_norm
     grads = [p.grad.clone() for p in params]
     fresh_adam(params, optimizer.param_groups[0]["lr"]).step()
-    # The same loss with Q2, or on o_{t+1} / w_{t+1}, would differ: the value check below tells them apart.
+    # The same loss with Q2, on o_{t+1} / w_{t+1}, or through Q1 before the critic step would differ: the value
+    # check below tells them apart.
     with torch.no_grad():
-        assert (learner.qf2(critic_input(m, batch), actor(actor_input)).mean() + loss).abs() > 1e-5
-        assert (learner.qf1(critic_next_input(m, batch), actor(actor_input)).mean() + loss).abs() > 1e-5
-
-    others = snapshot(learner, [n for n in learner.MODULES if n != actor_name])
-    critic_optimizer_state = copy.deepcopy(learner.q_optimizer.state_dict())
-    seen, hook = grads_at_step(optimizer)
-    stats = m.td3_actor_update(learner, actor, optimizer, batch, actor_input)
-    hook.remove()
+        start_actions = start_actor(actor_input)
+        assert (learner.qf2(critic_input(m, batch), start_actions).mean() + loss).abs() > 1e-5
+        assert (learner.qf1(critic_next_input(m, batch), start_actions).mean() + loss).abs() > 1e-5
+        old_qf1 = copy.deepcopy(learner.qf1)
+        old_qf1.load_state_dict(before["qf1"])
+        assert (old_qf1(critic_input(m, batch), start_actions).mean() + loss).abs() > 1e-5
 
     torch.testing.assert_close(stats["actor_loss"], loss.detach(), rtol=1e-6, atol=ATOL)
     assert len(seen) == 1
-    assert_params_close(seen[0], grads, f"{actor_name} gradient")
-    assert_params_close(list(actor.parameters()), params, f"{actor_name} after the step")
-    assert_unchanged(learner, others)  # critics, their targets, the other actors
-    assert learner.q_optimizer.state_dict()["state"] == critic_optimizer_state["state"] == {}
+    assert_params_close(seen[0], grads, f"{name} gradient")
+    assert_params_close(list(actor.parameters()), params, f"{name} after the step")
+
+    # The soft updates: theta' <- theta' + tau (theta - theta') for qf1, qf2 and the actor's target, theta the
+    # online networks after both steps.
+    for t in targets:
+        online = getattr(learner, t.removesuffix("_target")).parameters()
+        expected = [old + args.tau * (o.detach() - old) for old, o in zip(targets_before[t], online, strict=True)]
+        assert_params_close(list(getattr(learner, t).parameters()), expected, t)
+    assert_unchanged(learner, {n: s for n, s in before.items() if n not in ("qf1", "qf2", name, *targets)})
 
 
 # ---------------------------------------------------------------------------------------
@@ -360,7 +418,7 @@ def test_bc_round_matches_plain_bc_steps(m, ascent):
             lerp_by_hand(target, net, args.tau)
             bc_losses.append(loss.item())
             if ascent:
-                critic_in = w if is_lstm(m) else w[:, -1]
+                critic_in = w if is_lstm(m) else w[:, -1:]  # the MLP critic on o_t alone
                 a_loss = -qf1(critic_in, net(w)).mean()
                 ascent_opt.zero_grad()
                 a_loss.backward()
@@ -426,8 +484,9 @@ def test_ascent_loss_is_minus_q1_of_the_transformer_action(m, monkeypatch):
     net, qf1 = copy.deepcopy(learner.transformer), copy.deepcopy(learner.qf1)
     with torch.no_grad():
         # a step of lr 1e-12 leaves the weights as they were to float precision: the loss on the start weights
-        expected = -qf1(windows if is_lstm(m) else windows[:, -1], net(windows)).mean()
-        wrong_critic = -learner.qf2(windows if is_lstm(m) else windows[:, -1], net(windows)).mean()
+        critic_in = windows if is_lstm(m) else windows[:, -1:]  # the MLP critic on o_t alone (a window of one)
+        expected = -qf1(critic_in, net(windows)).mean()
+        wrong_critic = -learner.qf2(critic_in, net(windows)).mean()
         assert (expected - wrong_critic).abs() > 1e-3
     stats = m.bc_round(learner, T, args)
     torch.testing.assert_close(stats["ascent_loss"], expected, rtol=1e-5, atol=ATOL)
@@ -473,7 +532,7 @@ def test_critic_target_reads_the_next_window_built_by_hand(m, stage, monkeypatch
         target_actor, next_actor_input = stage_target_actor(m, learner, batch, stage)
         targets = spy_mse_targets(m, monkeypatch)
         torch.manual_seed(SEED)
-        m.td3_critic_update(learner, batch, target_actor, next_actor_input, args)
+        critic_step(m, learner, batch, stage, args)
         y, _ = hand_target(learner, target_actor, next_actor_input, critic_next_input(m, batch), batch, args)
         torch.testing.assert_close(targets[0], y, rtol=1e-6, atol=ATOL)
         return targets[0]
@@ -513,37 +572,57 @@ def test_critic_target_reads_the_next_window_built_by_hand(m, stage, monkeypatch
 # 6. The training loop calls the updates with the next inputs: both stages, in a tiny real run
 # ---------------------------------------------------------------------------------------
 def test_both_stages_call_the_updates_on_the_right_networks_and_inputs(m, tmp_path, monkeypatch):
-    calls = {}
-    original_critic, original_actor = m.td3_critic_update, m.td3_actor_update
+    """Every td3_update of a tiny real run, by what it ran: the actor name it was given, the context length of its
+    batch (stage 1 of the MLP script samples windows of one observation, the LSTM script's and stage 2 windows of C),
+    which network read which of the batch's tensors, and which optimizers stepped: the actor's Adam exactly when
+    update_count is a multiple of policy_frequency, the run's count, one more at each call."""
+    calls, counts = {}, []
+    original = m.td3_update
+    nets = ("actor", "actor_target", "transformer", "transformer_target", "qf1", "qf2", "qf1_target", "qf2_target")
+    inputs = ("obs", "next_obs", "windows", "next_windows")
 
     def name_of(obj, owner, names):
         return next((n for n in names if getattr(owner, n, None) is obj), "other")
 
-    nets = ("actor", "actor_target", "transformer", "transformer_target", "qf1", "qf2", "qf1_target", "qf2_target")
-    inputs = ("obs", "next_obs", "windows", "next_windows")
-
-    def spy_critic(learner, batch, target_actor, next_actor_input, *rest):
-        key = ("critic", name_of(target_actor, learner, nets), name_of(next_actor_input, batch, inputs))
+    def spy(learner, actor, batch, update_count, args):
+        reads, stepped, handles = set(), set(), []
+        for net in nets:
+            if getattr(learner, net, None) is not None:
+                hook = lambda module, a, net=net: reads.add((net, name_of(a[0], batch, inputs)))
+                handles.append(getattr(learner, net).register_forward_pre_hook(hook))
+        for opt in learner.OPTIMIZERS:
+            if getattr(learner, opt, None) is not None:
+                hook = lambda *_, opt=opt: stepped.add(opt)
+                handles.append(getattr(learner, opt).register_step_pre_hook(hook))
+        try:
+            stats = original(learner, actor, batch, update_count, args)
+        finally:
+            for handle in handles:
+                handle.remove()
+        assert ("actor_loss" in stats) == (update_count % args.policy_frequency == 0) == (len(stepped) == 2)
+        counts.append(update_count)
+        key = (actor, batch.windows.shape[1], tuple(sorted(reads)), tuple(sorted(stepped)))
         calls[key] = calls.get(key, 0) + 1
-        return original_critic(learner, batch, target_actor, next_actor_input, *rest)
+        return stats
 
-    def spy_actor(learner, actor, optimizer, batch, actor_input, *rest):
-        optimizer_name = name_of(optimizer, learner, learner.OPTIMIZERS)
-        key = ("actor", name_of(actor, learner, nets), optimizer_name, name_of(actor_input, batch, inputs))
-        calls[key] = calls.get(key, 0) + 1
-        return original_actor(learner, actor, optimizer, batch, actor_input, *rest)
-
-    monkeypatch.setattr(m, "td3_critic_update", spy_critic)
-    monkeypatch.setattr(m, "td3_actor_update", spy_actor)
+    monkeypatch.setattr(m, "td3_update", spy)
     tiny = LSTM_TINY if is_lstm(m) else TINY
     argv = ["--env-id", "Pendulum-v1", "--stage1-steps", "140", "--stage2-steps", "20", *tiny,
             "--stage2-carry-transitions", "64"]  # fmt: skip
-    code, _ = run_script(m, argv, tmp_path, monkeypatch)
+    code, run_dir = run_script(m, argv, tmp_path, monkeypatch)
     assert code == 0
-    stage1_next, stage1_now = ("next_windows", "windows") if is_lstm(m) else ("next_obs", "obs")
-    assert set(calls) == {
-        ("critic", "actor_target", stage1_next),
-        ("actor", "actor", "actor_optimizer", stage1_now),
-        ("critic", "transformer_target", "next_windows"),
-        ("actor", "transformer", "transformer_optimizer", "windows"),
-    }, calls
+    final = load_checkpoint_file(run_dir, "final")["run"]["update_count"]
+    assert counts == list(range(1, final + 1))  # the run's count, each update once
+
+    def expected(actor, context_len):
+        critic = {(f"{actor}_target", "next_windows"), ("qf1_target", "next_windows"), ("qf2_target", "next_windows"),
+                  ("qf1", "windows"), ("qf2", "windows")}  # fmt: skip
+        # the actor step: the actor on w_t (Q1 on w_t too; the LSTM script reads it by qf1.features, not a forward)
+        actor_step = critic | {(actor, "windows")}
+        return {
+            (actor, context_len, tuple(sorted(critic)), ("q_optimizer",)),
+            (actor, context_len, tuple(sorted(actor_step)), tuple(sorted((f"{actor}_optimizer", "q_optimizer")))),
+        }
+
+    C = load_checkpoint_file(run_dir, "final")["args"]["context_len"]
+    assert set(calls) == expected("actor", C if is_lstm(m) else 1) | expected("transformer", C), calls
