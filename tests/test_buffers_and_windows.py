@@ -23,9 +23,10 @@ def test_context_window_pads_with_first_obs_and_restarts_after_reset(script):
 
 
 @pytest.mark.parametrize("n_layers", [1, 2])
-def test_encode_last_token_equals_the_full_encoder_at_the_last_token(script, n_layers):
+@pytest.mark.parametrize("norm_first", [True, False])  # post-LN: a layer it does not repeat, the full encoder runs
+def test_encode_last_token_equals_the_full_encoder_at_the_last_token(script, n_layers, norm_first):
     torch.manual_seed(0)
-    layer = torch.nn.TransformerEncoderLayer(16, 2, 32, 0.0, batch_first=True, norm_first=True)
+    layer = torch.nn.TransformerEncoderLayer(16, 2, 32, 0.0, batch_first=True, norm_first=norm_first)
     encoder = torch.nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
     mask = torch.nn.Transformer.generate_square_subsequent_mask(4)
     x = torch.randn(8, 4, 16)

@@ -1690,6 +1690,13 @@ MUTATIONS = [
         tests=(RGB + "test_a_carry_smaller_than_one_row_leaves_the_stage2_buffer_empty_and_nothing_sampleable",),
         scripts=RGB_ONLY,
     ),
+    Mutation(
+        "M197",
+        "the last-token encoder repeats a post-LN layer as if it were pre-LN (no fallback to the full encoder)",
+        old="    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):\n",
+        new="    if False:\n",
+        tests=(BUFFERS + "test_encode_last_token_equals_the_full_encoder_at_the_last_token",),
+    ),
 ]
 
 
