@@ -38,7 +38,7 @@ SCRIPT_NAME = "sac_accel_rgb"
 @dataclass
 class Args:
     """SAC Accelerator on camera frames. Examples: `--env-id PullCube-v1`. The values are ManiSkill's on a CPU; where the
-    default depends on the env family and the device, FAMILY_DEFAULTS says what a GPU changes."""
+    default depends on the env family and the device, FAMILY_DEFAULTS (after the divider) says what a GPU changes."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -114,11 +114,6 @@ class Args:
     def carry(self) -> int:
         """stage2_carry_transitions, where None is half of stage2_buffer_size (also after a resume that resizes it)."""
         return self.stage2_buffer_size // 2 if self.stage2_carry_transitions is None else self.stage2_carry_transitions
-
-
-# What the device changes where no flag is given: the paper's 50 GPU envs, or ManiSkill's one CPU env per process.
-FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
-                   "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
 
 
 # ---- Observations: (frame, state) on the training device; the ManiSkill envs that return them follow the divider -----
@@ -279,9 +274,6 @@ def adam(params, lr: float) -> torch.optim.Adam:  # shared
 class Learner:
     """Every network and optimizer of both stages."""
 
-    MODULES = ("encoder", "actor", "qf1", "qf2", "qf1_target", "qf2_target", "transformer", "temperature")
-    OPTIMIZERS = ("actor_optimizer", "q_optimizer", "alpha_optimizer", "transformer_optimizer")
-
     def __init__(self, args: Args, state_dim: int, act_dim: int, device: torch.device):
         encoded_dim = args.cnn_features + state_dim
         # Alg. 1, lines 1-2 (SAC: no target actors; the critic targets read the online encoder).
@@ -300,14 +292,12 @@ class Learner:
         self.alpha_optimizer = adam(self.temperature.parameters(), args.alpha_learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.monitor = LossMonitor(LOSS_NAMES, device)
-        for name in self.MODULES if args.compile else ():
-            getattr(self, name).compile()
 
     def encode(self, obs: Obs) -> torch.Tensor:
         """o_t -> [CNN features, state], what the accelerator's actor and critics read."""
         return torch.cat([self.encoder(obs.rgb), obs.state], 1)
 
-    def hand_over(self, actor_lr: float) -> None:
+    def start_stage2(self, actor_lr: float) -> None:
         """Alg. 2, line 1: keep the critics (encoder, targets), temperature and Adam states; pi_theta gets a fresh Adam."""
         self.actor = self.actor_optimizer = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
@@ -320,7 +310,7 @@ class Learner:
         return {**policies, "accelerator": lambda w: torch.tanh(actor(self.encode(w[:, -1]))[0])} if stage1 else policies
 
 
-def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
+def actor_lr_in_stage2(args: Args, from_scratch: bool) -> float:  # shared
     """stage2_actor_lr is tuned for a pretrained transformer; the from-scratch baseline uses learning_rate."""
     return args.learning_rate if from_scratch else args.stage2_actor_lr
 
@@ -519,8 +509,8 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     losses = []
     for _ in range(args.bc_epochs):
         order = torch.randperm(trajectories.size, device=labels.device)
-        for start in range(0, trajectories.size, args.bc_batch_size):
-            idx = order[start : start + args.bc_batch_size]
+        for first in range(0, trajectories.size, args.bc_batch_size):
+            idx = order[first : first + args.bc_batch_size]
             w, y = windows[idx], labels[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free mean and log-std.
             losses.append(gradient_step(learner, "bc_loss", bc_loss_of(output(w), y), learner.transformer_optimizer))
@@ -531,7 +521,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
 @torch.no_grad()
-def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
+def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
     """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
     window = ContextWindow(envs.reset(seed=seed), context_len)
     quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
@@ -554,7 +544,7 @@ def eval_metric(stats: dict) -> float:  # shared
     return stats["success_once"] if "success_once" in stats else stats["return"]
 
 
-def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:  # shared
+def why_stage1_ends(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:  # shared
     """Why stage 1 ends at this evaluation, or None. transformer_evals: the evals since BC began."""
     if global_step >= args.stage1_steps:
         return f"stage1_steps budget of {args.stage1_steps} spent"
@@ -570,50 +560,19 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
     return None
 
 
-def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunState, log: Logger, stage1: bool):  # shared
-    """Evaluate the learner's policies on the same seeded episodes (new ones at each evaluation); log them."""
-    start, results = time.time(), {}
-    seed = args.seed + 1_000_000 + run.eval_count * args.num_eval_envs
-    record = args.capture_video and run.eval_count % args.video_frequency == 0
-    run.eval_count += 1
+def run_evaluation(args: Args, learner: Learner, eval_envs, run: RunState, log, stage1: bool, again=None):  # shared
+    """Evaluate the learner's policies on the same seeded episodes, new ones at each evaluation (`again`: the episodes
+    of the earlier evaluation of that index); log them."""
+    began, results, index = time.time(), {}, run.eval_count if again is None else again
+    seed = args.seed + 1_000_000 + index * args.num_eval_envs
+    record = args.capture_video and index % args.video_frequency == 0
+    run.eval_count += again is None
     for name, policy in learner.policies(stage1, run.bc_steps).items():
         video = os.path.join(log.run_dir, "videos", f"{name}_step{run.global_step}.mp4") if record else None
-        episodes = evaluate(policy, eval_envs, args.eval_episodes, args.context_len, seed, video)
+        episodes = play_episodes(policy, eval_envs, args.eval_episodes, args.context_len, seed, video)
         results[name] = {k: float(np.mean([e[k] for e in episodes])) for k in episodes[0]}
-    log.evaluation(results, run, time.time() - start)
+    log.evaluation(results, run, time.time() - began)
     return results
-
-
-@dataclass
-class RunState:  # shared
-    """The run's counters: with the networks, optimizers, RNG, buffer and episodes in flight, all a checkpoint holds."""
-
-    global_step: int = 0
-    stage: int = 1
-    stage1_done: bool = False
-    switch_step: Optional[int] = None
-    switch_reason: Optional[str] = None
-    update_count: int = 0
-    bc_steps: int = 0
-    eval_count: int = 0
-    transformer_evals: list[float] = field(default_factory=list)  # the switch rules' history, since BC began
-    updates_owed: float = 0.0  # fractional gradient steps carried over (utd * num_envs need not be whole)
-    next_episode_id: int = 0  # episode ids stay unique across a resume
-    cpu_seconds: float = 0.0  # the process CPU time of the run so far, at the last save
-
-
-def updates_due(run: RunState, updates_per_env_step: float):  # shared
-    """Yield once per gradient step owed after an env step (utd * num_envs, fractions carried over)."""
-    run.updates_owed += updates_per_env_step
-    while run.updates_owed >= 1:
-        run.updates_owed -= 1
-        run.update_count += 1
-        yield
-
-
-def crossed(previous: int, now: int, every: int) -> bool:  # shared
-    """True if a multiple of `every` lies in (previous, now]."""
-    return now // every > previous // every
 
 
 # ---- Stage 1: acceleration (Alg. 1) ----------------------------------------------------------------------------------
@@ -656,7 +615,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             results = run_evaluation(args, learner, eval_envs, run, log, stage1=True)
             if run.bc_steps > 0:  # before the first BC round the transformer is still random
                 run.transformer_evals.append(eval_metric(results["transformer"]))
-            if (reason := switch_reason(args, step, run.transformer_evals)) is not None:
+            if (reason := why_stage1_ends(args, step, run.transformer_evals)) is not None:
                 run.stage1_done = True
                 return reason
         if crossed(step - N, step, args.checkpoint_frequency):
@@ -667,7 +626,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
 def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared
     """The transformer takes over the critics (targets, Adam state); returns a new buffer with the newest stage-1 data."""
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
-    learner.hand_over(lr := stage2_actor_lr(args, from_scratch=run.global_step == 0))
+    learner.start_stage2(lr := actor_lr_in_stage2(args, from_scratch=run.global_step == 0))
     rb = stage2_buffer()
     carried = rb.copy_newest(stage1_rb, args.carry) if stage1_rb is not None else 0
     print(f"== stage 2 at step {run.global_step}: {reason}")
@@ -733,47 +692,38 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
 
 
 def train(argv: list[str]) -> None:  # shared
-    args, family, device, checkpoint, run, run_dir, reseed = start(argv)  # flags, checkpoint (after the divider)
+    setup = start_run(argv)  # the flags, a checkpoint to resume, the run directory (after the divider)
+    args, run = setup.args, setup.run
     if args.evaluate:
-        return evaluate_checkpoint(args, family, device, checkpoint, run_dir)
+        return evaluate_checkpoint(setup)
     torch.manual_seed(args.seed)  # one torch RNG drives every random number of the run (init, noise, sampling)
     torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = args.torch_deterministic, not args.torch_deterministic
-    envs = make_vec_env(args, family, device, args.num_envs)
-    eval_envs = make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)
-    if note := getattr(envs, "note", None):  # a start line that an env maker may set (the LSTM script's mask)
-        print(note, flush=True)
-    learner = Learner(args, envs.obs_dim, envs.act_dim, device)
-    trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, device)
-    if checkpoint:  # restore the learner, the RNG stream and the replay buffer of the stage that continues
-        rb = resume(args, checkpoint, learner, run, stage1_buffer, stage2_buffer, reseed)
-    else:  # Alg. 1, line 3: the stage-1 replay buffer (none where no stage-1 loop runs)
-        rb = None if run.stage1_done else stage1_buffer()
-    rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
-    if checkpoint:  # the episodes in flight go on where the env's state was saved (after the divider)
-        continue_episodes(checkpoint, envs, rollout, trajectories, reseed)
-        checkpoint = None  # restored: its buffer copy is freed
-    log = Logger(run_dir, args, run)
+    envs = make_vec_env(args, setup.family, setup.device, args.num_envs)
+    eval_envs = make_vec_env(args, setup.family, setup.device, args.num_eval_envs, render=args.capture_video)
+    learner = Learner(args, envs.obs_dim, envs.act_dim, setup.device)
+    trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, setup.device)
+    rb, rollout = start_or_resume(setup, envs, learner, trajectories, stage1_buffer, stage2_buffer)  # Alg. 1, line 3
+    log = Logger(setup.run_dir, args, run)
 
     def save(name: str) -> str:
-        run.cpu_seconds = log.cpu_seconds()
-        episodes = episodes_in_flight(envs, rollout, trajectories)
-        return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, episodes)
+        run.cpu_seconds, episodes = log.cpu_seconds(), episodes_in_flight(envs, rollout, trajectories)
+        return write_checkpoint(
+            os.path.join(setup.run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, episodes
+        )
 
-    with stopping_safely(save, run, run_dir, [log.writer, envs, eval_envs]):
-        at_switch = run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps)  # --stage1-steps 0, stage1.pt
-        if run.stage == 1 and not at_switch:
+    with stopping_safely(save, run, setup.run_dir, [log.writer, envs, eval_envs]):
+        at_switch = run.stage == 1 and run.stage1_done  # already: --stage1-steps 0, or a stage-1 checkpoint
+        reason = "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
+        if not run.stage1_done:
             reason = run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save)
             if args.stage2_steps > 0:
                 save("stage1")
-        elif at_switch:
-            reason = "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
         if run.stage == 1 and args.stage2_steps > 0:
-            stage1_rb, rb = (rb if args.carry else None), None  # no carry: freed before stage 2's
-            rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
-            del stage1_rb  # stage 2 holds one buffer
-            if at_switch and run.global_step > 0:  # the transformer at the switch, on stage 1's last evaluation episodes,
-                run.eval_count -= 1  # so no later evaluation's seed shifts
-                run_evaluation(args, learner, eval_envs, run, log, stage1=False)
+            if not args.carry:  # nothing to carry: stage 1's buffer is freed before stage 2's is made
+                rb = None
+            rb = hand_over(args, learner, rb, run, log, stage2_buffer, reason)
+            if at_switch and run.global_step > 0:  # the transformer at the switch, on stage 1's last evaluation's episodes
+                run_evaluation(args, learner, eval_envs, run, log, stage1=False, again=run.eval_count - 1)
         if run.stage == 2:
             run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save)
         else:
@@ -783,6 +733,40 @@ def train(argv: list[str]) -> None:  # shared
 
 # === Beyond the algorithm ===
 # The machinery: envs, non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
+
+
+@dataclass
+class RunState:  # shared
+    """The run's counters: with the networks, optimizers, RNG, buffer and episodes in flight, all a checkpoint holds."""
+
+    global_step: int = 0
+    stage: int = 1
+    stage1_done: bool = False
+    switch_step: Optional[int] = None
+    switch_reason: Optional[str] = None
+    update_count: int = 0
+    bc_steps: int = 0
+    eval_count: int = 0
+    transformer_evals: list[float] = field(default_factory=list)  # the switch rules' history, since BC began
+    updates_owed: float = 0.0  # fractional gradient steps carried over (utd * num_envs need not be whole)
+    next_episode_id: int = 0  # episode ids stay unique across a resume
+    cpu_seconds: float = 0.0  # the process CPU time of the run so far, at the last save
+
+
+def updates_due(run: RunState, updates_per_env_step: float):  # shared
+    """Yield once per gradient step owed after an env step (utd * num_envs, fractions carried over)."""
+    run.updates_owed += updates_per_env_step
+    while run.updates_owed >= 1:
+        run.updates_owed -= 1
+        run.update_count += 1
+        yield
+
+
+def crossed(previous: int, now: int, every: int) -> bool:  # shared
+    """True if a multiple of `every` lies in (previous, now]."""
+    return now // every > previous // every
+
+
 LOSS_NAMES = ("qf_loss", "actor_loss", "alpha_loss", "bc_loss")
 
 
@@ -876,6 +860,11 @@ def main(argv: Optional[list[str]] = None) -> None:  # shared
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+
+
+# What the device changes where no flag is given: the paper's 50 GPU envs, or ManiSkill's one CPU env per process.
+FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
+                   "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
@@ -972,8 +961,21 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
     ]  # fmt: skip
 
 
-def start(argv: list[str]):  # shared
-    """Parse and resolve the flags, read a checkpoint, print the start lines; returns what train needs."""
+@dataclass
+class Setup:  # shared
+    """What a run starts from: its settings, counters and run directory, and the checkpoint it resumes (if any)."""
+
+    args: Args
+    family: str  # 'gymnasium' or 'maniskill'
+    device: torch.device
+    run: RunState
+    run_dir: str
+    checkpoint: Optional[dict]  # freed once restored
+    reseed: bool  # --seed given at a resume: a new RNG stream
+
+
+def start_run(argv: list[str]) -> Setup:  # shared
+    """Parse and resolve the flags, read a checkpoint, print the start lines."""
     cli_args, given = parse_args(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
@@ -994,14 +996,32 @@ def start(argv: list[str]):  # shared
             print(f"  resumed from {args.checkpoint} at step {run.global_step} (stage {run.stage}); settings from the "
                   f"checkpoint unless given as flags; {stream}")  # fmt: skip
         print("  " + plan_line(args), flush=True)
-    return args, family, device, checkpoint, run, run_dir, "seed" in given
+    return Setup(args, family, device, run, run_dir, checkpoint, reseed="seed" in given)
+
+
+def start_or_resume(setup: Setup, envs: VecEnv, learner: Learner, trajectories, stage1_buffer, stage2_buffer):  # shared
+    """(replay buffer, rollout): fresh (Alg. 1, line 3: the stage-1 buffer, none where no stage-1 loop runs), or the
+    checkpoint's learner, RNG stream, buffer of the stage that continues and episodes in flight."""
+    args, run, checkpoint = setup.args, setup.run, setup.checkpoint
+    for name in Learner.MODULES if args.compile else ():
+        getattr(learner, name).compile()
+    if checkpoint:
+        run.stage1_done = run.stage1_done or run.global_step >= args.stage1_steps  # a budget spent: the hand-over is next
+        rb = resume(args, checkpoint, learner, run, stage1_buffer, stage2_buffer, setup.reseed)
+    else:
+        rb = None if run.stage1_done else stage1_buffer()
+    rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
+    if checkpoint:
+        continue_episodes(checkpoint, envs, rollout, trajectories, setup.reseed)
+        setup.checkpoint = None  # restored: its buffer copy is freed
+    return rb, rollout
 
 
 def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
     stage1 = f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
-    lr, carry = stage2_actor_lr(args, from_scratch=not args.stage1_steps), args.stage1_steps and args.carry
+    lr, carry = actor_lr_in_stage2(args, from_scratch=not args.stage1_steps), args.stage1_steps and args.carry
     stage2 = f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {lr}, learning starts {args.stage2_learning_starts}"
     stage2 += f", carries up to {carry} stage-1 transitions" if carry else ""
     return f"stage 1: {stage1}; stage 2: {stage2 if args.stage2_steps else 'none (the accelerator alone)'}"
@@ -1158,7 +1178,7 @@ def resume_command(path: str) -> str:  # shared
 def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed):  # shared
     """Restore the learner as the stage it was in, the RNG stream and the buffer of the stage that continues (or None)."""
     if run.stage == 2:
-        learner.hand_over(stage2_actor_lr(args, from_scratch=run.switch_step == 0))
+        learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
     restore_learner(learner, checkpoint, args.checkpoint)
     if reseed:  # a --seed given at the resume starts a new RNG stream: branched runs differ in every random number
         torch.manual_seed(args.seed)
@@ -1201,6 +1221,11 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
         getattr(rb, k)[: state["size"]].copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
+
+
+# What a checkpoint holds of the Learner, by attribute (an attribute that is None at the time is left out).
+Learner.MODULES = ("encoder", "actor", "qf1", "qf2", "qf1_target", "qf2_target", "transformer", "temperature")
+Learner.OPTIMIZERS = ("actor_optimizer", "q_optimizer", "alpha_optimizer", "transformer_optimizer")
 
 
 # own version: ManiSkill's state is not saved, so a resume restarts the episodes in flight, as the start line says
@@ -1261,18 +1286,25 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
             thing.close()
 
 
-def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:  # shared
+def evaluate_checkpoint(setup: Setup) -> None:  # shared
     """--evaluate: each policy of the checkpoint on eval_episodes deterministic episodes; writes only videos asked for."""
-    run = RunState(**checkpoint["run"])
+    args, family, device, checkpoint, run_dir, run = (
+        setup.args,
+        setup.family,
+        setup.device,
+        setup.checkpoint,
+        setup.run_dir,
+        setup.run,
+    )
     print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
     with contextlib.closing(make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)) as eval_envs:
         learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
         if run.stage == 2:
-            learner.hand_over(args.stage2_actor_lr)
+            learner.start_stage2(args.stage2_actor_lr)
         restore_learner(learner, checkpoint, args.checkpoint)
         for name, policy in learner.policies(run.stage == 1, run.bc_steps).items():
             video = os.path.join(run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
-            episodes = evaluate(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
+            episodes = play_episodes(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
             r = np.array([e["return"] for e in episodes])
             line = f"{name}: return mean {r.mean():.2f} std {r.std():.2f} min {r.min():.2f} max {r.max():.2f} over {len(r)} episodes"
             line += "".join(f"; {k} {np.mean([e[k] for e in episodes]):.2f}" for k in ("success_once", "success_at_end") if k in episodes[0])  # fmt: skip

@@ -51,7 +51,7 @@ class Args:
 
     Examples: `python td3_accel_mlp.py --env-id HalfCheetah-v4`; resume: `--checkpoint runs/RUN/checkpoints/latest.pt`.
     The values are gymnasium's (MuJoCo); where the default depends on the env family, 'ManiSkill: ...' says what
-    ManiSkill ids get (FAMILY_DEFAULTS, right below)."""
+    ManiSkill ids get (FAMILY_DEFAULTS, after the divider)."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -131,92 +131,11 @@ class Args:
         return self.stage2_buffer_size // 2 if self.stage2_carry_transitions is None else self.stage2_carry_transitions
 
 
-# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; on a CPU ManiSkill
-# simulates one env per instance).
-FAMILY_DEFAULTS = {
-    "maniskill": dict(gamma=0.8, tau=0.01, batch_size=600, buffer_size=50_000, learning_starts=600, utd=0.5,
-                      stage1_steps=100_000, stage2_steps=100_000, stage2_buffer_size=10_000,
-                      num_envs=50, num_eval_envs=16, eval_episodes=16),
-    "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
-}  # fmt: skip
-LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
-
-
-# ---- Environments: one adapter gives torch tensors on the training device for both families --------------------------
-class VecEnv:  # shared
-    """Vector env with actions in [-1, 1] and tensors on `device`; step() returns (next_obs, final_obs, reward, terminated,
-    done, finished): next_obs resets where an episode ended, final_obs is the true o_{t+1}, finished (env, stats)."""
-
-    def __init__(self, env_id: str, family: str, num_envs: int, control_mode: str, device: torch.device, render=False):
-        self.family, self.num_envs, self.device = family, num_envs, device
-        if family == "maniskill":
-            self.envs = make_maniskill_env(env_id, num_envs, control_mode, device, render)
-        else:
-            self.envs = make_gymnasium_env(env_id, num_envs, render)
-        low, high = check_spaces(env_id, self.envs.single_observation_space, self.envs.single_action_space)
-        self.obs_dim, self.act_dim = self.envs.single_observation_space.shape[0], len(low)
-        self.act_low, self.act_scale = low, (high - low) / 2  # numpy for gymnasium, and on the device for ManiSkill:
-        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
-        self.returns, self.lengths = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
-
-    def tensor(self, x) -> torch.Tensor:  # ManiSkill returns tensors, gymnasium arrays
-        x = x if self.family == "maniskill" else torch.as_tensor(np.asarray(x, np.float32))
-        return x.to(self.device, torch.float32)
-
-    def reset(self, seed: int) -> torch.Tensor:
-        self.returns[:], self.lengths[:] = 0, 0
-        return self.tensor(self.envs.reset(seed=seed)[0])
-
-    def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
-        """actions in [-1, 1]; host_actions: the same actions already on the host (saves a transfer)."""
-        if self.family == "maniskill":
-            return self._step_maniskill(self.act_low_t + (actions + 1) * self.act_scale_t)
-        host_actions = actions.cpu().numpy() if host_actions is None else host_actions
-        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (host_actions + 1) * self.act_scale)
-        done, final_obs = terminated | truncated, np.array(obs, dtype=np.float32)
-        for i in np.flatnonzero(done):
-            final_obs[i] = info["final_obs"][i]
-        self.returns, self.lengths = self.returns + reward, self.lengths + 1
-        finished = [(int(i), {"return": float(self.returns[i]), "length": int(self.lengths[i])}) for i in np.flatnonzero(done)]
-        self.returns[done], self.lengths[done] = 0, 0
-        return (*map(self.tensor, (obs, final_obs, reward, terminated)), torch.as_tensor(done, device=self.device), finished)
-
-    def _step_maniskill(self, env_actions: torch.Tensor):
-        obs, reward, terminated, truncated, info = self.envs.step(env_actions)
-        obs, done, final_obs, finished = self.tensor(obs), (terminated | truncated).to(self.device), self.tensor(obs), []
-        if "final_info" in info:
-            final_obs = torch.where(done[:, None], self.tensor(info["final_observation"]), obs)
-            episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
-            # Tasks without a success signal have no success_* entries: they are evaluated by return.
-            stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
-            stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
-            finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
-        # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
-        return obs, final_obs, self.tensor(reward), self.tensor(terminated), done, finished
-
-    def close(self):
-        self.envs.close()
-
-
-def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: Callable = lambda env: env):  # shared
-    def thunk():  # render_mode only when recording: many custom envs do not take the keyword at all
-        return wrap(gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id))
-
-    show_mujoco_warnings_once()  # after the divider
-    try:  # SAME_STEP autoreset: the step that ends an episode returns the reset observation, o_{t+1} in info
-        return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
-        raise UsageError(f"cannot make env '{env_id}': {e}")
-
-
-def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device, render: bool = False):  # shared
-    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-    with maniskill_errors(env_id):
-        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
-        env = gym.make(env_id, num_envs=num_envs, obs_mode="state", control_mode=control_mode, render_backend="gpu" if cuda else "cpu",
-                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
-    return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
+# ---- Environments ----------------------------------------------------------------------------------------------------
+# The algorithm sees N envs as torch tensors on the training device, actions in [-1, 1] (VecEnv, after the divider,
+# rescales them): envs.reset(seed) -> o_0 [N, obs_dim]; envs.step(a) -> (next_obs, final_obs, reward, terminated,
+# done, finished): next_obs is the reset observation where an episode ended (done), final_obs the true o_{t+1}, and
+# finished the (env, stats) of each episode that ended. Truncation is not termination: only `terminated` stops a bootstrap.
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
@@ -291,9 +210,6 @@ def adam(params, lr: float) -> torch.optim.Adam:  # shared
 class Learner:
     """Every network and optimizer of both stages."""
 
-    MODULES = ("actor", "actor_target", "qf1", "qf2", "qf1_target", "qf2_target", "transformer", "transformer_target")
-    OPTIMIZERS = ("actor_optimizer", "q_optimizer", "transformer_optimizer", "ascent_optimizer")
-
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
         mlp = (obs_dim, act_dim, args.hidden_dim)
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
@@ -310,10 +226,8 @@ class Learner:
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
         self.ascent_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate) if args.ascent else None
         self.monitor = LossMonitor(LOSS_NAMES, device)
-        for name in self.MODULES if args.compile else ():
-            getattr(self, name).compile()
 
-    def hand_over(self, actor_lr: float) -> None:
+    def start_stage2(self, actor_lr: float) -> None:
         """Alg. 2, line 1: keep the critics, their targets and Adam state; drop pi_phi. The transformer gets a fresh
         Adam: BC and policy gradients differ in scale."""
         self.actor = self.actor_target = self.actor_optimizer = self.ascent_optimizer = None
@@ -329,7 +243,7 @@ class Learner:
         return policies
 
 
-def stage2_actor_lr(args: Args, from_scratch: bool) -> float:  # shared
+def actor_lr_in_stage2(args: Args, from_scratch: bool) -> float:  # shared
     """stage2_actor_lr is tuned for a pretrained transformer; the from-scratch baseline uses learning_rate."""
     return args.learning_rate if from_scratch else args.stage2_actor_lr
 
@@ -492,8 +406,8 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     losses, ascent_losses = [], []
     for _ in range(args.bc_epochs):
         order = torch.randperm(trajectories.size, device=windows.device)
-        for start in range(0, trajectories.size, args.bc_batch_size):
-            idx = order[start : start + args.bc_batch_size]
+        for first in range(0, trajectories.size, args.bc_batch_size):
+            idx = order[first : first + args.bc_batch_size]
             w, y = windows[idx], labels[idx]
             # Alg. 3, lines 2-4: MSE to the accelerator's noise-free action.
             bc_loss = F.mse_loss(transformer(w), y)
@@ -511,7 +425,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
 @torch.no_grad()
-def evaluate(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
+def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
     """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
     window = ContextWindow(envs.reset(seed=seed), context_len)
     quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
@@ -534,7 +448,7 @@ def eval_metric(stats: dict) -> float:  # shared
     return stats["success_once"] if "success_once" in stats else stats["return"]
 
 
-def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:  # shared
+def why_stage1_ends(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:  # shared
     """Why stage 1 ends at this evaluation, or None. transformer_evals: the evals since BC began."""
     if global_step >= args.stage1_steps:
         return f"stage1_steps budget of {args.stage1_steps} spent"
@@ -550,50 +464,19 @@ def switch_reason(args: Args, global_step: int, transformer_evals: list[float]) 
     return None
 
 
-def run_evaluation(args: Args, learner: Learner, eval_envs: VecEnv, run: RunState, log: Logger, stage1: bool):  # shared
-    """Evaluate the learner's policies on the same seeded episodes (new ones at each evaluation); log them."""
-    start, results = time.time(), {}
-    seed = args.seed + 1_000_000 + run.eval_count * args.num_eval_envs
-    record = args.capture_video and run.eval_count % args.video_frequency == 0
-    run.eval_count += 1
+def run_evaluation(args: Args, learner: Learner, eval_envs, run: RunState, log, stage1: bool, again=None):  # shared
+    """Evaluate the learner's policies on the same seeded episodes, new ones at each evaluation (`again`: the episodes
+    of the earlier evaluation of that index); log them."""
+    began, results, index = time.time(), {}, run.eval_count if again is None else again
+    seed = args.seed + 1_000_000 + index * args.num_eval_envs
+    record = args.capture_video and index % args.video_frequency == 0
+    run.eval_count += again is None
     for name, policy in learner.policies(stage1, run.bc_steps).items():
         video = os.path.join(log.run_dir, "videos", f"{name}_step{run.global_step}.mp4") if record else None
-        episodes = evaluate(policy, eval_envs, args.eval_episodes, args.context_len, seed, video)
+        episodes = play_episodes(policy, eval_envs, args.eval_episodes, args.context_len, seed, video)
         results[name] = {k: float(np.mean([e[k] for e in episodes])) for k in episodes[0]}
-    log.evaluation(results, run, time.time() - start)
+    log.evaluation(results, run, time.time() - began)
     return results
-
-
-@dataclass
-class RunState:  # shared
-    """The run's counters: with the networks, optimizers, RNG, buffer and episodes in flight, all a checkpoint holds."""
-
-    global_step: int = 0
-    stage: int = 1
-    stage1_done: bool = False
-    switch_step: Optional[int] = None
-    switch_reason: Optional[str] = None
-    update_count: int = 0
-    bc_steps: int = 0
-    eval_count: int = 0
-    transformer_evals: list[float] = field(default_factory=list)  # the switch rules' history, since BC began
-    updates_owed: float = 0.0  # fractional gradient steps carried over (utd * num_envs need not be whole)
-    next_episode_id: int = 0  # episode ids stay unique across a resume
-    cpu_seconds: float = 0.0  # the process CPU time of the run so far, at the last save
-
-
-def updates_due(run: RunState, updates_per_env_step: float):  # shared
-    """Yield once per gradient step owed after an env step (utd * num_envs, fractions carried over)."""
-    run.updates_owed += updates_per_env_step
-    while run.updates_owed >= 1:
-        run.updates_owed -= 1
-        run.update_count += 1
-        yield
-
-
-def crossed(previous: int, now: int, every: int) -> bool:  # shared
-    """True if a multiple of `every` lies in (previous, now]."""
-    return now // every > previous // every
 
 
 # ---- Stage 1: acceleration (Alg. 1) ----------------------------------------------------------------------------------
@@ -646,7 +529,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             results = run_evaluation(args, learner, eval_envs, run, log, stage1=True)
             if run.bc_steps > 0:  # before the first BC round the transformer is still random
                 run.transformer_evals.append(eval_metric(results["transformer"]))
-            if (reason := switch_reason(args, step, run.transformer_evals)) is not None:
+            if (reason := why_stage1_ends(args, step, run.transformer_evals)) is not None:
                 run.stage1_done = True
                 return reason
         if crossed(step - N, step, args.checkpoint_frequency):
@@ -657,7 +540,7 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
 def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared
     """The transformer takes over the critics (targets, Adam state); returns a new buffer with the newest stage-1 data."""
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
-    learner.hand_over(lr := stage2_actor_lr(args, from_scratch=run.global_step == 0))
+    learner.start_stage2(lr := actor_lr_in_stage2(args, from_scratch=run.global_step == 0))
     rb = stage2_buffer()
     carried = rb.copy_newest(stage1_rb, args.carry) if stage1_rb is not None else 0
     print(f"== stage 2 at step {run.global_step}: {reason}")
@@ -709,8 +592,6 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
 
 # ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
-def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
-    return VecEnv(args.env_id, family, num_envs, args.control_mode, device, render)
 
 
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
@@ -724,47 +605,38 @@ def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[Trajec
 
 
 def train(argv: list[str]) -> None:  # shared
-    args, family, device, checkpoint, run, run_dir, reseed = start(argv)  # flags, checkpoint (after the divider)
+    setup = start_run(argv)  # the flags, a checkpoint to resume, the run directory (after the divider)
+    args, run = setup.args, setup.run
     if args.evaluate:
-        return evaluate_checkpoint(args, family, device, checkpoint, run_dir)
+        return evaluate_checkpoint(setup)
     torch.manual_seed(args.seed)  # one torch RNG drives every random number of the run (init, noise, sampling)
     torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = args.torch_deterministic, not args.torch_deterministic
-    envs = make_vec_env(args, family, device, args.num_envs)
-    eval_envs = make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)
-    if note := getattr(envs, "note", None):  # a start line that an env maker may set (the LSTM script's mask)
-        print(note, flush=True)
-    learner = Learner(args, envs.obs_dim, envs.act_dim, device)
-    trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, device)
-    if checkpoint:  # restore the learner, the RNG stream and the replay buffer of the stage that continues
-        rb = resume(args, checkpoint, learner, run, stage1_buffer, stage2_buffer, reseed)
-    else:  # Alg. 1, line 3: the stage-1 replay buffer (none where no stage-1 loop runs)
-        rb = None if run.stage1_done else stage1_buffer()
-    rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
-    if checkpoint:  # the episodes in flight go on where the env's state was saved (after the divider)
-        continue_episodes(checkpoint, envs, rollout, trajectories, reseed)
-        checkpoint = None  # restored: its buffer copy is freed
-    log = Logger(run_dir, args, run)
+    envs = make_vec_env(args, setup.family, setup.device, args.num_envs)
+    eval_envs = make_vec_env(args, setup.family, setup.device, args.num_eval_envs, render=args.capture_video)
+    learner = Learner(args, envs.obs_dim, envs.act_dim, setup.device)
+    trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, setup.device)
+    rb, rollout = start_or_resume(setup, envs, learner, trajectories, stage1_buffer, stage2_buffer)  # Alg. 1, line 3
+    log = Logger(setup.run_dir, args, run)
 
     def save(name: str) -> str:
-        run.cpu_seconds = log.cpu_seconds()
-        episodes = episodes_in_flight(envs, rollout, trajectories)
-        return write_checkpoint(os.path.join(run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, episodes)
+        run.cpu_seconds, episodes = log.cpu_seconds(), episodes_in_flight(envs, rollout, trajectories)
+        return write_checkpoint(
+            os.path.join(setup.run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, episodes
+        )
 
-    with stopping_safely(save, run, run_dir, [log.writer, envs, eval_envs]):
-        at_switch = run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps)  # --stage1-steps 0, stage1.pt
-        if run.stage == 1 and not at_switch:
+    with stopping_safely(save, run, setup.run_dir, [log.writer, envs, eval_envs]):
+        at_switch = run.stage == 1 and run.stage1_done  # already: --stage1-steps 0, or a stage-1 checkpoint
+        reason = "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
+        if not run.stage1_done:
             reason = run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save)
             if args.stage2_steps > 0:
                 save("stage1")
-        elif at_switch:
-            reason = "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
         if run.stage == 1 and args.stage2_steps > 0:
-            stage1_rb, rb = (rb if args.carry else None), None  # no carry: freed before stage 2's
-            rb = hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason)
-            del stage1_rb  # stage 2 holds one buffer
-            if at_switch and run.global_step > 0:  # the transformer at the switch, on stage 1's last evaluation episodes,
-                run.eval_count -= 1  # so no later evaluation's seed shifts
-                run_evaluation(args, learner, eval_envs, run, log, stage1=False)
+            if not args.carry:  # nothing to carry: stage 1's buffer is freed before stage 2's is made
+                rb = None
+            rb = hand_over(args, learner, rb, run, log, stage2_buffer, reason)
+            if at_switch and run.global_step > 0:  # the transformer at the switch, on stage 1's last evaluation's episodes
+                run_evaluation(args, learner, eval_envs, run, log, stage1=False, again=run.eval_count - 1)
         if run.stage == 2:
             run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save)
         else:
@@ -774,6 +646,43 @@ def train(argv: list[str]) -> None:  # shared
 
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
+
+
+@dataclass
+class RunState:  # shared
+    """The run's counters: with the networks, optimizers, RNG, buffer and episodes in flight, all a checkpoint holds."""
+
+    global_step: int = 0
+    stage: int = 1
+    stage1_done: bool = False
+    switch_step: Optional[int] = None
+    switch_reason: Optional[str] = None
+    update_count: int = 0
+    bc_steps: int = 0
+    eval_count: int = 0
+    transformer_evals: list[float] = field(default_factory=list)  # the switch rules' history, since BC began
+    updates_owed: float = 0.0  # fractional gradient steps carried over (utd * num_envs need not be whole)
+    next_episode_id: int = 0  # episode ids stay unique across a resume
+    cpu_seconds: float = 0.0  # the process CPU time of the run so far, at the last save
+
+
+def updates_due(run: RunState, updates_per_env_step: float):  # shared
+    """Yield once per gradient step owed after an env step (utd * num_envs, fractions carried over)."""
+    run.updates_owed += updates_per_env_step
+    while run.updates_owed >= 1:
+        run.updates_owed -= 1
+        run.update_count += 1
+        yield
+
+
+def crossed(previous: int, now: int, every: int) -> bool:  # shared
+    """True if a multiple of `every` lies in (previous, now]."""
+    return now // every > previous // every
+
+
+LOSS_NAMES = ("qf_loss", "actor_loss", "bc_loss", "ascent_loss")
+
+
 class LossMonitor:  # shared
     """Running sums of the losses on the device: one NaN or inf makes its sum non-finite for good, with no host sync."""
 
@@ -866,6 +775,16 @@ def main(argv: Optional[list[str]] = None) -> None:  # shared
         sys.exit(2)
 
 
+# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; on a CPU ManiSkill
+# simulates one env per instance).
+FAMILY_DEFAULTS = {
+    "maniskill": dict(gamma=0.8, tau=0.01, batch_size=600, buffer_size=50_000, learning_starts=600, utd=0.5,
+                      stage1_steps=100_000, stage2_steps=100_000, stage2_buffer_size=10_000,
+                      num_envs=50, num_eval_envs=16, eval_episodes=16),
+    "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
+}  # fmt: skip
+
+
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
 # is refused, COMMAND_FIELDS are this command's alone. These lists name the fields of every script.
 LOCKED_FIELDS = """env_id num_envs control_mode pomdp_keep obs_indices camera_size hidden_dim lstm_layers lstm_dropout
@@ -956,8 +875,21 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:  # shared
     return [(not maniskill_cpu or a.num_envs == a.num_eval_envs == 1, message)]
 
 
-def start(argv: list[str]):  # shared
-    """Parse and resolve the flags, read a checkpoint, print the start lines; returns what train needs."""
+@dataclass
+class Setup:  # shared
+    """What a run starts from: its settings, counters and run directory, and the checkpoint it resumes (if any)."""
+
+    args: Args
+    family: str  # 'gymnasium' or 'maniskill'
+    device: torch.device
+    run: RunState
+    run_dir: str
+    checkpoint: Optional[dict]  # freed once restored
+    reseed: bool  # --seed given at a resume: a new RNG stream
+
+
+def start_run(argv: list[str]) -> Setup:  # shared
+    """Parse and resolve the flags, read a checkpoint, print the start lines."""
     cli_args, given = parse_args(argv)
     checkpoint = load_checkpoint(cli_args.checkpoint) if cli_args.checkpoint else None
     cuda = torch.cuda.is_available() and cli_args.device != "cpu"
@@ -978,14 +910,32 @@ def start(argv: list[str]):  # shared
             print(f"  resumed from {args.checkpoint} at step {run.global_step} (stage {run.stage}); settings from the "
                   f"checkpoint unless given as flags; {stream}")  # fmt: skip
         print("  " + plan_line(args), flush=True)
-    return args, family, device, checkpoint, run, run_dir, "seed" in given
+    return Setup(args, family, device, run, run_dir, checkpoint, reseed="seed" in given)
+
+
+def start_or_resume(setup: Setup, envs: VecEnv, learner: Learner, trajectories, stage1_buffer, stage2_buffer):  # shared
+    """(replay buffer, rollout): fresh (Alg. 1, line 3: the stage-1 buffer, none where no stage-1 loop runs), or the
+    checkpoint's learner, RNG stream, buffer of the stage that continues and episodes in flight."""
+    args, run, checkpoint = setup.args, setup.run, setup.checkpoint
+    for name in Learner.MODULES if args.compile else ():
+        getattr(learner, name).compile()
+    if checkpoint:
+        run.stage1_done = run.stage1_done or run.global_step >= args.stage1_steps  # a budget spent: the hand-over is next
+        rb = resume(args, checkpoint, learner, run, stage1_buffer, stage2_buffer, setup.reseed)
+    else:
+        rb = None if run.stage1_done else stage1_buffer()
+    rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
+    if checkpoint:
+        continue_episodes(checkpoint, envs, rollout, trajectories, setup.reseed)
+        setup.checkpoint = None  # restored: its buffer copy is freed
+    return rb, rollout
 
 
 def plan_line(args: Args) -> str:  # shared
     """The start line's account of both stages; a baseline says which one it is instead of settings it never uses."""
     bc = f"BC {args.bc_epochs} passes every {args.bc_frequency} steps" if args.bc_epochs else "no BC"
     stage1 = f"{args.stage1_steps} steps, {bc}" if args.stage1_steps else "none (the transformer learns from scratch)"
-    lr, carry = stage2_actor_lr(args, from_scratch=not args.stage1_steps), args.stage1_steps and args.carry
+    lr, carry = actor_lr_in_stage2(args, from_scratch=not args.stage1_steps), args.stage1_steps and args.carry
     stage2 = f"{args.stage2_steps} steps, buffer {args.stage2_buffer_size}, actor lr {lr}, learning starts {args.stage2_learning_starts}"
     stage2 += f", carries up to {carry} stage-1 transitions" if carry else ""
     return f"stage 1: {stage1}; stage 2: {stage2 if args.stage2_steps else 'none (the accelerator alone)'}"
@@ -1023,6 +973,88 @@ def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tup
     if not (np.isfinite(low).all() and np.isfinite(high).all()):
         raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
     return low, high
+
+
+def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:  # shared
+    """The run's training or evaluation envs: gymnasium's SyncVectorEnv or ManiSkill's vector env, adapted."""
+    if family == "maniskill":
+        envs = make_maniskill_env(args.env_id, num_envs, args.control_mode, device, render)
+    else:
+        envs = make_gymnasium_env(args.env_id, num_envs, render)
+    return VecEnv(envs, args.env_id, family, device)
+
+
+class VecEnv:  # shared
+    """A gymnasium or ManiSkill vector env as the algorithm sees it (the Environments section above says how)."""
+
+    def __init__(self, envs, env_id: str, family: str, device: torch.device):
+        self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
+        low, high = check_spaces(env_id, envs.single_observation_space, envs.single_action_space)
+        self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], len(low)
+        self.act_low, self.act_scale = low, (high - low) / 2  # numpy for gymnasium, and on the device for ManiSkill:
+        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
+        self.returns, self.lengths = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=np.int64)
+
+    def tensor(self, x) -> torch.Tensor:  # ManiSkill returns tensors, gymnasium arrays
+        x = x if self.family == "maniskill" else torch.as_tensor(np.asarray(x, np.float32))
+        return x.to(self.device, torch.float32)
+
+    def reset(self, seed: int) -> torch.Tensor:
+        self.returns[:], self.lengths[:] = 0, 0
+        return self.tensor(self.envs.reset(seed=seed)[0])
+
+    def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
+        """actions in [-1, 1]; host_actions: the same actions already on the host (saves a transfer)."""
+        if self.family == "maniskill":
+            return maniskill_step(self, self.act_low_t + (actions + 1) * self.act_scale_t)
+        host_actions = actions.cpu().numpy() if host_actions is None else host_actions
+        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (host_actions + 1) * self.act_scale)
+        done, final_obs = terminated | truncated, np.array(obs, dtype=np.float32)
+        for i in np.flatnonzero(done):
+            final_obs[i] = info["final_obs"][i]
+        self.returns, self.lengths = self.returns + reward, self.lengths + 1
+        finished = [(int(i), {"return": float(self.returns[i]), "length": int(self.lengths[i])}) for i in np.flatnonzero(done)]
+        self.returns[done], self.lengths[done] = 0, 0
+        return (*map(self.tensor, (obs, final_obs, reward, terminated)), torch.as_tensor(done, device=self.device), finished)
+
+    def close(self):
+        self.envs.close()
+
+
+def maniskill_step(envs: VecEnv, env_actions: torch.Tensor):  # shared
+    """VecEnv.step for ManiSkill's vector env: tensors already on the device, episode stats from its final_info."""
+    obs, reward, terminated, truncated, info = envs.envs.step(env_actions)
+    obs, done, final_obs, finished = envs.tensor(obs), (terminated | truncated).to(envs.device), envs.tensor(obs), []
+    if "final_info" in info:
+        final_obs = torch.where(done[:, None], envs.tensor(info["final_observation"]), obs)
+        episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
+        # Tasks without a success signal have no success_* entries: they are evaluated by return.
+        stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
+        stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
+        finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
+    # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
+    return obs, final_obs, envs.tensor(reward), envs.tensor(terminated), done, finished
+
+
+def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: Callable = lambda env: env):  # shared
+    def thunk():  # render_mode only when recording: many custom envs do not take the keyword at all
+        return wrap(gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id))
+
+    show_mujoco_warnings_once()  # after the divider
+    try:  # SAME_STEP autoreset: the step that ends an episode returns the reset observation, o_{t+1} in info
+        return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
+        raise UsageError(f"cannot make env '{env_id}': {e}")
+
+
+def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device, render: bool = False):  # shared
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    with maniskill_errors(env_id):
+        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
+        env = gym.make(env_id, num_envs=num_envs, obs_mode="state", control_mode=control_mode, render_backend="gpu" if cuda else "cpu",
+                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
+    return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
 
 
 def render_first(envs: VecEnv) -> np.ndarray:  # shared
@@ -1111,7 +1143,7 @@ def resume_command(path: str) -> str:  # shared
 def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed):  # shared
     """Restore the learner as the stage it was in, the RNG stream and the buffer of the stage that continues (or None)."""
     if run.stage == 2:
-        learner.hand_over(stage2_actor_lr(args, from_scratch=run.switch_step == 0))
+        learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
     restore_learner(learner, checkpoint, args.checkpoint)
     if reseed:  # a --seed given at the resume starts a new RNG stream: branched runs differ in every random number
         torch.manual_seed(args.seed)
@@ -1154,6 +1186,11 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
         getattr(rb, k)[: state["size"]].copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
+
+
+# What a checkpoint holds of the Learner, by attribute (an attribute that is None at the time is left out).
+Learner.MODULES = ("actor", "actor_target", "qf1", "qf2", "qf1_target", "qf2_target", "transformer", "transformer_target")
+Learner.OPTIMIZERS = ("actor_optimizer", "q_optimizer", "transformer_optimizer", "ascent_optimizer")
 
 
 def simulator(env: gym.Env):  # shared
@@ -1265,18 +1302,25 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
             thing.close()
 
 
-def evaluate_checkpoint(args: Args, family: str, device: torch.device, checkpoint: dict, run_dir: str) -> None:  # shared
+def evaluate_checkpoint(setup: Setup) -> None:  # shared
     """--evaluate: each policy of the checkpoint on eval_episodes deterministic episodes; writes only videos asked for."""
-    run = RunState(**checkpoint["run"])
+    args, family, device, checkpoint, run_dir, run = (
+        setup.args,
+        setup.family,
+        setup.device,
+        setup.checkpoint,
+        setup.run_dir,
+        setup.run,
+    )
     print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
     with contextlib.closing(make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)) as eval_envs:
         learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
         if run.stage == 2:
-            learner.hand_over(args.stage2_actor_lr)
+            learner.start_stage2(args.stage2_actor_lr)
         restore_learner(learner, checkpoint, args.checkpoint)
         for name, policy in learner.policies(run.stage == 1, run.bc_steps).items():
             video = os.path.join(run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
-            episodes = evaluate(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
+            episodes = play_episodes(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
             r = np.array([e["return"] for e in episodes])
             line = f"{name}: return mean {r.mean():.2f} std {r.std():.2f} min {r.min():.2f} max {r.max():.2f} over {len(r)} episodes"
             line += "".join(f"; {k} {np.mean([e[k] for e in episodes]):.2f}" for k in ("success_once", "success_at_end") if k in episodes[0])  # fmt: skip

@@ -39,7 +39,7 @@ def main():
     a = p.parse_args()
     args = td3.Args()
     learner = td3.Learner(args, OBS_DIM, ACT_DIM, torch.device("cpu"))
-    learner.hand_over(args.stage2_actor_lr)
+    learner.start_stage2(args.stage2_actor_lr)
     buffers = {"1.5k transitions": filled_buffer(args.stage2_buffer_size, 1500),
                "51.5k (50k carried)": filled_buffer(args.stage2_buffer_size, 51500)}  # fmt: skip
     times = {name: [] for name in buffers}

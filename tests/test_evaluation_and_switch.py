@@ -15,7 +15,7 @@ def test_evaluation_runs_each_envs_share_fixed_in_advance_not_the_first_episodes
     if script.SCRIPT_NAME == "sac_accel_rgb":
         pytest.skip("frames: tests/test_rgb.py evaluates on ManiSkill")
     envs = ScriptedEnvs(periods=[5, 3, 1])
-    episodes = script.evaluate(lambda windows: torch.zeros(len(windows), 1), envs, 5, 2, seed=0)
+    episodes = script.play_episodes(lambda windows: torch.zeros(len(windows), 1), envs, 5, 2, seed=0)
     assert sorted(e["return"] for e in episodes) == [0, 1, 100, 101, 200]
 
 
@@ -45,25 +45,25 @@ def test_stage1_evaluates_the_transformer_only_once_bc_has_trained_it(script):
     learner = script.Learner(args, 5 if script.SCRIPT_NAME != "sac_accel_rgb" else 3, 2, torch.device("cpu"))
     assert list(learner.policies(stage1=True, bc_steps=0)) == ["accelerator"]
     assert list(learner.policies(stage1=True, bc_steps=3)) == ["transformer", "accelerator"]
-    learner.hand_over(args.stage2_actor_lr)
+    learner.start_stage2(args.stage2_actor_lr)
     assert list(learner.policies(stage1=False, bc_steps=0)) == ["transformer"]  # from scratch
 
 
 def test_switch_rules(script):
     A = script.Args
-    assert "budget" in script.switch_reason(A(stage1_steps=100), 100, [])
-    assert script.switch_reason(A(stage1_steps=100), 50, [1.0]) is None
-    assert "threshold" in script.switch_reason(A(stage1_steps=100, switch_threshold=5.0), 50, [1.0, 5.0])
+    assert "budget" in script.why_stage1_ends(A(stage1_steps=100), 100, [])
+    assert script.why_stage1_ends(A(stage1_steps=100), 50, [1.0]) is None
+    assert "threshold" in script.why_stage1_ends(A(stage1_steps=100, switch_threshold=5.0), 50, [1.0, 5.0])
     # no switch rule fires while stage 2 is off: stage 1 runs its whole budget
-    assert script.switch_reason(A(stage1_steps=100, stage2_steps=0, switch_threshold=5.0), 50, [9.0]) is None
+    assert script.why_stage1_ends(A(stage1_steps=100, stage2_steps=0, switch_threshold=5.0), 50, [9.0]) is None
     # A flat plateau switches: an eval that only equals the best is no improvement (Keras EarlyStopping).
     flat = A(stage1_steps=100, switch_patience=2, switch_min_delta=0.0)
-    assert "plateau" in script.switch_reason(flat, 50, [0.5, 1.0, 1.0, 1.0])
-    assert script.switch_reason(flat, 50, [0.5, 1.0, 1.0, 1.01]) is None
+    assert "plateau" in script.why_stage1_ends(flat, 50, [0.5, 1.0, 1.0, 1.0])
+    assert script.why_stage1_ends(flat, 50, [0.5, 1.0, 1.0, 1.01]) is None
     plateau = A(stage1_steps=100, switch_patience=2, switch_min_delta=0.5)
-    assert script.switch_reason(plateau, 50, [1.0, 3.0, 3.2, 3.4]) is not None  # best 3.0, no gain of 0.5 in 2
-    assert script.switch_reason(plateau, 50, [1.0, 3.0, 3.2, 3.6]) is None
-    assert script.switch_reason(plateau, 50, [1.0, 3.0]) is None  # not enough evaluations yet
+    assert script.why_stage1_ends(plateau, 50, [1.0, 3.0, 3.2, 3.4]) is not None  # best 3.0, no gain of 0.5 in 2
+    assert script.why_stage1_ends(plateau, 50, [1.0, 3.0, 3.2, 3.6]) is None
+    assert script.why_stage1_ends(plateau, 50, [1.0, 3.0]) is None  # not enough evaluations yet
 
 
 @pytest.mark.slow

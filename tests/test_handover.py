@@ -31,7 +31,7 @@ def test_hand_over_keeps_critics_and_their_optimizer_and_drops_accelerator_actor
     q_opt_state = copy.deepcopy(q_optimizer.state_dict())
     assert len(q_opt_state["state"]) == 2 * len(list(learner.qf1.parameters()))  # Adam state exists to keep
     transformer = {k: v.clone() for k, v in learner.transformer.state_dict().items()}
-    learner.hand_over(args.stage2_actor_lr)
+    learner.start_stage2(args.stage2_actor_lr)
     assert learner.actor is None and learner.actor_optimizer is None
     assert getattr(learner, "actor_target", None) is None  # TD3's target actor goes too
     for n, state in critics.items():
@@ -81,5 +81,5 @@ def test_the_transformer_and_its_target_are_built_in_eval_mode(script):
     learner = script.Learner(args, 5 if script.SCRIPT_NAME != "sac_accel_rgb" else 3, 2, torch.device("cpu"))
     transformers = [n for n in learner.MODULES if n.startswith("transformer")]  # and TD3's transformer_target
     assert transformers and not any(getattr(learner, n).training for n in transformers)
-    learner.hand_over(args.stage2_actor_lr)
+    learner.start_stage2(args.stage2_actor_lr)
     assert not any(getattr(learner, n).training for n in transformers)

@@ -338,7 +338,7 @@ def test_hand_over_keeps_encoder_critics_and_temperature_and_drops_the_actor():
     _, learner = small_learner()
     kept = {name: getattr(learner, name) for name in ("encoder", "qf1", "qf2", "qf1_target", "qf2_target",
                                                         "q_optimizer", "temperature", "alpha_optimizer")}  # fmt: skip
-    learner.hand_over(3e-5)
+    learner.start_stage2(3e-5)
     assert learner.actor is None and learner.actor_optimizer is None
     for name, obj in kept.items():
         assert getattr(learner, name) is obj, name

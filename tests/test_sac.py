@@ -152,12 +152,12 @@ def test_evaluation_is_deterministic_tanh_of_the_mean():
     with torch.no_grad():
         assert torch.equal(policies["transformer"](windows), torch.tanh(learner.transformer(windows)[0]))
         assert torch.equal(policies["accelerator"](windows), torch.tanh(learner.actor(windows[:, -1:])[0]))  # on o_t
-    envs = sac.VecEnv("Pendulum-v1", "gymnasium", 1, "", CPU)
+    envs = sac.VecEnv(sac.make_gymnasium_env("Pendulum-v1", 1), "Pendulum-v1", "gymnasium", CPU)
     try:
         for policy in policies.values():
             rng = torch.get_rng_state()
-            first = sac.evaluate(policy, envs, 1, 3, seed=5)
+            first = sac.play_episodes(policy, envs, 1, 3, seed=5)
             assert torch.equal(rng, torch.get_rng_state())  # no sampling: evaluation draws no random numbers
-            assert sac.evaluate(policy, envs, 1, 3, seed=5) == first
+            assert sac.play_episodes(policy, envs, 1, 3, seed=5) == first
     finally:
         envs.close()

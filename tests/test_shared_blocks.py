@@ -47,7 +47,7 @@ def test_every_marker_ends_the_line_of_a_top_level_definition():
 def test_the_template_shares_the_mechanisms_every_script_needs():
     blocks = shared_blocks("td3_accel_mlp")
     for needed in ("UsageError", "resolve_args", "validate", "ContextWindow", "TrajectoryBuffer", "ReplayBuffer",
-                   "LossMonitor", "evaluate", "load_checkpoint", "switch_reason", "RunState", "Rollout", "hand_over",
+                   "LossMonitor", "play_episodes", "load_checkpoint", "why_stage1_ends", "RunState", "Rollout", "hand_over",
                    "stopping_safely", "write_checkpoint", "resume", "run_evaluation", "Logger", "train", "main"):  # fmt: skip
         assert needed in blocks, needed
 

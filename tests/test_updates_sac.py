@@ -190,7 +190,7 @@ class Setup:
 
     def to_stage2(self):
         """Alg. 2, line 1 on the learner: the transformer takes over with a fresh Adam at stage2_actor_lr."""
-        self.learner.hand_over(self.args.stage2_actor_lr)
+        self.learner.start_stage2(self.args.stage2_actor_lr)
 
 
 def critic_target(s, ref, batch, stage, eps, variant=None):

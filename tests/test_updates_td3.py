@@ -81,7 +81,7 @@ def make_learner(m, args, stage=1):
             for p in getattr(learner, name).parameters():
                 p.add_(0.3 * torch.randn_like(p))
     if stage == 2:
-        learner.hand_over(args.stage2_actor_lr)
+        learner.start_stage2(args.stage2_actor_lr)
     return learner
 
 

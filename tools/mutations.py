@@ -118,8 +118,8 @@ MUTATIONS = [
     Mutation(
         "M2",
         "critics re-initialised at the real switch",
-        old="    learner.hand_over(lr := stage2_actor_lr(args, from_scratch=run.global_step == 0))\n",
-        new="    learner.hand_over(lr := stage2_actor_lr(args, from_scratch=run.global_step == 0))\n"
+        old="    learner.start_stage2(lr := actor_lr_in_stage2(args, from_scratch=run.global_step == 0))\n",
+        new="    learner.start_stage2(lr := actor_lr_in_stage2(args, from_scratch=run.global_step == 0))\n"
         "    for layer in (*learner.qf1.net, *learner.qf2.net):\n"
         "        if isinstance(layer, nn.Linear):\n"
         "            layer.reset_parameters()\n",
@@ -656,7 +656,7 @@ MUTATIONS = [
     Mutation(
         "M67",
         "the start line gives the from-scratch baseline the pretrained transformer's actor lr",
-        old="lr, carry = stage2_actor_lr(args, from_scratch=not args.stage1_steps), ",
+        old="lr, carry = actor_lr_in_stage2(args, from_scratch=not args.stage1_steps), ",
         new="lr, carry = args.stage2_actor_lr, ",
         tests=(CLI + "test_the_start_line_names_a_baseline_instead_of_its_unused_settings",),
         scripts=("td3_accel_mlp", "sac_accel_state", "td3_accel_lstm_pomdp", "sac_accel_rgb"),
@@ -1296,16 +1296,16 @@ MUTATIONS = [
     Mutation(
         "M141",
         "BC minibatches in T's order, not the randperm's",
-        old="            idx = order[start : start + args.bc_batch_size]\n",
-        new="            idx = torch.arange(start, min(start + args.bc_batch_size, trajectories.size))\n",
+        old="            idx = order[first : first + args.bc_batch_size]\n",
+        new="            idx = torch.arange(first, min(first + args.bc_batch_size, trajectories.size))\n",
         tests=(SAC_UPDATES + "test_bc_round_takes_the_plain_gaussian_bc_steps_in_randperm_order",),
         scripts=("sac_accel_state", "sac_accel_rgb"),
     ),
     Mutation(
         "M142",
         "BC skips the partial last minibatch",
-        old="        for start in range(0, trajectories.size, args.bc_batch_size):\n",
-        new="        for start in range(0, trajectories.size - args.bc_batch_size + 1, args.bc_batch_size):\n",
+        old="        for first in range(0, trajectories.size, args.bc_batch_size):\n",
+        new="        for first in range(0, trajectories.size - args.bc_batch_size + 1, args.bc_batch_size):\n",
         tests=(SAC_UPDATES + "test_bc_round_takes_the_plain_gaussian_bc_steps_in_randperm_order",),
         scripts=("sac_accel_state", "sac_accel_rgb"),
     ),
@@ -1474,8 +1474,8 @@ MUTATIONS = [
     Mutation(
         "M164",
         "the RGB from-scratch transformer trains at stage2_actor_lr",
-        old="    learner.hand_over(lr := stage2_actor_lr(args, from_scratch=run.global_step == 0))\n",
-        new="    learner.hand_over(lr := stage2_actor_lr(args, from_scratch=False))\n",
+        old="    learner.start_stage2(lr := actor_lr_in_stage2(args, from_scratch=run.global_step == 0))\n",
+        new="    learner.start_stage2(lr := actor_lr_in_stage2(args, from_scratch=False))\n",
         tests=(RGB + "test_transformer_from_scratch_allocates_only_the_stage2_buffer",),
         scripts=RGB_ONLY,
     ),
@@ -1621,8 +1621,8 @@ MUTATIONS = [
     Mutation(
         "M187",
         "the switch evaluation of a stage1.pt start advances the evaluation seeds",
-        old="                run.eval_count -= 1  # so no later evaluation's seed shifts\n",
-        new="",
+        old="                run_evaluation(args, learner, eval_envs, run, log, stage1=False, again=run.eval_count - 1)\n",
+        new="                run_evaluation(args, learner, eval_envs, run, log, stage1=False)\n",
         tests=(RESUME + "test_stage2_started_from_stage1_pt_repeats_the_run_left_alone",),
     ),
     Mutation(
@@ -1649,7 +1649,7 @@ MUTATIONS = [
     Mutation(
         "M191",
         "a resumed run keeps the loaded checkpoint (a second copy of the buffer) for the whole run",
-        old="        checkpoint = None  # restored: its buffer copy is freed\n",
+        old="        setup.checkpoint = None  # restored: its buffer copy is freed\n",
         new="",
         tests=(RESUME + "test_a_resume_frees_the_loaded_checkpoint_once_restored",),
     ),
