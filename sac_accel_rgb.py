@@ -337,7 +337,7 @@ class Rollout:  # shared
         self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=envs.device)
         self.episode_steps = torch.zeros(envs.num_envs, dtype=torch.long, device=envs.device)
 
-    def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:
+    def advance(self, next_obs, done: torch.Tensor) -> None:  # next_obs: o_{t+1} as the envs return it
         self.window.advance(next_obs, done)
         self.episode_steps = torch.where(done, 0, self.episode_steps + 1)
         self.episode_ids = torch.where(done, self.episode_ids + len(self.episode_ids), self.episode_ids)
@@ -868,15 +868,16 @@ FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episode
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
-# is refused, COMMAND_FIELDS are this command's alone. These lists name the fields of every script.
-LOCKED_FIELDS = """env_id num_envs control_mode pomdp_keep obs_indices camera_size hidden_dim lstm_layers lstm_dropout
-    cnn_features context_len d_model n_layers n_heads d_ff dropout""".split()
+# is refused, COMMAND_FIELDS are this command's alone; POSITIVE_FIELDS must be > 0.
+LOCKED_FIELDS = """env_id num_envs control_mode camera_size hidden_dim cnn_features context_len d_model n_layers
+    n_heads d_ff dropout""".split()
 COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video", "video_frequency")
 POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
-    buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
-    stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate switch_patience
-    bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features""".split()
-CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v3: RGB rows of final frames; v4: filled slots only, episodes in flight
+    buffer_size hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
+    stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate
+    alpha_learning_rate switch_patience bc_learning_rate stage2_actor_lr utd tau video_frequency
+    camera_size cnn_features""".split()
+CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v4: the buffer's filled slots only, and the episodes in flight
 
 
 def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared
@@ -1092,16 +1093,18 @@ class VecEnv:
 make_vec_env = VecEnv  # the name train and evaluate_checkpoint make envs by, as in the state scripts
 
 
-def render_first(envs: VecEnv) -> np.ndarray:  # shared
+# own version: ManiSkill envs only
+def render_first(envs: VecEnv) -> np.ndarray:
     """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
-    return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
+    return envs.envs.render()[0].cpu().numpy()
 
 
-def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # shared
+# own version: ManiSkill envs only
+def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:
     """Writes the frames as an mp4; returns None, the frames of no video."""
     import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
-    fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
+    fps = envs.envs.metadata.get("render_fps") or 30
     os.makedirs(os.path.dirname(path), exist_ok=True)
     imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 

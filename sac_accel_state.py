@@ -291,7 +291,7 @@ class Rollout:  # shared
         self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=envs.device)
         self.episode_steps = torch.zeros(envs.num_envs, dtype=torch.long, device=envs.device)
 
-    def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:
+    def advance(self, next_obs, done: torch.Tensor) -> None:  # next_obs: o_{t+1} as the envs return it
         self.window.advance(next_obs, done)
         self.episode_steps = torch.where(done, 0, self.episode_steps + 1)
         self.episode_ids = torch.where(done, self.episode_ids + len(self.episode_ids), self.episode_ids)
@@ -812,15 +812,14 @@ FAMILY_DEFAULTS = {
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
-# is refused, COMMAND_FIELDS are this command's alone. These lists name the fields of every script.
-LOCKED_FIELDS = """env_id num_envs control_mode pomdp_keep obs_indices camera_size hidden_dim lstm_layers lstm_dropout
-    cnn_features context_len d_model n_layers n_heads d_ff dropout""".split()
+# is refused, COMMAND_FIELDS are this command's alone; POSITIVE_FIELDS must be > 0.
+LOCKED_FIELDS = """env_id num_envs control_mode hidden_dim context_len d_model n_layers n_heads d_ff dropout""".split()
 COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video", "video_frequency")
 POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
-    buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
-    stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate switch_patience
-    bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features""".split()
-CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v3: RGB rows of final frames; v4: filled slots only, episodes in flight
+    buffer_size hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
+    stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate
+    alpha_learning_rate switch_patience bc_learning_rate stage2_actor_lr utd tau video_frequency""".split()
+CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v4: the buffer's filled slots only, and the episodes in flight
 
 
 def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared

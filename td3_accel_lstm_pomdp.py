@@ -291,7 +291,7 @@ class Rollout:  # shared
         self.episode_ids = first_episode_id + torch.arange(envs.num_envs, device=envs.device)
         self.episode_steps = torch.zeros(envs.num_envs, dtype=torch.long, device=envs.device)
 
-    def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:
+    def advance(self, next_obs, done: torch.Tensor) -> None:  # next_obs: o_{t+1} as the envs return it
         self.window.advance(next_obs, done)
         self.episode_steps = torch.where(done, 0, self.episode_steps + 1)
         self.episode_ids = torch.where(done, self.episode_ids + len(self.episode_ids), self.episode_ids)
@@ -809,15 +809,16 @@ FAMILY_DEFAULTS = {"gymnasium": {}}  # the Args values are the paper's TD3 + LST
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
-# is refused, COMMAND_FIELDS are this command's alone. These lists name the fields of every script.
-LOCKED_FIELDS = """env_id num_envs control_mode pomdp_keep obs_indices camera_size hidden_dim lstm_layers lstm_dropout
-    cnn_features context_len d_model n_layers n_heads d_ff dropout""".split()
+# is refused, COMMAND_FIELDS are this command's alone; POSITIVE_FIELDS must be > 0.
+LOCKED_FIELDS = """env_id num_envs pomdp_keep obs_indices hidden_dim lstm_layers lstm_dropout context_len d_model
+    n_layers n_heads d_ff dropout""".split()
 COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video", "video_frequency")
 POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
-    buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
-    stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate alpha_learning_rate switch_patience
-    bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm camera_size cnn_features""".split()
-CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v3: RGB rows of final frames; v4: filled slots only, episodes in flight
+    buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency
+    bc_batch_size stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate
+    switch_patience bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers
+    max_grad_norm""".split()
+CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v4: the buffer's filled slots only, and the episodes in flight
 
 
 def parse_args(argv: list[str]) -> tuple[Args, set[str]]:  # shared
@@ -930,71 +931,6 @@ def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tu
     return kept
 
 
-# own version: each env masked as it is made (the POMDP mask)
-def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
-    """Each env masked as it is made; the note is the start line that says what the mask keeps."""
-
-    kept = []
-
-    def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for VecEnv's usual refusal
-        if all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
-            kept[:] = pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0])
-            env = mask_observations(env, kept)
-        return env
-
-    envs = VecEnv(args.env_id, num_envs, device, render, mask)
-    n = envs.envs.envs[0].env.observation_space.shape[0]
-    source = "--obs-indices" if args.obs_indices is not None else f"--pomdp-keep {args.pomdp_keep}"
-    envs.note = f"  observation ({source}): entries {','.join(map(str, kept))} of {n}, size {n} -> {len(kept)}"
-    return envs
-
-
-# own version: gymnasium envs only, each wrapped by the POMDP mask
-class VecEnv:
-    """td3_accel_mlp.py's vector env for gymnasium envs only, each env wrapped by `wrap` (the POMDP mask)."""
-
-    def __init__(self, env_id: str, num_envs: int, device: torch.device, render=False, wrap: Callable = lambda env: env):
-        self.family, self.num_envs, self.device = "gymnasium", num_envs, device
-        self.envs = make_gymnasium_env(env_id, num_envs, render, wrap)
-        low, high = check_spaces(env_id, self.envs.single_observation_space, self.envs.single_action_space)
-        self.obs_dim, self.act_dim = self.envs.single_observation_space.shape[0], len(low)
-        self.act_low, self.act_scale = low, (high - low) / 2
-        self.returns, self.lengths = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
-
-    def tensor(self, x) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(x, np.float32), device=self.device)
-
-    def reset(self, seed: int) -> torch.Tensor:
-        self.returns[:], self.lengths[:] = 0, 0
-        return self.tensor(self.envs.reset(seed=seed)[0])
-
-    def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
-        """actions in [-1, 1]; host_actions: the same actions already on the host (saves a transfer)."""
-        host_actions = actions.cpu().numpy() if host_actions is None else host_actions
-        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (host_actions + 1) * self.act_scale)
-        done, final_obs = terminated | truncated, np.array(obs, dtype=np.float32)
-        for i in np.flatnonzero(done):
-            final_obs[i] = info["final_obs"][i]
-        self.returns, self.lengths = self.returns + reward, self.lengths + 1
-        finished = [(int(i), {"return": float(self.returns[i]), "length": int(self.lengths[i])}) for i in np.flatnonzero(done)]
-        self.returns[done], self.lengths[done] = 0, 0
-        return (*map(self.tensor, (obs, final_obs, reward, terminated)), torch.as_tensor(done, device=self.device), finished)
-
-    def close(self):
-        self.envs.close()
-
-
-def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: Callable = lambda env: env):  # shared
-    def thunk():  # render_mode only when recording: many custom envs do not take the keyword at all
-        return wrap(gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id))
-
-    show_mujoco_warnings_once()  # after the divider
-    try:  # SAME_STEP autoreset: the step that ends an episode returns the reset observation, o_{t+1} in info
-        return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
-        raise UsageError(f"cannot make env '{env_id}': {e}")
-
-
 @dataclass
 class Setup:  # shared
     """What a run starts from: its settings, counters and run directory, and the checkpoint it resumes (if any)."""
@@ -1079,6 +1015,71 @@ def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tup
     if not (np.isfinite(low).all() and np.isfinite(high).all()):
         raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
     return low, high
+
+
+# own version: each env masked as it is made (the POMDP mask)
+def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
+    """Each env masked as it is made; the note is the start line that says what the mask keeps."""
+
+    kept = []
+
+    def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for VecEnv's usual refusal
+        if all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
+            kept[:] = pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0])
+            env = mask_observations(env, kept)
+        return env
+
+    envs = VecEnv(args.env_id, num_envs, device, render, mask)
+    n = envs.envs.envs[0].env.observation_space.shape[0]
+    source = "--obs-indices" if args.obs_indices is not None else f"--pomdp-keep {args.pomdp_keep}"
+    envs.note = f"  observation ({source}): entries {','.join(map(str, kept))} of {n}, size {n} -> {len(kept)}"
+    return envs
+
+
+# own version: gymnasium envs only, each wrapped by the POMDP mask
+class VecEnv:
+    """td3_accel_mlp.py's vector env for gymnasium envs only, each env wrapped by `wrap` (the POMDP mask)."""
+
+    def __init__(self, env_id: str, num_envs: int, device: torch.device, render=False, wrap: Callable = lambda env: env):
+        self.family, self.num_envs, self.device = "gymnasium", num_envs, device
+        self.envs = make_gymnasium_env(env_id, num_envs, render, wrap)
+        low, high = check_spaces(env_id, self.envs.single_observation_space, self.envs.single_action_space)
+        self.obs_dim, self.act_dim = self.envs.single_observation_space.shape[0], len(low)
+        self.act_low, self.act_scale = low, (high - low) / 2
+        self.returns, self.lengths = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
+
+    def tensor(self, x) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x, np.float32), device=self.device)
+
+    def reset(self, seed: int) -> torch.Tensor:
+        self.returns[:], self.lengths[:] = 0, 0
+        return self.tensor(self.envs.reset(seed=seed)[0])
+
+    def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
+        """actions in [-1, 1]; host_actions: the same actions already on the host (saves a transfer)."""
+        host_actions = actions.cpu().numpy() if host_actions is None else host_actions
+        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (host_actions + 1) * self.act_scale)
+        done, final_obs = terminated | truncated, np.array(obs, dtype=np.float32)
+        for i in np.flatnonzero(done):
+            final_obs[i] = info["final_obs"][i]
+        self.returns, self.lengths = self.returns + reward, self.lengths + 1
+        finished = [(int(i), {"return": float(self.returns[i]), "length": int(self.lengths[i])}) for i in np.flatnonzero(done)]
+        self.returns[done], self.lengths[done] = 0, 0
+        return (*map(self.tensor, (obs, final_obs, reward, terminated)), torch.as_tensor(done, device=self.device), finished)
+
+    def close(self):
+        self.envs.close()
+
+
+def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: Callable = lambda env: env):  # shared
+    def thunk():  # render_mode only when recording: many custom envs do not take the keyword at all
+        return wrap(gym.make(env_id, render_mode="rgb_array") if render else gym.make(env_id))
+
+    show_mujoco_warnings_once()  # after the divider
+    try:  # SAME_STEP autoreset: the step that ends an episode returns the reset observation, o_{t+1} in info
+        return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
+        raise UsageError(f"cannot make env '{env_id}': {e}")
 
 
 def render_first(envs: VecEnv) -> np.ndarray:  # shared
