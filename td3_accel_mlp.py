@@ -58,7 +58,6 @@ class Args:
     env_id: str = "HalfCheetah-v4"  # gymnasium id (MuJoCo, 'module:Env-v0', ...) or ManiSkill id (PushCube-v1, PullCube-v1)
     stage1_steps: int = 300_000  # stage-1 budget in env steps; 0: the transformer from scratch (ManiSkill: 100_000)
     stage2_steps: int = 200_000  # stage-2 env steps after the switch; 0: the accelerator alone (ManiSkill: 100_000)
-
     # TD3 (the accelerator in stage 1, the transformer in stage 2)
     gamma: float = 0.99  # discount factor (ManiSkill: 0.8)
     tau: float = 0.005  # target smoothing coefficient of every target network (ManiSkill: 0.01)
@@ -72,7 +71,6 @@ class Args:
     exploration_noise: float = 0.1  # std of the Gaussian exploration noise
     policy_frequency: int = 2  # TD3's delay d: actor and target updates every d critic updates
     hidden_dim: int = 256  # width of the two hidden layers of the accelerator's actor and of the critics
-
     # the transformer actor
     context_len: int = 3  # context length C: observations per window
     d_model: int = 256  # transformer embedding width
@@ -80,7 +78,6 @@ class Args:
     n_heads: int = 2  # attention heads
     d_ff: int = 512  # feed-forward width
     dropout: float = 0.05  # dropout inside the transformer (off when acting and evaluating)
-
     # stage 1: behaviour cloning
     bc_frequency: int = 1_000  # env steps between BC rounds; T holds the windows of one round
     bc_epochs: int = 20  # passes over T per BC round (0: no BC)
@@ -88,12 +85,10 @@ class Args:
     bc_learning_rate: float = 3e-4  # Adam learning rate of the transformer during BC
     bc_state_noise: float = 0.0  # std of Gaussian noise added to pushed windows, labelled on the noised state
     ascent: bool = False  # after each BC step, also ascend the accelerator's critic Q1 (Alg. 4)
-
     # the switch: stage 1 ends at the first evaluation where a rule holds, or when its budget is spent
     switch_threshold: Optional[float] = None  # switch once the transformer's eval reaches this (return; ManiSkill: success)
     switch_patience: Optional[int] = None  # switch once the last switch_patience evals bring no gain over the best before them
     switch_min_delta: float = 0.0  # gain over the earlier best that switch_patience counts as improvement (must be exceeded)
-
     # stage 2: online fine-tuning
     stage2_buffer_size: int = 100_000  # stage-2 replay buffer (ManiSkill: 10_000)
     stage2_batch_size: int = 256  # stage-2 minibatch
@@ -102,7 +97,6 @@ class Args:
     """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
     were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2; docs/results.md)"""
     stage2_learning_starts: int = 0  # stage-2 env steps during which the pretrained transformer acts before any update
-
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
     eval_episodes: int = 10  # deterministic episodes per evaluation of each policy (ManiSkill on a GPU: 16)
@@ -110,14 +104,12 @@ class Args:
     dense_eval_steps: int = 10_000  # env steps after the switch evaluated every dense_eval_frequency steps (the hand-over dip)
     dense_eval_frequency: int = 1_000  # env steps between evaluations right after the switch
     log_frequency: int = 1_000  # env steps between TensorBoard scalars of losses and SPS
-
     # this machine
     num_envs: int = 1  # parallel training envs (ManiSkill: 50 on a GPU, 1 on a CPU)
     control_mode: str = "pd_ee_delta_pos"  # ManiSkill controller (gymnasium envs have none)
     device: Literal["auto", "cpu", "cuda"] = "auto"  # training device; auto takes CUDA when torch sees it
     torch_deterministic: bool = True  # cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way
     compile: bool = False  # torch.compile the networks (for GPUs; it made CPU updates slower)
-
     # checkpoints and watching (after the divider)
     checkpoint: Optional[str] = None  # checkpoint to resume from, or a stage-1 checkpoint to start stage 2 from
     checkpoint_frequency: int = 50_000  # env steps between checkpoints (also written at the switch and the end)
