@@ -10,9 +10,10 @@ critics and is fine-tuned online by TD3 with a small replay buffer (stage 2).
     python td3_accel_mlp.py --stage2-steps 0             # the MLP accelerator alone
     python td3_accel_mlp.py --checkpoint runs/RUN/checkpoints/latest.pt   # resume
 
-Read it top to bottom: Args, environments, networks, windows and buffers, updates, evaluation, stage 1, the
-hand-over, stage 2, `train`. Checkpoints, resume, signals, videos and --evaluate follow the divider
-`# === Beyond the algorithm ===`. Blocks marked `# shared` are the same code in every script (a test checks it).
+Read it top to bottom: Args, environments, networks, windows and buffers, the update (one per algorithm, both
+stages), evaluation, stage 1, the hand-over, stage 2, `train`. The env adapters, the command line, checkpoints,
+resume, signals, videos and --evaluate follow the divider `# === Beyond the algorithm ===`. Blocks marked `# shared`
+are the same code in every script (a test checks it).
 """
 
 from __future__ import annotations
