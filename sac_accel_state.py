@@ -611,8 +611,6 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
 
 # ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
-
-
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
     """T, for one BC round of (window, label) pairs, and the makers of the stage-1 and stage-2 replay buffers."""
 

@@ -242,12 +242,14 @@ class Learner:
         self.monitor = LossMonitor(LOSS_NAMES, device)
 
     def start_stage2(self, actor_lr: float) -> None:
-        """Alg. 2, line 1: keep the critics, targets, Adam state; drop pi_phi. A fresh Adam: BC and RL differ in scale."""
+        """Alg. 2, line 1: keep the critics, their targets and Adam state; drop pi_phi. The transformer gets a fresh
+        Adam: BC and policy gradients differ in scale."""
         self.actor = self.actor_target = self.actor_optimizer = self.ascent_optimizer = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     def policies(self, stage1: bool, bc_steps: int) -> dict[str, Callable]:
-        """Deterministic policies on windows: the transformer (once BC has trained it, or in stage 2), in stage 1 pi_phi."""
+        """Deterministic policies on windows [N, C, obs_dim]: the transformer (once BC has trained it, or in stage 2)
+        and, in stage 1, the accelerator."""
         self.transformer.eval()
         policies = {"transformer": self.transformer} if bc_steps > 0 or not stage1 else {}
         if stage1:

@@ -213,7 +213,7 @@ class Learner:
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
         for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
             getattr(self, f"{name}_target").load_state_dict(getattr(self, name).state_dict())
-            getattr(self, f"{name}_target").requires_grad_(False)
+            getattr(self, f"{name}_target").requires_grad_(False).eval()
         self.actor_optimizer = adam(self.actor.parameters(), args.learning_rate)
         self.q_optimizer = adam([*self.qf1.parameters(), *self.qf2.parameters()], args.learning_rate)
         self.transformer_optimizer = adam(self.transformer.parameters(), args.bc_learning_rate)  # stage 1: BC
@@ -228,7 +228,7 @@ class Learner:
 
     def policies(self, stage1: bool, bc_steps: int) -> dict[str, Callable]:
         """Deterministic policies on windows [N, C, obs_dim]: the transformer (once BC has trained it, or in stage 2)
-        and, in stage 1, the accelerator on the window's last observation."""
+        and, in stage 1, the accelerator."""
         self.transformer.eval()
         policies = {"transformer": self.transformer} if bc_steps > 0 or not stage1 else {}
         if stage1:
@@ -585,8 +585,6 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
 
 # ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
-
-
 def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
     """T, for one BC round of (window, label) pairs, and the makers of the stage-1 and stage-2 replay buffers."""
 
