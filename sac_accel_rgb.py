@@ -692,6 +692,8 @@ def train(argv: list[str]) -> None:  # shared
     torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = args.torch_deterministic, not args.torch_deterministic
     envs = make_vec_env(args, setup.family, setup.device, args.num_envs)
     eval_envs = make_vec_env(args, setup.family, setup.device, args.num_eval_envs, render=args.capture_video)
+    if note := getattr(envs, "note", None):  # a start line that an env maker may set (the LSTM script's mask)
+        print(note, flush=True)
     learner = Learner(args, envs.obs_dim, envs.act_dim, setup.device)
     trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, setup.device)
     rb, rollout = start_or_resume(setup, envs, learner, trajectories, stage1_buffer, stage2_buffer)  # Alg. 1, line 3
