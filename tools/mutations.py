@@ -24,7 +24,10 @@ of all their tests on the unmutated copy must pass (a test that fails anyway "ca
 
 Measured on the 2-core CI machine (2026-12-23, --jobs 2, all scripts in one run): caught 305/305, survived 0,
 errors 0 in 1918 s after a 513 s baseline (td3_accel_mlp 80, sac_accel_state 82, td3_accel_lstm_pomdp 85,
-sac_accel_rgb 58). Each
+sac_accel_rgb 58). On 2026-12-24 the
+one-update restructure rewrote 34 mutations' texts, merged M89, M128 and M177 into M87, M127 and M96, and added
+M197: those and the ones whose code moved (M141, M142, M187, M191, M23, M35) ran again, one core, --no-baseline
+after the fast tier passed, and M171 (its text moved): caught 64/64 runs; the whole set has not been re-run since. Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
@@ -1563,8 +1566,8 @@ MUTATIONS = [
     Mutation(
         "M171",
         "a shared marker on a method, where the shared-blocks check never looks",
-        old="    def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:\n        self.window.advance",
-        new="    def advance(self, next_obs: torch.Tensor, done: torch.Tensor) -> None:  # shared\n        self.window.advance",
+        old="    def advance(self, next_obs, done: torch.Tensor) -> None:  # next_obs: o_{t+1} as the envs return it\n",
+        new="    def advance(self, next_obs, done: torch.Tensor) -> None:  # next_obs: o_{t+1} as the envs return it  # shared\n",
         tests=(SHARED + "test_every_marker_ends_the_line_of_a_top_level_definition",),
         scripts=("td3_accel_mlp",),
     ),
