@@ -710,7 +710,7 @@ def train(argv: list[str]) -> None:  # shared
         reason = "stage 2 started from a stage-1 checkpoint" if run.global_step else "stage 1 skipped (--stage1-steps 0)"
         if not run.stage1_done:
             reason = run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save)
-            if args.stage2_steps > 0:
+            if args.stage2_steps > 0 or args.bc_epochs > 0:  # with --stage2-steps 0, stage 2 can start from it later
                 save("stage1")
         if run.stage == 1 and args.stage2_steps > 0:
             if not args.carry:  # nothing to carry: stage 1's buffer is freed before stage 2's is made
