@@ -994,10 +994,15 @@ def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tup
 
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:  # shared
     """The run's training or evaluation envs: gymnasium's SyncVectorEnv or ManiSkill's vector env, adapted."""
-    if family == "maniskill":
-        envs = make_maniskill_env(args.env_id, num_envs, args.control_mode, device, render)
-    else:
-        envs = make_gymnasium_env(args.env_id, num_envs, render)
+    if family == "gymnasium":
+        return VecEnv(make_gymnasium_env(args.env_id, num_envs, render), args.env_id, family, device)
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    with maniskill_errors(args.env_id):
+        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
+        env = gym.make(args.env_id, num_envs=num_envs, obs_mode="state", control_mode=args.control_mode, render_backend="gpu" if cuda else "cpu",
+                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
+    envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
     return VecEnv(envs, args.env_id, family, device)
 
 
@@ -1062,16 +1067,6 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: C
         return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
         raise UsageError(f"cannot make env '{env_id}': {e}")
-
-
-def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device, render: bool = False):  # shared
-    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-    with maniskill_errors(env_id):
-        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
-        env = gym.make(env_id, num_envs=num_envs, obs_mode="state", control_mode=control_mode, render_backend="gpu" if cuda else "cpu",
-                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
-    return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
 
 
 def render_first(envs: VecEnv) -> np.ndarray:  # shared
@@ -1169,7 +1164,7 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
         if torch.cuda.is_available() and args.device != "cpu" and "cuda" in checkpoint["rng"]:
             torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
     saved = checkpoint["buffer"]
-    if run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps):  # straight to the hand-over
+    if run.stage == 1 and run.stage1_done:  # straight to the hand-over
         # Only read by the carry: the stage-1 buffer at its saved size, whatever --buffer-size says now.
         return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None
     rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
@@ -1321,22 +1316,16 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
 
 def evaluate_checkpoint(setup: Setup) -> None:  # shared
     """--evaluate: each policy of the checkpoint on eval_episodes deterministic episodes; writes only videos asked for."""
-    args, family, device, checkpoint, run_dir, run = (
-        setup.args,
-        setup.family,
-        setup.device,
-        setup.checkpoint,
-        setup.run_dir,
-        setup.run,
-    )
+    args, run, device = setup.args, setup.run, setup.device
     print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
-    with contextlib.closing(make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)) as eval_envs:
+    eval_envs = make_vec_env(args, setup.family, device, args.num_eval_envs, render=args.capture_video)
+    with contextlib.closing(eval_envs):
         learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
         if run.stage == 2:
             learner.start_stage2(args.stage2_actor_lr)
-        restore_learner(learner, checkpoint, args.checkpoint)
+        restore_learner(learner, setup.checkpoint, args.checkpoint)
         for name, policy in learner.policies(run.stage == 1, run.bc_steps).items():
-            video = os.path.join(run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
+            video = os.path.join(setup.run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
             episodes = play_episodes(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
             r = np.array([e["return"] for e in episodes])
             line = f"{name}: return mean {r.mean():.2f} std {r.std():.2f} min {r.min():.2f} max {r.max():.2f} over {len(r)} episodes"

@@ -1173,7 +1173,7 @@ def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1
         if torch.cuda.is_available() and args.device != "cpu" and "cuda" in checkpoint["rng"]:
             torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
     saved = checkpoint["buffer"]
-    if run.stage == 1 and (run.stage1_done or run.global_step >= args.stage1_steps):  # straight to the hand-over
+    if run.stage == 1 and run.stage1_done:  # straight to the hand-over
         # Only read by the carry: the stage-1 buffer at its saved size, whatever --buffer-size says now.
         return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None
     rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
@@ -1325,22 +1325,16 @@ def stopping_safely(save: Callable[[str], str], run: RunState, run_dir: str, clo
 
 def evaluate_checkpoint(setup: Setup) -> None:  # shared
     """--evaluate: each policy of the checkpoint on eval_episodes deterministic episodes; writes only videos asked for."""
-    args, family, device, checkpoint, run_dir, run = (
-        setup.args,
-        setup.family,
-        setup.device,
-        setup.checkpoint,
-        setup.run_dir,
-        setup.run,
-    )
+    args, run, device = setup.args, setup.run, setup.device
     print(f"{SCRIPT_NAME}: evaluating {args.checkpoint} (step {run.global_step}, stage {run.stage}) on {args.env_id}")
-    with contextlib.closing(make_vec_env(args, family, device, args.num_eval_envs, render=args.capture_video)) as eval_envs:
+    eval_envs = make_vec_env(args, setup.family, device, args.num_eval_envs, render=args.capture_video)
+    with contextlib.closing(eval_envs):
         learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
         if run.stage == 2:
             learner.start_stage2(args.stage2_actor_lr)
-        restore_learner(learner, checkpoint, args.checkpoint)
+        restore_learner(learner, setup.checkpoint, args.checkpoint)
         for name, policy in learner.policies(run.stage == 1, run.bc_steps).items():
-            video = os.path.join(run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
+            video = os.path.join(setup.run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
             episodes = play_episodes(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)
             r = np.array([e["return"] for e in episodes])
             line = f"{name}: return mean {r.mean():.2f} std {r.std():.2f} min {r.min():.2f} max {r.max():.2f} over {len(r)} episodes"
