@@ -1,9 +1,15 @@
-"""SAC Accelerator with a CNN accelerator on ManiSkill camera frames (Alg. 1-3 of the method's paper; docs/method.md):
-sac_accel_state.py with a camera frame beside the robot's state (`diff` them; docs/method.md says what images change).
-Machinery follows the divider `# === Beyond the algorithm ===`.
+"""SAC Accelerator with a CNN accelerator on ManiSkill camera frames (Alg. 1-3 of the method's paper; docs/method.md).
 
-    python sac_accel_rgb.py --env-id PullCube-v1
-    python sac_accel_rgb.py --stage1-steps 0            # the transformer from scratch
+A small CNN actor-critic learns the task by SAC and, while it learns, trains a transformer actor by behaviour cloning
+on windows of its own trajectories (stage 1). Then the transformer takes over, keeps the accelerator's critics and
+temperature, and is fine-tuned online by SAC (stage 2). It is sac_accel_state.py with a camera frame beside the robot's
+state (`diff` them; docs/method.md says what images change).
+
+    python sac_accel_rgb.py --env-id PullCube-v1          # both stages (one camera and the robot's state)
+    python sac_accel_rgb.py --stage1-steps 0              # the transformer from scratch
+    python sac_accel_rgb.py --stage2-steps 0              # the CNN accelerator alone
+
+Read it top to bottom as td3_accel_mlp.py; machinery follows the divider `# === Beyond the algorithm ===`.
 """
 
 from __future__ import annotations
@@ -37,8 +43,9 @@ SCRIPT_NAME = "sac_accel_rgb"
 
 @dataclass
 class Args:
-    """SAC Accelerator on camera frames. Examples: `--env-id PullCube-v1`. The values are ManiSkill's on a CPU; where the
-    default depends on the env family and the device, FAMILY_DEFAULTS (after the divider) says what a GPU changes."""
+    """SAC Accelerator: a CNN accelerator trains a transformer by behaviour cloning (stage 1), then the transformer is
+    fine-tuned with the accelerator's critics and temperature (stage 2). Examples: `--env-id PullCube-v1`. The values
+    are ManiSkill's on a CPU; FAMILY_DEFAULTS (after the divider) says what a GPU changes where no flag is given."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -81,16 +88,16 @@ class Args:
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 slots copied into the stage-2 buffer at the hand-over, so the critics keep their data (it removed
     the hand-over dip, docs/results.md); default: half of stage2_buffer_size; 0: empty, the paper's stage 2"""
-    stage2_learning_starts: int = 5_000  # stage-2 env steps the pretrained transformer acts (samples) before any update
+    stage2_learning_starts: int = 5_000  # stage-2 env steps the pretrained transformer acts before updates
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
-    eval_episodes: int = 10  # deterministic episodes per evaluation of each policy (on a GPU: 16)
-    num_eval_envs: int = 1  # parallel evaluation envs, each runs its share of eval_episodes (on a GPU: 16)
+    eval_episodes: int = 10  # deterministic episodes per evaluation of each policy (ManiSkill on a GPU: 16)
+    num_eval_envs: int = 1  # parallel evaluation envs sharing eval_episodes (ManiSkill: 16 on a GPU, 1 on a CPU)
     dense_eval_steps: int = 10_000  # env steps after the switch evaluated every dense_eval_frequency steps (the hand-over dip)
     dense_eval_frequency: int = 1_000  # env steps between evaluations right after the switch
     log_frequency: int = 1_000  # env steps between TensorBoard scalars of losses and SPS
     # this machine
-    num_envs: int = 1  # parallel training envs (on a GPU: 50)
+    num_envs: int = 1  # parallel training envs (ManiSkill: 50 on a GPU, 1 on a CPU)
     control_mode: str = "pd_ee_delta_pos"  # ManiSkill controller
     device: Literal["auto", "cpu", "cuda"] = "auto"  # training device; auto takes CUDA when torch sees it
     torch_deterministic: bool = True  # cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way
@@ -108,7 +115,11 @@ class Args:
         return self.stage2_buffer_size // 2 if self.stage2_carry_transitions is None else self.stage2_carry_transitions
 
 
-# ---- Observations: (frame, state) on the training device; the ManiSkill envs that return them follow the divider -----
+# ---- Environments ----------------------------------------------------------------------------------------------------
+# The algorithm sees N envs as torch tensors on the training device, actions in [-1, 1] (VecEnv, after the divider,
+# rescales them): envs.reset(seed) -> o_0, an Obs [N]; envs.step(a) -> (next_obs, final_obs, reward, terminated,
+# done, finished): next_obs is the reset observation where an episode ended (done), final_obs the true o_{t+1}, and
+# finished the (env, stats) of each episode that ended. Truncation is not termination: only `terminated` stops a bootstrap.
 @dataclass
 class Obs:
     """Camera frames and robot states of a batch (or of windows), indexed together: obs[idx], windows[:, -1]."""
@@ -168,7 +179,8 @@ class Encoder(nn.Module):
 
 
 class Actor(nn.Module):
-    """The accelerator's actor pi_phi: encoded o_t -> (pre-tanh mean, log-std) of a tanh-squashed Gaussian over [-1, 1]."""
+    """The accelerator's actor pi_phi: o_t encoded, [CNN features, state] -> (pre-tanh mean, log-std)
+    of a tanh-squashed Gaussian over [-1, 1]."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
@@ -360,8 +372,8 @@ class TrajectoryBuffer:
 class Batch:
     obs: Obs  # o_t                     frames [B, H, W, 3], states [B, state_dim]
     next_obs: Obs  # o_{t+1}                 (the same)
-    actions: torch.Tensor  # a_t in [-1, 1]          [B, act_dim]
-    rewards: torch.Tensor  # r_t                     [B]
+    actions: torch.Tensor  # a_t in [-1, 1]        [B, act_dim]
+    rewards: torch.Tensor  # r_t                   [B]
     terminations: torch.Tensor  # 1 if o_{t+1} is terminal [B]
     windows: Obs  # w_t                     frames [B, C, H, W, 3], states [B, C, state_dim]
     next_windows: Obs  # w_{t+1}                 (the same)
@@ -726,7 +738,7 @@ def train(argv: list[str]) -> None:  # shared
 
 
 # === Beyond the algorithm ===
-# The machinery: envs, non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
+# The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
 
 
 @dataclass
@@ -856,9 +868,11 @@ def main(argv: Optional[list[str]] = None) -> None:  # shared
         sys.exit(2)
 
 
-# What the device changes where no flag is given: the paper's 50 GPU envs, or ManiSkill's one CPU env per process.
-FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
-                   "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
+# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; a CPU: one env each).
+FAMILY_DEFAULTS = {
+    "maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
+    "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
+}  # fmt: skip
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
@@ -1036,69 +1050,84 @@ def maniskill_errors(env_id: str):  # shared
         raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
 
 
-# own version: ManiSkill with a camera, observations as Obs
+# own version: ManiSkill only, with one camera
+def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
+    """The run's training or evaluation envs: ManiSkill's vector env with one camera, adapted."""
+    envs = make_maniskill_env(args.env_id, num_envs, args.control_mode, device, render, args.camera_size)
+    return VecEnv(envs, family, device)
+
+
+# own version: observations as Obs (frames never visit the host), ManiSkill only
 class VecEnv:
-    """ManiSkill with one camera, actions in [-1, 1], Obs on `device` (frames never visit the host); as the state VecEnv."""
+    """A ManiSkill vector env with one camera as the algorithm sees it (the Environments section above says how)."""
 
-    def __init__(self, args: Args, family: str, device: torch.device, num_envs: int, render: bool = False):
-        from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
-        from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-        self.family, self.num_envs, self.device, size, cuda = family, num_envs, device, args.camera_size, device.type == "cuda"
-        with maniskill_errors(args.env_id):  # render_backend: the default asks for a CUDA renderer
-            env = gym.make(args.env_id, num_envs=num_envs, obs_mode="rgb", control_mode=args.control_mode,
-                           sensor_configs=dict(width=size, height=size), render_backend="gpu" if cuda else "cpu",
-                           sim_backend=f"physx_{'cuda' if cuda else 'cpu'}", render_mode="rgb_array" if render else None)  # fmt: skip
-            if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
-                raise UsageError(f"{args.env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
-            env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)  # {"rgb": uint8 [N, H, W, 3], "state"}
-        self.envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
-        spaces, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        self.frame_shape = tuple(spaces["rgb"].shape)  # (H, W, 3)
-        self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
+    def __init__(self, envs, family: str, device: torch.device):
+        self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
+        spaces, act_space = envs.single_observation_space, envs.single_action_space
         low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
-        self.act_low, self.act_half_range = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
+        self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
+        self.frame_shape = tuple(spaces["rgb"].shape)  # (H, W, 3)
+        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
 
-    def observation(self, obs: dict) -> Obs:
-        return Obs(obs["rgb"].to(self.device), obs["state"].to(self.device, torch.float32))
+    def tensor(self, x) -> torch.Tensor:  # ManiSkill returns tensors
+        return x.to(self.device, torch.float32)
+
+    def observation(self, obs: dict) -> Obs:  # {"rgb": uint8 [N, H, W, 3], "state"}: frames stay uint8
+        return Obs(obs["rgb"].to(self.device), self.tensor(obs["state"]))
 
     def reset(self, seed: int) -> Obs:
         return self.observation(self.envs.reset(seed=seed)[0])
 
     def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
         """actions in [-1, 1]; host_actions: unused (ManiSkill takes the device tensor), kept for env_step."""
-        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (actions + 1) * self.act_half_range)
-        done, finished = (terminated | truncated).to(self.device), []
-        final_obs = obs = self.observation(obs)
-        if "final_info" in info:
-            final_obs = self.observation(info["final_observation"]).where(done, obs)
-            episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
-            # Tasks without a success signal have no success_* entries: they are evaluated by return.
-            stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
-            stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
-            finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
-        # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
-        return obs, final_obs, reward.to(self.device, torch.float32), terminated.to(self.device, torch.float32), done, finished
+        return maniskill_step(self, self.act_low_t + (actions + 1) * self.act_scale_t)
 
     def close(self):
         self.envs.close()
 
 
-make_vec_env = VecEnv  # the name train and evaluate_checkpoint make envs by, as in the state scripts
+# own version: observations as Obs
+def maniskill_step(envs: VecEnv, env_actions: torch.Tensor):
+    """VecEnv.step for ManiSkill's vector env: tensors already on the device, episode stats from its final_info."""
+    obs, reward, terminated, truncated, info = envs.envs.step(env_actions)
+    obs, done, final_obs, finished = envs.observation(obs), (terminated | truncated).to(envs.device), envs.observation(obs), []
+    if "final_info" in info:
+        final_obs = envs.observation(info["final_observation"]).where(done, obs)
+        episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
+        # Tasks without a success signal have no success_* entries: they are evaluated by return.
+        stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
+        stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
+        finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
+    # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
+    return obs, final_obs, envs.tensor(reward), envs.tensor(terminated), done, finished
 
 
-# own version: ManiSkill envs only
-def render_first(envs: VecEnv) -> np.ndarray:
+# own version: obs_mode rgb, one camera of camera_size pixels, flattened to {"rgb", "state"}
+def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device, render: bool, camera_size: int):
+    from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    with maniskill_errors(env_id):
+        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
+        env = gym.make(env_id, num_envs=num_envs, obs_mode="rgb", control_mode=control_mode, render_backend="gpu" if cuda else "cpu",
+                       sensor_configs=dict(width=camera_size, height=camera_size),
+                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
+        if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
+            raise UsageError(f"{env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
+        env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
+    return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
+
+
+def render_first(envs: VecEnv) -> np.ndarray:  # shared
     """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
-    return envs.envs.render()[0].cpu().numpy()
+    return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
 
 
-# own version: ManiSkill envs only
-def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:
+def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # shared
     """Writes the frames as an mp4; returns None, the frames of no video."""
     import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
-    fps = envs.envs.metadata.get("render_fps") or 30
+    fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
     os.makedirs(os.path.dirname(path), exist_ok=True)
     imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 

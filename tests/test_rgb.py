@@ -85,7 +85,7 @@ def test_a_task_without_a_success_signal_is_evaluated_by_return():
 
     envs = object.__new__(rgb.VecEnv)
     envs.envs, envs.device = NoSuccessEnvs(), torch.device("cpu")
-    envs.act_low, envs.act_half_range = torch.zeros(ACT_DIM), torch.ones(ACT_DIM)
+    envs.act_low_t, envs.act_scale_t = torch.zeros(ACT_DIM), torch.ones(ACT_DIM)
     *_, finished = envs.step(torch.zeros(1, ACT_DIM))
     assert finished == [(0, {"return": 3.0, "length": 50})] and rgb.eval_metric(finished[0][1]) == 3.0
 
