@@ -27,7 +27,6 @@ import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
-from functools import partial
 from typing import Callable, Literal, Optional
 
 import gymnasium as gym
@@ -127,11 +126,18 @@ class Obs:
     rgb: torch.Tensor  # uint8 [..., H, W, 3], as ManiSkill renders it
     state: torch.Tensor  # float32 [..., state_dim]
 
+    @property
+    def shape(self) -> torch.Size:  # the batch (and window) dimensions, as a tensor's leading ones
+        return self.state.shape[:-1]
+
     def map(self, fn: Callable, *others: Obs) -> Obs:  # fn on the frames, then on the states (of this and the others)
         return Obs(fn(self.rgb, *(o.rgb for o in others)), fn(self.state, *(o.state for o in others)))
 
     def __getitem__(self, index) -> Obs:
         return self.map(lambda x: x[index])
+
+    def __setitem__(self, index, other: Obs) -> None:
+        self.rgb[index], self.state[index] = other.rgb, other.state
 
     def where(self, done: torch.Tensor, other: Obs) -> Obs:  # this Obs where done [N], else other
         return self.map(lambda x, y: torch.where(done.reshape(-1, *[1] * (x.dim() - 1)), x, y), other)
@@ -220,29 +226,29 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
 
 # own version: each frame embedded by its own CNN, joined with its state
 class TransformerActor(nn.Module):
-    """Transformer actor pi_theta: window -> (pre-tanh mean, log-std); its own CNN embeds each slot's frame."""
+    """Transformer actor pi_theta: window [B, C] of Obs -> (pre-tanh mean, log-std) from the last token; its own CNN
+    embeds each slot's frame."""
 
-    def __init__(self, args: Args, state_dim: int, out_dim: int):
+    def __init__(self, obs_dim, out_dim, context_len, d_model, n_layers, n_heads, d_ff, dropout, camera_size, cnn_features):
         super().__init__()
-        C, d = args.context_len, args.d_model
-        self.frame_encoder = Encoder(args.camera_size, args.cnn_features)
-        self.embed = nn.Linear(args.cnn_features + state_dim, d)
-        self.pos_embed = nn.Parameter(torch.randn(1, C, d) * 0.02)
-        layer = nn.TransformerEncoderLayer(d, args.n_heads, args.d_ff, args.dropout, batch_first=True, norm_first=True)
-        self.encoder = nn.TransformerEncoder(layer, args.n_layers, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(d)
-        self.head = nn.Linear(d, out_dim)
-        self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(C), persistent=False)
-
-    def embed_frames(self, rgb: torch.Tensor) -> torch.Tensor:
-        """The transformer's CNN on frames [..., H, W, 3] -> [..., cnn_features]."""
-        return self.frame_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1)
+        self.frame_encoder = Encoder(camera_size, cnn_features)
+        self.embed = nn.Linear(cnn_features + obs_dim, d_model)
+        self.pos_embed = nn.Parameter(torch.randn(1, context_len, d_model) * 0.02)
+        layer = nn.TransformerEncoderLayer(d_model, n_heads, d_ff, dropout, batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d_model)
+        self.head = nn.Linear(d_model, out_dim)
+        self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(context_len), persistent=False)
 
     def forward(self, windows: Obs, frames: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """frames: the windows' frames already embedded [B, C, cnn_features] (the updates), else embedded here."""
         frames = self.embed_frames(windows.rgb) if frames is None else frames
         x = self.embed(torch.cat([frames, windows.state], 2)) + self.pos_embed
         return gaussian_head(self.head(self.norm(encode_last_token(self.encoder, x, self.causal_mask))))
+
+    def embed_frames(self, rgb: torch.Tensor) -> torch.Tensor:
+        """The transformer's CNN on frames [..., H, W, 3] -> [..., cnn_features]."""
+        return self.frame_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1)
 
 
 def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor) -> torch.Tensor:
@@ -278,14 +284,14 @@ def adam(params, lr: float) -> torch.optim.Adam:  # shared
 class Learner:
     """Every network and optimizer of both stages."""
 
-    def __init__(self, args: Args, state_dim: int, act_dim: int, device: torch.device):
-        encoded_dim = args.cnn_features + state_dim
-        # Alg. 1, lines 1-2 (SAC: no target actors; the critic targets read the online encoder).
-        self.encoder = Encoder(args.camera_size, args.cnn_features).to(device)
-        self.actor = Actor(encoded_dim, act_dim, args.hidden_dim).to(device)
-        critics = (QNetwork(encoded_dim, act_dim, args.hidden_dim).to(device) for _ in range(4))
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = critics
-        self.transformer = TransformerActor(args, state_dim, 2 * act_dim).to(device)
+    def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
+        mlp = (args.cnn_features + obs_dim, act_dim, args.hidden_dim)  # the actor and critics read o_t encoded
+        config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
+        # Alg. 1, lines 1-2: the accelerator's actor, twin critics with targets, the transformer (SAC: no target actors).
+        self.encoder = Encoder(args.camera_size, args.cnn_features).to(device)  # the critics' CNN; their targets read it too
+        self.actor = Actor(*mlp).to(device)
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*mlp).to(device) for _ in range(4))
+        self.transformer = TransformerActor(obs_dim, 2 * act_dim, *config, args.camera_size, args.cnn_features).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:
             target.requires_grad_(False).load_state_dict(online.state_dict())
@@ -302,7 +308,8 @@ class Learner:
         return torch.cat([self.encoder(obs.rgb), obs.state], 1)
 
     def start_stage2(self, actor_lr: float) -> None:
-        """Alg. 2, line 1: keep the critics (encoder, targets), temperature and Adam states; pi_theta gets a fresh Adam."""
+        """Alg. 2, line 1: keep the critics (CNN, targets, Adam state) and the temperature (never reset); drop pi_phi. The
+        transformer gets a fresh Adam: BC and policy gradients differ in scale."""
         self.actor = self.actor_optimizer = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
@@ -322,7 +329,8 @@ def actor_lr_in_stage2(args: Args, from_scratch: bool) -> float:  # shared
 # ---- Windows and buffers ---------------------------------------------------------------------------------------------
 # own version: windows of Obs (frames and states)
 class ContextWindow:
-    """The last C observations of each env's current episode, left-padded with its o_0 (never across episodes)."""
+    """Rolling windows of the last C observations of each env's current episode: after a reset all C slots hold the
+    episode's first observation (left padding with o_0, never a window across episodes)."""
 
     def __init__(self, first_obs: Obs, context_len: int):
         self.windows = first_obs.repeat_step(context_len)
@@ -350,7 +358,7 @@ class Rollout:  # shared
 
 # own version: uint8 frame windows with their states
 class TrajectoryBuffer:
-    """T: (window, label) pairs for behaviour cloning, cleared after each BC round; frames as uint8."""
+    """T: (window, label) pairs for behaviour cloning, cleared after each BC round."""
 
     def __init__(self, capacity, context_len, frame_shape, state_dim, label_dim, device):
         frames = torch.zeros(capacity, context_len, *frame_shape, dtype=torch.uint8, device=device)  # uint8, as rendered
@@ -359,11 +367,10 @@ class TrajectoryBuffer:
         self.size = 0
 
     def add(self, windows: Obs, labels: torch.Tensor) -> None:
-        n = windows.state.shape[0]
-        if self.size + n > self.labels.shape[0]:
+        n = windows.shape[0]
+        if self.size + n > self.windows.shape[0]:
             raise RuntimeError("trajectory buffer overflow: BC rounds must clear T every bc_frequency steps")
-        s = slice(self.size, self.size + n)
-        self.windows.rgb[s], self.windows.state[s], self.labels[s] = windows.rgb, windows.state, labels
+        self.windows[self.size : self.size + n], self.labels[self.size : self.size + n] = windows, labels
         self.size += n
 
 
@@ -389,12 +396,15 @@ class ReplayBuffer:
 
     def __init__(self, capacity, frame_shape, state_dim, act_dim, num_envs, device):
         self.num_envs, self.device = num_envs, device
-        self.capacity = n = math.ceil(capacity / num_envs) * num_envs
-        zeros = partial(torch.zeros, n, device=device)
-        self.rgb, self.state = zeros(*frame_shape, dtype=torch.uint8), zeros(state_dim)
-        self.actions, self.rewards, self.terminations = zeros(act_dim), zeros(), zeros()
-        self.episode_ids, self.episode_steps = zeros(dtype=torch.long) - 1, zeros(dtype=torch.long)
-        self.sampleable, self.open = zeros(dtype=torch.bool), False  # open: the newest row is a step awaiting o_{t+1}
+        self.capacity = math.ceil(capacity / num_envs) * num_envs
+        self.rgb = torch.zeros(self.capacity, *frame_shape, dtype=torch.uint8, device=device)
+        self.state = torch.zeros(self.capacity, state_dim, device=device)
+        self.actions = torch.zeros(self.capacity, act_dim, device=device)
+        self.rewards, self.terminations = torch.zeros(self.capacity, device=device), torch.zeros(self.capacity, device=device)
+        self.episode_ids = torch.full((self.capacity,), -1, dtype=torch.long, device=device)
+        self.episode_steps = torch.zeros(self.capacity, dtype=torch.long, device=device)
+        self.sampleable = torch.zeros(self.capacity, dtype=torch.bool, device=device)
+        self.open = False  # the newest row is a step awaiting its o_{t+1}
         self.pos, self.size = 0, 0
 
     def add(self, obs: Obs, final_obs: Obs, actions, rewards, terminations, done, episode_ids, episode_steps) -> None:
@@ -426,7 +436,8 @@ class ReplayBuffer:
         return Batch(windows[:, -1], next_obs, *rest)  # o_t: the window's last slot
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` slots of `source` in order; windows continue as in `source`."""
+        """Fill this (empty) buffer with the newest `count` slots of `source`, oldest first; returns how many. Episode
+        ids and steps come along, each env's slots stay N apart: windows continue into what the same episodes add next."""
         count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
         for k in self.KEYS:

@@ -1315,8 +1315,8 @@ MUTATIONS = [
     Mutation(
         "M143",
         "the transformer shares the accelerator's CNN encoder, so BC moves it",
-        old="        self.transformer = TransformerActor(args, state_dim, 2 * act_dim).to(device)\n",
-        new="        self.transformer = TransformerActor(args, state_dim, 2 * act_dim).to(device)\n"
+        old="        self.transformer = TransformerActor(obs_dim, 2 * act_dim, *config, args.camera_size, args.cnn_features).to(device)\n",
+        new="        self.transformer = TransformerActor(obs_dim, 2 * act_dim, *config, args.camera_size, args.cnn_features).to(device)\n"
         "        self.transformer.frame_encoder = self.encoder\n",
         tests=(SAC_UPDATES + "test_bc_round_takes_the_plain_gaussian_bc_steps_in_randperm_order",),
         scripts=("sac_accel_rgb",),
@@ -1510,7 +1510,7 @@ MUTATIONS = [
     Mutation(
         "M168",
         "a copy of a shared block neither marked shared nor marked as the script's own",
-        old="# own version: ManiSkill with a camera, observations as Obs\n",
+        old="# own version: observations as Obs (frames never visit the host), ManiSkill only\n",
         new="",
         tests=(SHARED + "test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own",),
         scripts=RGB_ONLY,
