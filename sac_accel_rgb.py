@@ -467,8 +467,9 @@ def sac_actor_loss(learner: Learner, output: tuple[torch.Tensor, torch.Tensor], 
 # own version: images: the critics and pi_phi read o_t through the critic CNN, pi_theta its windows through its own
 def sac_update(learner: Learner, actor: str, batch: Batch, args: Args, frames: Optional[torch.Tensor] = None) -> dict:
     """One SAC update, for the actor named `actor` with its Adam: "actor" (pi_phi, stage 1) or "transformer" (pi_theta,
-    stage 2, with `frames`: w_t's frames embedded by its own CNN). The critics, the actor, the temperature and the critic
-    targets, each once. The critic CNN is trained by the critic loss alone: pi_phi reads its encoding detached."""
+    stage 2, with `frames`: w_t's frames embedded once by its own CNN, which has no dropout). The critics, the actor,
+    the temperature and the critic targets, each once. The critic CNN is trained by the critic loss alone: pi_phi reads
+    its encoding detached."""
     policy, optimizer = getattr(learner, actor), getattr(learner, f"{actor}_optimizer")
     # Alg. 1, lines 10-13 / Alg. 2, lines 5-8, for SAC: the clipped double-Q soft target, a' sampled from the policy.
     with torch.no_grad():
@@ -656,7 +657,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
 # own version: frame windows, each frame through the transformer's CNN once per update
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
     """The transformer acts and is fine-tuned by SAC with the critics and temperature; from scratch, this loop alone."""
-    N, C, latest, transformer = args.num_envs, args.context_len, {}, learner.transformer
+    N, C, latest = args.num_envs, args.context_len, {}
     from_scratch, end = run.switch_step == 0, run.switch_step + args.stage2_steps
     while run.global_step < end:
         safe_point()
@@ -667,7 +668,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             if from_scratch and step < args.learning_starts:
                 actions = torch.rand(N, envs.act_dim, device=envs.device) * 2 - 1
             else:
-                actions, _ = sample_action(*transformer(rollout.window.windows))
+                actions, _ = sample_action(*learner.transformer(rollout.window.windows))
         next_obs, final_obs, rewards, terminations, done, finished = env_step(envs, learner.monitor, actions)
         # Alg. 2, line 4: store the transition (an episode end also writes its final frame's row); windows by index.
         rb.add(rollout.obs, final_obs, actions, rewards, terminations, done, rollout.episode_ids, rollout.episode_steps)
@@ -675,12 +676,12 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         run.global_step = step = step + N
         log.episodes(finished, step)
 
-        # Alg. 2, lines 5-15: SAC with the transformer actor on windows; each frame through its CNN once (no dropout there).
+        # Alg. 2, lines 5-15: SAC with the transformer actor on windows.
         ready = stage2_step >= args.stage2_learning_starts and (not from_scratch or step > args.learning_starts)
         if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                frames = transformer.embed_frames(batch.windows.rgb)  # each frame once; w_{t+1} shares C - 1 of them
+                frames = learner.transformer.embed_frames(batch.windows.rgb)  # each frame once; w_{t+1} shares C - 1
                 latest.update(sac_update(learner, "transformer", batch, args, frames))
         log.losses(latest, step, run.stage)
 
