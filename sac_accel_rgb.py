@@ -226,8 +226,7 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
 
 # own version: each frame embedded by its own CNN, joined with its state
 class TransformerActor(nn.Module):
-    """Transformer actor pi_theta: window [B, C] of Obs -> (pre-tanh mean, log-std) from the last token; its own CNN
-    embeds each slot's frame."""
+    """Transformer actor pi_theta: window [B, C] of Obs -> (pre-tanh mean, log-std) from the last token; own frame CNN."""
 
     def __init__(self, obs_dim, out_dim, context_len, d_model, n_layers, n_heads, d_ff, dropout, camera_size, cnn_features):
         super().__init__()
@@ -510,8 +509,8 @@ def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
     """Alg. 3: bc_epochs shuffled passes over T, then clear T (SAC: no target transformer; no Alg. 4 on images)."""
-    n, B, transformer = trajectories.size, args.bc_batch_size, learner.transformer
-    windows, labels = trajectories.windows[:n], trajectories.labels[:n]
+    transformer = learner.transformer
+    windows, labels = trajectories.windows[: trajectories.size], trajectories.labels[: trajectories.size]
 
     def output(w: Obs):  # pi_theta(w), each distinct frame of the minibatch through the CNN once
         return transformer(w, embed_distinct_frames(transformer, w.rgb))
@@ -519,6 +518,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
         transformer.eval()
         # In minibatches: C frames per window through the CNN at once would take gigabytes for a full T.
+        n, B = trajectories.size, args.bc_batch_size
         chunks = [(windows[i : i + B], labels[i : i + B]) for i in range(0, n, B)]
         fresh_loss = sum(bc_loss_of(output(w), y) * len(y) for w, y in chunks) / n
     transformer.train()
