@@ -1,9 +1,15 @@
-"""SAC Accelerator with a CNN accelerator on ManiSkill camera frames (Alg. 1-3 of the method's paper; docs/method.md):
-sac_accel_state.py with a camera frame beside the robot's state (`diff` them; docs/method.md says what images change).
-Machinery follows the divider `# === Beyond the algorithm ===`.
+"""SAC Accelerator with a CNN accelerator on ManiSkill camera frames (Alg. 1-3 of the method's paper; docs/method.md).
 
-    python sac_accel_rgb.py --env-id PullCube-v1
-    python sac_accel_rgb.py --stage1-steps 0            # the transformer from scratch
+A small CNN actor-critic learns the task by SAC and, while it learns, trains a transformer actor by behaviour cloning
+on windows of its own trajectories (stage 1). Then the transformer takes over, keeps the accelerator's critics and
+temperature, and is fine-tuned online by SAC (stage 2). It is sac_accel_state.py with a camera frame beside the robot's
+state (`diff` them; docs/method.md says what images change).
+
+    python sac_accel_rgb.py --env-id PullCube-v1          # both stages (one camera and the robot's state)
+    python sac_accel_rgb.py --stage1-steps 0              # the transformer from scratch
+    python sac_accel_rgb.py --stage2-steps 0              # the CNN accelerator alone
+
+Read it top to bottom as td3_accel_mlp.py; machinery follows the divider `# === Beyond the algorithm ===`.
 """
 
 from __future__ import annotations
@@ -21,7 +27,6 @@ import sys
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, fields
-from functools import partial
 from typing import Callable, Literal, Optional
 
 import gymnasium as gym
@@ -37,8 +42,9 @@ SCRIPT_NAME = "sac_accel_rgb"
 
 @dataclass
 class Args:
-    """SAC Accelerator on camera frames. Examples: `--env-id PullCube-v1`. The values are ManiSkill's on a CPU; where the
-    default depends on the env family and the device, FAMILY_DEFAULTS (after the divider) says what a GPU changes."""
+    """SAC Accelerator: a CNN accelerator trains a transformer by behaviour cloning (stage 1), then the transformer is
+    fine-tuned with the accelerator's critics and temperature (stage 2). Examples: `--env-id PullCube-v1`. The values
+    are ManiSkill's on a CPU; FAMILY_DEFAULTS (after the divider) says what a GPU changes where no flag is given."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -81,16 +87,16 @@ class Args:
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 slots copied into the stage-2 buffer at the hand-over, so the critics keep their data (it removed
     the hand-over dip, docs/results.md); default: half of stage2_buffer_size; 0: empty, the paper's stage 2"""
-    stage2_learning_starts: int = 5_000  # stage-2 env steps the pretrained transformer acts (samples) before any update
+    stage2_learning_starts: int = 5_000  # stage-2 env steps the pretrained transformer acts before updates
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
-    eval_episodes: int = 10  # deterministic episodes per evaluation of each policy (on a GPU: 16)
-    num_eval_envs: int = 1  # parallel evaluation envs, each runs its share of eval_episodes (on a GPU: 16)
+    eval_episodes: int = 10  # deterministic episodes per evaluation of each policy (ManiSkill on a GPU: 16)
+    num_eval_envs: int = 1  # parallel evaluation envs sharing eval_episodes (ManiSkill: 16 on a GPU, 1 on a CPU)
     dense_eval_steps: int = 10_000  # env steps after the switch evaluated every dense_eval_frequency steps (the hand-over dip)
     dense_eval_frequency: int = 1_000  # env steps between evaluations right after the switch
     log_frequency: int = 1_000  # env steps between TensorBoard scalars of losses and SPS
     # this machine
-    num_envs: int = 1  # parallel training envs (on a GPU: 50)
+    num_envs: int = 1  # parallel training envs (ManiSkill: 50 on a GPU, 1 on a CPU)
     control_mode: str = "pd_ee_delta_pos"  # ManiSkill controller
     device: Literal["auto", "cpu", "cuda"] = "auto"  # training device; auto takes CUDA when torch sees it
     torch_deterministic: bool = True  # cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way
@@ -108,7 +114,11 @@ class Args:
         return self.stage2_buffer_size // 2 if self.stage2_carry_transitions is None else self.stage2_carry_transitions
 
 
-# ---- Observations: (frame, state) on the training device; the ManiSkill envs that return them follow the divider -----
+# ---- Environments ----------------------------------------------------------------------------------------------------
+# The algorithm sees N envs as torch tensors on the training device, actions in [-1, 1] (VecEnv, after the divider,
+# rescales them): envs.reset(seed) -> o_0, an Obs [N]; envs.step(a) -> (next_obs, final_obs, reward, terminated,
+# done, finished): next_obs is the reset observation where an episode ended (done), final_obs the true o_{t+1}, and
+# finished the (env, stats) of each episode that ended. Truncation is not termination: only `terminated` stops a bootstrap.
 @dataclass
 class Obs:
     """Camera frames and robot states of a batch (or of windows), indexed together: obs[idx], windows[:, -1]."""
@@ -116,11 +126,18 @@ class Obs:
     rgb: torch.Tensor  # uint8 [..., H, W, 3], as ManiSkill renders it
     state: torch.Tensor  # float32 [..., state_dim]
 
+    @property
+    def shape(self) -> torch.Size:  # the batch (and window) dimensions, as a tensor's leading ones
+        return self.state.shape[:-1]
+
     def map(self, fn: Callable, *others: Obs) -> Obs:  # fn on the frames, then on the states (of this and the others)
         return Obs(fn(self.rgb, *(o.rgb for o in others)), fn(self.state, *(o.state for o in others)))
 
     def __getitem__(self, index) -> Obs:
         return self.map(lambda x: x[index])
+
+    def __setitem__(self, index, other: Obs) -> None:
+        self.rgb[index], self.state[index] = other.rgb, other.state
 
     def where(self, done: torch.Tensor, other: Obs) -> Obs:  # this Obs where done [N], else other
         return self.map(lambda x, y: torch.where(done.reshape(-1, *[1] * (x.dim() - 1)), x, y), other)
@@ -168,7 +185,8 @@ class Encoder(nn.Module):
 
 
 class Actor(nn.Module):
-    """The accelerator's actor pi_phi: encoded o_t -> (pre-tanh mean, log-std) of a tanh-squashed Gaussian over [-1, 1]."""
+    """The accelerator's actor pi_phi: o_t encoded, [CNN features, state] -> (pre-tanh mean, log-std)
+    of a tanh-squashed Gaussian over [-1, 1]."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int):
         super().__init__()
@@ -208,29 +226,28 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
 
 # own version: each frame embedded by its own CNN, joined with its state
 class TransformerActor(nn.Module):
-    """Transformer actor pi_theta: window -> (pre-tanh mean, log-std); its own CNN embeds each slot's frame."""
+    """Transformer actor pi_theta: window [B, C] of Obs -> (pre-tanh mean, log-std) from the last token; own frame CNN."""
 
-    def __init__(self, args: Args, state_dim: int, out_dim: int):
+    def __init__(self, obs_dim, out_dim, context_len, d_model, n_layers, n_heads, d_ff, dropout, camera_size, cnn_features):
         super().__init__()
-        C, d = args.context_len, args.d_model
-        self.frame_encoder = Encoder(args.camera_size, args.cnn_features)
-        self.embed = nn.Linear(args.cnn_features + state_dim, d)
-        self.pos_embed = nn.Parameter(torch.randn(1, C, d) * 0.02)
-        layer = nn.TransformerEncoderLayer(d, args.n_heads, args.d_ff, args.dropout, batch_first=True, norm_first=True)
-        self.encoder = nn.TransformerEncoder(layer, args.n_layers, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(d)
-        self.head = nn.Linear(d, out_dim)
-        self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(C), persistent=False)
-
-    def embed_frames(self, rgb: torch.Tensor) -> torch.Tensor:
-        """The transformer's CNN on frames [..., H, W, 3] -> [..., cnn_features]."""
-        return self.frame_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1)
+        self.frame_encoder = Encoder(camera_size, cnn_features)
+        self.embed = nn.Linear(cnn_features + obs_dim, d_model)
+        self.pos_embed = nn.Parameter(torch.randn(1, context_len, d_model) * 0.02)
+        layer = nn.TransformerEncoderLayer(d_model, n_heads, d_ff, dropout, batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d_model)
+        self.head = nn.Linear(d_model, out_dim)
+        self.register_buffer("causal_mask", nn.Transformer.generate_square_subsequent_mask(context_len), persistent=False)
 
     def forward(self, windows: Obs, frames: Optional[torch.Tensor] = None) -> tuple[torch.Tensor, torch.Tensor]:
         """frames: the windows' frames already embedded [B, C, cnn_features] (the updates), else embedded here."""
         frames = self.embed_frames(windows.rgb) if frames is None else frames
         x = self.embed(torch.cat([frames, windows.state], 2)) + self.pos_embed
         return gaussian_head(self.head(self.norm(encode_last_token(self.encoder, x, self.causal_mask))))
+
+    def embed_frames(self, rgb: torch.Tensor) -> torch.Tensor:
+        """The transformer's CNN on frames [..., H, W, 3] -> [..., cnn_features]."""
+        return self.frame_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1)
 
 
 def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor) -> torch.Tensor:
@@ -266,14 +283,14 @@ def adam(params, lr: float) -> torch.optim.Adam:  # shared
 class Learner:
     """Every network and optimizer of both stages."""
 
-    def __init__(self, args: Args, state_dim: int, act_dim: int, device: torch.device):
-        encoded_dim = args.cnn_features + state_dim
-        # Alg. 1, lines 1-2 (SAC: no target actors; the critic targets read the online encoder).
-        self.encoder = Encoder(args.camera_size, args.cnn_features).to(device)
-        self.actor = Actor(encoded_dim, act_dim, args.hidden_dim).to(device)
-        critics = (QNetwork(encoded_dim, act_dim, args.hidden_dim).to(device) for _ in range(4))
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = critics
-        self.transformer = TransformerActor(args, state_dim, 2 * act_dim).to(device)
+    def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
+        mlp = (args.cnn_features + obs_dim, act_dim, args.hidden_dim)  # the actor and critics read o_t encoded
+        config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
+        # Alg. 1, lines 1-2: the accelerator's actor, twin critics with targets, the transformer (SAC: no target actors).
+        self.encoder = Encoder(args.camera_size, args.cnn_features).to(device)  # the critics' CNN; their targets read it too
+        self.actor = Actor(*mlp).to(device)
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*mlp).to(device) for _ in range(4))
+        self.transformer = TransformerActor(obs_dim, 2 * act_dim, *config, args.camera_size, args.cnn_features).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:
             target.requires_grad_(False).load_state_dict(online.state_dict())
@@ -290,7 +307,8 @@ class Learner:
         return torch.cat([self.encoder(obs.rgb), obs.state], 1)
 
     def start_stage2(self, actor_lr: float) -> None:
-        """Alg. 2, line 1: keep the critics (encoder, targets), temperature and Adam states; pi_theta gets a fresh Adam."""
+        """Alg. 2, line 1: keep the critics (CNN, targets, Adam state) and the temperature (never reset); drop pi_phi. The
+        transformer gets a fresh Adam: BC and policy gradients differ in scale."""
         self.actor = self.actor_optimizer = None
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
@@ -310,7 +328,8 @@ def actor_lr_in_stage2(args: Args, from_scratch: bool) -> float:  # shared
 # ---- Windows and buffers ---------------------------------------------------------------------------------------------
 # own version: windows of Obs (frames and states)
 class ContextWindow:
-    """The last C observations of each env's current episode, left-padded with its o_0 (never across episodes)."""
+    """Rolling windows of the last C observations of each env's current episode: after a reset all C slots hold the
+    episode's first observation (left padding with o_0, never a window across episodes)."""
 
     def __init__(self, first_obs: Obs, context_len: int):
         self.windows = first_obs.repeat_step(context_len)
@@ -338,7 +357,7 @@ class Rollout:  # shared
 
 # own version: uint8 frame windows with their states
 class TrajectoryBuffer:
-    """T: (window, label) pairs for behaviour cloning, cleared after each BC round; frames as uint8."""
+    """T: (window, label) pairs for behaviour cloning, cleared after each BC round."""
 
     def __init__(self, capacity, context_len, frame_shape, state_dim, label_dim, device):
         frames = torch.zeros(capacity, context_len, *frame_shape, dtype=torch.uint8, device=device)  # uint8, as rendered
@@ -347,11 +366,10 @@ class TrajectoryBuffer:
         self.size = 0
 
     def add(self, windows: Obs, labels: torch.Tensor) -> None:
-        n = windows.state.shape[0]
-        if self.size + n > self.labels.shape[0]:
+        n = windows.shape[0]
+        if self.size + n > self.windows.shape[0]:
             raise RuntimeError("trajectory buffer overflow: BC rounds must clear T every bc_frequency steps")
-        s = slice(self.size, self.size + n)
-        self.windows.rgb[s], self.windows.state[s], self.labels[s] = windows.rgb, windows.state, labels
+        self.windows[self.size : self.size + n], self.labels[self.size : self.size + n] = windows, labels
         self.size += n
 
 
@@ -360,8 +378,8 @@ class TrajectoryBuffer:
 class Batch:
     obs: Obs  # o_t                     frames [B, H, W, 3], states [B, state_dim]
     next_obs: Obs  # o_{t+1}                 (the same)
-    actions: torch.Tensor  # a_t in [-1, 1]          [B, act_dim]
-    rewards: torch.Tensor  # r_t                     [B]
+    actions: torch.Tensor  # a_t in [-1, 1]        [B, act_dim]
+    rewards: torch.Tensor  # r_t                   [B]
     terminations: torch.Tensor  # 1 if o_{t+1} is terminal [B]
     windows: Obs  # w_t                     frames [B, C, H, W, 3], states [B, C, state_dim]
     next_windows: Obs  # w_{t+1}                 (the same)
@@ -377,12 +395,15 @@ class ReplayBuffer:
 
     def __init__(self, capacity, frame_shape, state_dim, act_dim, num_envs, device):
         self.num_envs, self.device = num_envs, device
-        self.capacity = n = math.ceil(capacity / num_envs) * num_envs
-        zeros = partial(torch.zeros, n, device=device)
-        self.rgb, self.state = zeros(*frame_shape, dtype=torch.uint8), zeros(state_dim)
-        self.actions, self.rewards, self.terminations = zeros(act_dim), zeros(), zeros()
-        self.episode_ids, self.episode_steps = zeros(dtype=torch.long) - 1, zeros(dtype=torch.long)
-        self.sampleable, self.open = zeros(dtype=torch.bool), False  # open: the newest row is a step awaiting o_{t+1}
+        self.capacity = math.ceil(capacity / num_envs) * num_envs
+        self.rgb = torch.zeros(self.capacity, *frame_shape, dtype=torch.uint8, device=device)
+        self.state = torch.zeros(self.capacity, state_dim, device=device)
+        self.actions = torch.zeros(self.capacity, act_dim, device=device)
+        self.rewards, self.terminations = torch.zeros(self.capacity, device=device), torch.zeros(self.capacity, device=device)
+        self.episode_ids = torch.full((self.capacity,), -1, dtype=torch.long, device=device)
+        self.episode_steps = torch.zeros(self.capacity, dtype=torch.long, device=device)
+        self.sampleable = torch.zeros(self.capacity, dtype=torch.bool, device=device)
+        self.open = False  # the newest row is a step awaiting its o_{t+1}
         self.pos, self.size = 0, 0
 
     def add(self, obs: Obs, final_obs: Obs, actions, rewards, terminations, done, episode_ids, episode_steps) -> None:
@@ -414,7 +435,8 @@ class ReplayBuffer:
         return Batch(windows[:, -1], next_obs, *rest)  # o_t: the window's last slot
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` slots of `source` in order; windows continue as in `source`."""
+        """Fill this (empty) buffer with the newest `count` slots of `source`, oldest first; returns how many. Episode
+        ids and steps come along, each env's slots stay N apart: windows continue into what the same episodes add next."""
         count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
         for k in self.KEYS:
@@ -444,8 +466,9 @@ def sac_actor_loss(learner: Learner, output: tuple[torch.Tensor, torch.Tensor], 
 # own version: images: the critics and pi_phi read o_t through the critic CNN, pi_theta its windows through its own
 def sac_update(learner: Learner, actor: str, batch: Batch, args: Args, frames: Optional[torch.Tensor] = None) -> dict:
     """One SAC update, for the actor named `actor` with its Adam: "actor" (pi_phi, stage 1) or "transformer" (pi_theta,
-    stage 2, with `frames`: w_t's frames embedded by its own CNN). The critics, the actor, the temperature and the critic
-    targets, each once. The critic CNN is trained by the critic loss alone: pi_phi reads its encoding detached."""
+    stage 2, with `frames`: w_t's frames embedded once by its own CNN, which has no dropout). The critics, the actor,
+    the temperature and the critic targets, each once. The critic CNN is trained by the critic loss alone: pi_phi reads
+    its encoding detached."""
     policy, optimizer = getattr(learner, actor), getattr(learner, f"{actor}_optimizer")
     # Alg. 1, lines 10-13 / Alg. 2, lines 5-8, for SAC: the clipped double-Q soft target, a' sampled from the policy.
     with torch.no_grad():
@@ -486,8 +509,8 @@ def bc_loss_of(output: tuple[torch.Tensor, torch.Tensor], labels: torch.Tensor) 
 
 def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> dict:
     """Alg. 3: bc_epochs shuffled passes over T, then clear T (SAC: no target transformer; no Alg. 4 on images)."""
-    n, B, transformer = trajectories.size, args.bc_batch_size, learner.transformer
-    windows, labels = trajectories.windows[:n], trajectories.labels[:n]
+    transformer = learner.transformer
+    windows, labels = trajectories.windows[: trajectories.size], trajectories.labels[: trajectories.size]
 
     def output(w: Obs):  # pi_theta(w), each distinct frame of the minibatch through the CNN once
         return transformer(w, embed_distinct_frames(transformer, w.rgb))
@@ -495,6 +518,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
         transformer.eval()
         # In minibatches: C frames per window through the CNN at once would take gigabytes for a full T.
+        n, B = trajectories.size, args.bc_batch_size
         chunks = [(windows[i : i + B], labels[i : i + B]) for i in range(0, n, B)]
         fresh_loss = sum(bc_loss_of(output(w), y) * len(y) for w, y in chunks) / n
     transformer.train()
@@ -633,7 +657,7 @@ def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # sha
 # own version: frame windows, each frame through the transformer's CNN once per update
 def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> None:
     """The transformer acts and is fine-tuned by SAC with the critics and temperature; from scratch, this loop alone."""
-    N, C, latest, transformer = args.num_envs, args.context_len, {}, learner.transformer
+    N, C, latest = args.num_envs, args.context_len, {}
     from_scratch, end = run.switch_step == 0, run.switch_step + args.stage2_steps
     while run.global_step < end:
         safe_point()
@@ -644,7 +668,7 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
             if from_scratch and step < args.learning_starts:
                 actions = torch.rand(N, envs.act_dim, device=envs.device) * 2 - 1
             else:
-                actions, _ = sample_action(*transformer(rollout.window.windows))
+                actions, _ = sample_action(*learner.transformer(rollout.window.windows))
         next_obs, final_obs, rewards, terminations, done, finished = env_step(envs, learner.monitor, actions)
         # Alg. 2, line 4: store the transition (an episode end also writes its final frame's row); windows by index.
         rb.add(rollout.obs, final_obs, actions, rewards, terminations, done, rollout.episode_ids, rollout.episode_steps)
@@ -652,12 +676,12 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
         run.global_step = step = step + N
         log.episodes(finished, step)
 
-        # Alg. 2, lines 5-15: SAC with the transformer actor on windows; each frame through its CNN once (no dropout there).
+        # Alg. 2, lines 5-15: SAC with the transformer actor on windows.
         ready = stage2_step >= args.stage2_learning_starts and (not from_scratch or step > args.learning_starts)
         if ready and rb.size >= args.stage2_batch_size:
             for _ in updates_due(run, args.utd * N):
                 batch = rb.sample(args.stage2_batch_size, C)
-                frames = transformer.embed_frames(batch.windows.rgb)  # each frame once; w_{t+1} shares C - 1 of them
+                frames = learner.transformer.embed_frames(batch.windows.rgb)  # each frame once; w_{t+1} shares C - 1
                 latest.update(sac_update(learner, "transformer", batch, args, frames))
         log.losses(latest, step, run.stage)
 
@@ -726,7 +750,7 @@ def train(argv: list[str]) -> None:  # shared
 
 
 # === Beyond the algorithm ===
-# The machinery: envs, non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
+# The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
 
 
 @dataclass
@@ -856,9 +880,11 @@ def main(argv: Optional[list[str]] = None) -> None:  # shared
         sys.exit(2)
 
 
-# What the device changes where no flag is given: the paper's 50 GPU envs, or ManiSkill's one CPU env per process.
-FAMILY_DEFAULTS = {"maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
-                   "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10)}  # fmt: skip
+# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; a CPU: one env each).
+FAMILY_DEFAULTS = {
+    "maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
+    "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
+}  # fmt: skip
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
@@ -1036,69 +1062,84 @@ def maniskill_errors(env_id: str):  # shared
         raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
 
 
-# own version: ManiSkill with a camera, observations as Obs
+# own version: ManiSkill only, with one camera
+def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
+    """The run's training or evaluation envs: ManiSkill's vector env with one camera, adapted."""
+    envs = make_maniskill_env(args.env_id, num_envs, args.control_mode, device, render, args.camera_size)
+    return VecEnv(envs, family, device)
+
+
+# own version: observations as Obs (frames never visit the host), ManiSkill only
 class VecEnv:
-    """ManiSkill with one camera, actions in [-1, 1], Obs on `device` (frames never visit the host); as the state VecEnv."""
+    """A ManiSkill vector env with one camera as the algorithm sees it (the Environments section above says how)."""
 
-    def __init__(self, args: Args, family: str, device: torch.device, num_envs: int, render: bool = False):
-        from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
-        from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-        self.family, self.num_envs, self.device, size, cuda = family, num_envs, device, args.camera_size, device.type == "cuda"
-        with maniskill_errors(args.env_id):  # render_backend: the default asks for a CUDA renderer
-            env = gym.make(args.env_id, num_envs=num_envs, obs_mode="rgb", control_mode=args.control_mode,
-                           sensor_configs=dict(width=size, height=size), render_backend="gpu" if cuda else "cpu",
-                           sim_backend=f"physx_{'cuda' if cuda else 'cpu'}", render_mode="rgb_array" if render else None)  # fmt: skip
-            if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
-                raise UsageError(f"{args.env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
-            env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)  # {"rgb": uint8 [N, H, W, 3], "state"}
-        self.envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
-        spaces, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        self.frame_shape = tuple(spaces["rgb"].shape)  # (H, W, 3)
-        self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
+    def __init__(self, envs, family: str, device: torch.device):
+        self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
+        spaces, act_space = envs.single_observation_space, envs.single_action_space
         low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
-        self.act_low, self.act_half_range = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
+        self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
+        self.frame_shape = tuple(spaces["rgb"].shape)  # (H, W, 3)
+        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
 
-    def observation(self, obs: dict) -> Obs:
-        return Obs(obs["rgb"].to(self.device), obs["state"].to(self.device, torch.float32))
+    def tensor(self, x) -> torch.Tensor:  # ManiSkill returns tensors
+        return x.to(self.device, torch.float32)
+
+    def observation(self, obs: dict) -> Obs:  # {"rgb": uint8 [N, H, W, 3], "state"}: frames stay uint8
+        return Obs(obs["rgb"].to(self.device), self.tensor(obs["state"]))
 
     def reset(self, seed: int) -> Obs:
         return self.observation(self.envs.reset(seed=seed)[0])
 
     def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
         """actions in [-1, 1]; host_actions: unused (ManiSkill takes the device tensor), kept for env_step."""
-        obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (actions + 1) * self.act_half_range)
-        done, finished = (terminated | truncated).to(self.device), []
-        final_obs = obs = self.observation(obs)
-        if "final_info" in info:
-            final_obs = self.observation(info["final_observation"]).where(done, obs)
-            episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
-            # Tasks without a success signal have no success_* entries: they are evaluated by return.
-            stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
-            stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
-            finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
-        # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
-        return obs, final_obs, reward.to(self.device, torch.float32), terminated.to(self.device, torch.float32), done, finished
+        return maniskill_step(self, self.act_low_t + (actions + 1) * self.act_scale_t)
 
     def close(self):
         self.envs.close()
 
 
-make_vec_env = VecEnv  # the name train and evaluate_checkpoint make envs by, as in the state scripts
+# own version: observations as Obs
+def maniskill_step(envs: VecEnv, env_actions: torch.Tensor):
+    """VecEnv.step for ManiSkill's vector env: tensors already on the device, episode stats from its final_info."""
+    obs, reward, terminated, truncated, info = envs.envs.step(env_actions)
+    obs, done, final_obs, finished = envs.observation(obs), (terminated | truncated).to(envs.device), envs.observation(obs), []
+    if "final_info" in info:
+        final_obs = envs.observation(info["final_observation"]).where(done, obs)
+        episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
+        # Tasks without a success signal have no success_* entries: they are evaluated by return.
+        stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
+        stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
+        finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
+    # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
+    return obs, final_obs, envs.tensor(reward), envs.tensor(terminated), done, finished
 
 
-# own version: ManiSkill envs only
-def render_first(envs: VecEnv) -> np.ndarray:
+# own version: obs_mode rgb, one camera of camera_size pixels, flattened to {"rgb", "state"}
+def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device, render: bool, camera_size: int):
+    from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    with maniskill_errors(env_id):
+        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
+        env = gym.make(env_id, num_envs=num_envs, obs_mode="rgb", control_mode=control_mode, render_backend="gpu" if cuda else "cpu",
+                       sensor_configs=dict(width=camera_size, height=camera_size),
+                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
+        if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
+            raise UsageError(f"{env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
+        env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
+    return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
+
+
+def render_first(envs: VecEnv) -> np.ndarray:  # shared
     """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
-    return envs.envs.render()[0].cpu().numpy()
+    return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
 
 
-# own version: ManiSkill envs only
-def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:
+def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # shared
     """Writes the frames as an mp4; returns None, the frames of no video."""
     import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
-    fps = envs.envs.metadata.get("render_fps") or 30
+    fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
     os.makedirs(os.path.dirname(path), exist_ok=True)
     imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 
