@@ -1062,10 +1062,21 @@ def maniskill_errors(env_id: str):  # shared
         raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
 
 
-# own version: ManiSkill only, with one camera
+# own version: ManiSkill only, obs_mode rgb with one camera of camera_size pixels, flattened to {"rgb", "state"}
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
     """The run's training or evaluation envs: ManiSkill's vector env with one camera, adapted."""
-    envs = make_maniskill_env(args.env_id, num_envs, args.control_mode, device, render, args.camera_size)
+    from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    with maniskill_errors(args.env_id):
+        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
+        env = gym.make(args.env_id, num_envs=num_envs, obs_mode="rgb", control_mode=args.control_mode, render_backend="gpu" if cuda else "cpu",
+                       sensor_configs=dict(width=args.camera_size, height=args.camera_size),
+                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
+        if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
+            raise UsageError(f"{args.env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
+        env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
+    envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
     return VecEnv(envs, family, device)
 
 
@@ -1112,22 +1123,6 @@ def maniskill_step(envs: VecEnv, env_actions: torch.Tensor):
         finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
     # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
     return obs, final_obs, envs.tensor(reward), envs.tensor(terminated), done, finished
-
-
-# own version: obs_mode rgb, one camera of camera_size pixels, flattened to {"rgb", "state"}
-def make_maniskill_env(env_id: str, num_envs: int, control_mode: str, device: torch.device, render: bool, camera_size: int):
-    from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
-    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-    with maniskill_errors(env_id):
-        cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
-        env = gym.make(env_id, num_envs=num_envs, obs_mode="rgb", control_mode=control_mode, render_backend="gpu" if cuda else "cpu",
-                       sensor_configs=dict(width=camera_size, height=camera_size),
-                       sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
-        if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
-            raise UsageError(f"{env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
-        env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
-    return ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
 
 
 def render_first(envs: VecEnv) -> np.ndarray:  # shared
