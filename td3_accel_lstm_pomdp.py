@@ -1,15 +1,19 @@
-"""TD3 Accelerator with an LSTM accelerator on partially observable MuJoCo (Alg. 1-4 of the paper; docs/method.md).
+"""TD3 Accelerator with an LSTM accelerator on partially observable MuJoCo (Alg. 1-4 of the method's paper; docs/method.md).
 
-An LSTM actor-critic learns the task by TD3 from windows of the last C observations and, while it learns, trains a
-transformer actor by behaviour cloning on the same windows (stage 1). Then the transformer takes over, keeps the
-LSTM critics and is fine-tuned online by TD3 (stage 2). The observations hide the positions by default (the paper's
-POMDP tasks). It is td3_accel_mlp.py with an LSTM accelerator and an observation mask (`diff` the two).
+An LSTM actor-critic learns the task by TD3 and, while it learns, trains a transformer actor by behaviour
+cloning on windows of its own trajectories (stage 1). Then the transformer takes over, keeps the accelerator's
+critics and is fine-tuned online by TD3 with a small replay buffer (stage 2). The LSTM reads the same windows of the
+last C observations, which hide the positions by default (the paper's POMDP tasks): it is td3_accel_mlp.py with an
+LSTM accelerator and an observation mask (`diff` the two).
 
     python td3_accel_lstm_pomdp.py --env-id HalfCheetah-v4                   # velocities only
     python td3_accel_lstm_pomdp.py --env-id Hopper-v5 --pomdp-keep positions
     python td3_accel_lstm_pomdp.py --env-id Pendulum-v1 --obs-indices 0,1    # any gymnasium env: the kept entries
 
-Read it top to bottom as td3_accel_mlp.py; machinery follows the divider `# === Beyond the algorithm ===`.
+Read it top to bottom: Args, environments, networks, windows and buffers, the update (one per algorithm, both
+stages), evaluation, stage 1, the hand-over, stage 2, `train`. The env adapters, the command line, checkpoints,
+resume, signals, videos and --evaluate follow the divider `# === Beyond the algorithm ===`. Blocks marked `# shared`
+are the same code in every script (a test checks it).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import signal
 import sys
 import time
 import warnings
+import zipfile
 from dataclasses import asdict, dataclass, field, fields
 from typing import Callable, Literal, Optional
 
@@ -36,16 +41,18 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-import zipfile
 
 SCRIPT_NAME = "td3_accel_lstm_pomdp"
 
 
 @dataclass
 class Args:
-    """TD3 Accelerator on partially observable MuJoCo: an LSTM accelerator trains a transformer by behaviour cloning
-    (stage 1), then the transformer is fine-tuned with the LSTM critics (stage 2). Examples: `--env-id HalfCheetah-v4`
-    (velocities only). Gymnasium envs only (default depends on the env family: there is one)."""
+    """TD3 Accelerator: an LSTM accelerator trains a transformer actor by behaviour cloning (stage 1), then the
+    transformer is fine-tuned online with the accelerator's critics (stage 2).
+
+    Examples: `python td3_accel_lstm_pomdp.py --env-id HalfCheetah-v4`; resume: `--checkpoint runs/RUN/checkpoints/latest.pt`.
+    The values are the paper's TD3 + LSTM table for partially observable MuJoCo (the policies see the velocities by
+    default); gymnasium envs only."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -100,7 +107,7 @@ class Args:
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
     eval_episodes: int = 10  # deterministic episodes per evaluation of each policy
-    num_eval_envs: int = 10  # parallel evaluation envs, each runs its share of eval_episodes
+    num_eval_envs: int = 10  # parallel evaluation envs sharing eval_episodes
     dense_eval_steps: int = 10_000  # env steps after the switch evaluated every dense_eval_frequency steps (the hand-over dip)
     dense_eval_frequency: int = 1_000  # env steps between evaluations right after the switch
     log_frequency: int = 1_000  # env steps between TensorBoard scalars of losses and SPS
@@ -226,9 +233,10 @@ class Learner:
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
         lstm = (obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout)
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
-        # Alg. 1, lines 1-2: the LSTM actor and twin critics, the transformer, all with targets. The actors act in eval
-        # mode. The online critics stay in train mode: cuDNN's LSTM backward needs it, and Q1 then scores the actor's
-        # action with the dropout its own loss is fit with (as dropout critics do in DroQ); the targets run in eval mode.
+        # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets. Dropout only in
+        # updates: the actors act in eval mode. The online critics stay in train mode: cuDNN's LSTM backward needs it, and
+        # Q1 then scores the actor's action with the dropout its own loss is fit with (as dropout critics do in DroQ);
+        # the targets run in eval mode.
         self.actor, self.actor_target = (Actor(*lstm).to(device).eval() for _ in range(2))
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*lstm).to(device) for _ in range(4))
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
@@ -377,8 +385,7 @@ class ReplayBuffer:  # shared
 # ---- Updates ---------------------------------------------------------------------------------------------------------
 # own version: the TD3 steps clip the gradient norm (--max-grad-norm)
 def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer, max_norm=math.inf):
-    """One optimizer step on the loss, watched for NaN and inf (LossMonitor), its gradient norm clipped to max_norm;
-    returns the loss detached."""
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor), its gradient norm clipped; returns it detached."""
     learner.monitor.watch(name, loss)
     optimizer.zero_grad()
     loss.backward()
@@ -406,11 +413,10 @@ def td3_update(learner: Learner, actor: str, batch: Batch, update_count: int, ar
     stats = {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}
     if update_count % args.policy_frequency == 0:
         # Alg. 1, lines 17-20 / Alg. 2, lines 10-13: the deterministic policy gradient through Q1 (dropout on), then
-        # the soft target updates. Q1's encoding of w_t does not depend on the actor: without a graph, the backward
-        # pass skips the critic's LSTM and the gradient is the same.
-        policy.train()  # (cuDNN's LSTM backward also needs train mode)
+        # the soft target updates.
+        policy.train()
         actions = policy(batch.windows)
-        with torch.no_grad():
+        with torch.no_grad():  # Q1's encoding of w_t does not depend on the actor: the same gradient, no LSTM backward
             critic_features = learner.qf1.features(batch.windows)
         actor_loss = -learner.qf1.value(critic_features, actions).mean()
         stats["actor_loss"] = gradient_step(learner, "actor_loss", actor_loss, optimizer, args.max_grad_norm)
