@@ -2,9 +2,10 @@
 
 An LSTM actor-critic learns the task by TD3 and, while it learns, trains a transformer actor by behaviour
 cloning on windows of its own trajectories (stage 1). Then the transformer takes over, keeps the accelerator's
-critics and is fine-tuned online by TD3 with a small replay buffer (stage 2). The LSTM reads the same windows of the
-last C observations, which hide the positions by default (the paper's POMDP tasks): it is td3_accel_mlp.py with an
-LSTM accelerator and an observation mask (`diff` the two).
+critics and is fine-tuned online by TD3 with a small replay buffer (stage 2).
+
+The LSTM reads the same windows of the last C observations, which hide the positions by default (the paper's POMDP
+tasks): it is td3_accel_mlp.py with an LSTM accelerator and an observation mask (`diff` the two).
 
     python td3_accel_lstm_pomdp.py --env-id HalfCheetah-v4                   # velocities only
     python td3_accel_lstm_pomdp.py --env-id Hopper-v5 --pomdp-keep positions
@@ -134,29 +135,16 @@ class Args:
 # rescales them): envs.reset(seed) -> o_0 [N, obs_dim]; envs.step(a) -> (next_obs, final_obs, reward, terminated,
 # done, finished): next_obs is the reset observation where an episode ended (done), final_obs the true o_{t+1}, and
 # finished the (env, stats) of each episode that ended. Truncation is not termination: only `terminated` stops a bootstrap.
-# Here gymnasium envs only, each masked before it is vectorized (the POMDP mask).
-
-
-# ---- Partial observability: the policies see only some entries of each observation ----------------------------------
-def mask_observations(env: gym.Env, indices: tuple[int, ...]) -> gym.Env:
-    """The env with only the observation entries `indices`, in that order, and the reduced Box space."""
-    space, kept = env.observation_space, np.asarray(indices, dtype=np.int64)
-    box = gym.spaces.Box(space.low[kept], space.high[kept], dtype=space.dtype)
-    return gym.wrappers.TransformObservation(env, lambda observation: observation[kept], box)
+# Here gymnasium envs only, each masked before it is vectorized (the POMDP mask, after the divider).
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
-def window_lstm(obs_dim: int, hidden_dim: int, num_layers: int, dropout: float) -> nn.LSTM:
-    """nn.LSTM over a window [B, C, obs_dim] from zero state at every call; its dropout acts between layers only."""
-    return nn.LSTM(obs_dim, hidden_dim, num_layers, batch_first=True, dropout=dropout if num_layers > 1 else 0.0)
-
-
 class Actor(nn.Module):
     """The accelerator's actor pi_phi: window w_t [B, C, obs_dim] -> a in [-1, 1], from the top LSTM layer's last step."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int, dropout: float):
-        super().__init__()
-        self.lstm = window_lstm(obs_dim, hidden_dim, num_layers, dropout)
+        super().__init__()  # the LSTM starts from zero state at every call; its dropout acts between layers only
+        self.lstm = nn.LSTM(obs_dim, hidden_dim, num_layers, batch_first=True, dropout=dropout if num_layers > 1 else 0.0)
         self.head = nn.Linear(hidden_dim, act_dim)
 
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
@@ -169,7 +157,7 @@ class QNetwork(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int, dropout: float):
         super().__init__()
-        self.lstm = window_lstm(obs_dim, hidden_dim, num_layers, dropout)
+        self.lstm = nn.LSTM(obs_dim, hidden_dim, num_layers, batch_first=True, dropout=dropout if num_layers > 1 else 0.0)
         self.net = nn.Sequential(nn.Linear(hidden_dim + act_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
                                  nn.ReLU(), nn.Linear(hidden_dim, 1))  # fmt: skip
 
@@ -902,37 +890,6 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
     return [(env_family(a.env_id) == "gymnasium", maniskill)]
 
 
-# ---- The POMDP mask: which entries of the observation the policies see ------------------------------------------------
-# env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs, default arguments (checked
-# against qpos and qvel in tests/test_lstm.py). Ant-v5 appends 78 contact forces (27-104): both masks drop them.
-POMDP_LAYOUTS = {
-    "HalfCheetah-v4": (17, range(8), range(8, 17)), "HalfCheetah-v5": (17, range(8), range(8, 17)),
-    "Hopper-v4": (11, range(5), range(5, 11)), "Hopper-v5": (11, range(5), range(5, 11)),
-    "Walker2d-v4": (17, range(8), range(8, 17)), "Walker2d-v5": (17, range(8), range(8, 17)),
-    "Ant-v4": (27, range(13), range(13, 27)), "Ant-v5": (105, range(13), range(13, 27)),
-}  # fmt: skip
-
-
-def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tuple[int, ...]:
-    """The entries of an n-entry observation the policies see: --obs-indices, else POMDP_LAYOUTS' (or all) entries."""
-    layout = POMDP_LAYOUTS.get(env_id)
-    if obs_indices is not None:
-        try:
-            kept = tuple(int(part) for part in obs_indices.split(","))
-        except ValueError:
-            raise UsageError(f"--obs-indices takes comma-separated integers such as 3,4,5 (got '{obs_indices}')")
-    elif keep == "all":
-        kept = tuple(range(n))
-    elif layout is None:
-        raise UsageError(f"no POMDP index table entry for {env_id} (the table has {', '.join(POMDP_LAYOUTS)}): choose "
-                         "the kept entries with --obs-indices (such as 3,4,5) or pass --pomdp-keep all")  # fmt: skip
-    else:
-        kept = tuple(layout[2] if keep == "velocities" else layout[1])
-    if outside := [i for i in kept if not 0 <= i < n]:
-        raise UsageError(f"--obs-indices {outside[0]} is out of range: {env_id} has {n} entries (0-{n - 1})")
-    return kept
-
-
 @dataclass
 class Setup:  # shared
     """What a run starts from: its settings, counters and run directory, and the checkpoint it resumes (if any)."""
@@ -1007,6 +964,43 @@ def show_mujoco_warnings_once(seen: set[str] = set()) -> None:  # shared
         mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
 
 
+# ---- The POMDP mask: which entries of the observation the policies see ------------------------------------------------
+# env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs, default arguments (checked
+# against qpos and qvel in tests/test_lstm.py). Ant-v5 appends 78 contact forces (27-104): both masks drop them.
+POMDP_LAYOUTS = {
+    "HalfCheetah-v4": (17, range(8), range(8, 17)), "HalfCheetah-v5": (17, range(8), range(8, 17)),
+    "Hopper-v4": (11, range(5), range(5, 11)), "Hopper-v5": (11, range(5), range(5, 11)),
+    "Walker2d-v4": (17, range(8), range(8, 17)), "Walker2d-v5": (17, range(8), range(8, 17)),
+    "Ant-v4": (27, range(13), range(13, 27)), "Ant-v5": (105, range(13), range(13, 27)),
+}  # fmt: skip
+
+
+def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tuple[int, ...]:
+    """The entries of an n-entry observation the policies see: --obs-indices, else POMDP_LAYOUTS' (or all) entries."""
+    if obs_indices is not None:
+        try:
+            kept = tuple(int(part) for part in obs_indices.split(","))
+        except ValueError:
+            raise UsageError(f"--obs-indices takes comma-separated integers such as 3,4,5 (got '{obs_indices}')")
+    elif keep == "all":
+        kept = tuple(range(n))
+    elif env_id not in POMDP_LAYOUTS:
+        raise UsageError(f"no POMDP index table entry for {env_id} (the table has {', '.join(POMDP_LAYOUTS)}): choose "
+                         "the kept entries with --obs-indices (such as 3,4,5) or pass --pomdp-keep all")  # fmt: skip
+    else:
+        kept = tuple(POMDP_LAYOUTS[env_id][2 if keep == "velocities" else 1])
+    if outside := [i for i in kept if not 0 <= i < n]:
+        raise UsageError(f"--obs-indices {outside[0]} is out of range: {env_id} has {n} entries (0-{n - 1})")
+    return kept
+
+
+def mask_observations(env: gym.Env, indices: tuple[int, ...]) -> gym.Env:
+    """The env with only the observation entries `indices`, in that order, and the reduced Box space."""
+    space, kept = env.observation_space, np.asarray(indices, dtype=np.int64)
+    box = gym.spaces.Box(space.low[kept], space.high[kept], dtype=space.dtype)
+    return gym.wrappers.TransformObservation(env, lambda observation: observation[kept], box)
+
+
 def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:  # shared
     """The spaces these scripts handle, else one UsageError line; returns the action bounds."""
     if not isinstance(act_space, gym.spaces.Box):
@@ -1019,13 +1013,13 @@ def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tup
     return low, high
 
 
-# own version: each env masked as it is made (the POMDP mask)
+# own version: gymnasium envs only, each env masked as it is made (the POMDP mask)
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
-    """Each env masked as it is made; the note is the start line that says what the mask keeps."""
-
+    """The run's training or evaluation envs: gymnasium's SyncVectorEnv of masked envs, adapted; envs.note is the start
+    line that says what the mask keeps."""
     kept = []
 
-    def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for VecEnv's usual refusal
+    def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for check_spaces' refusal
         if all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
             kept[:] = pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0])
             env = mask_observations(env, kept)
@@ -1038,17 +1032,17 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
     return envs
 
 
-# own version: gymnasium envs only, each wrapped by the POMDP mask
+# own version: gymnasium envs only, made here, each env wrapped by `wrap` (the POMDP mask)
 class VecEnv:
-    """td3_accel_mlp.py's vector env for gymnasium envs only, each env wrapped by `wrap` (the POMDP mask)."""
+    """A gymnasium vector env as the algorithm sees it (the Environments section above says how)."""
 
     def __init__(self, env_id: str, num_envs: int, device: torch.device, render=False, wrap: Callable = lambda env: env):
+        self.envs = envs = make_gymnasium_env(env_id, num_envs, render, wrap)
         self.family, self.num_envs, self.device = "gymnasium", num_envs, device
-        self.envs = make_gymnasium_env(env_id, num_envs, render, wrap)
-        low, high = check_spaces(env_id, self.envs.single_observation_space, self.envs.single_action_space)
-        self.obs_dim, self.act_dim = self.envs.single_observation_space.shape[0], len(low)
+        low, high = check_spaces(env_id, envs.single_observation_space, envs.single_action_space)
+        self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], len(low)
         self.act_low, self.act_scale = low, (high - low) / 2
-        self.returns, self.lengths = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
+        self.returns, self.lengths = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=np.int64)
 
     def tensor(self, x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x, np.float32), device=self.device)
