@@ -103,7 +103,7 @@ class Args:
     stage2_actor_lr: float = 3e-5  # Adam learning rate of the pretrained transformer in stage 2 (scratch: learning_rate)
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
-    were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2)"""
+    were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2; docs/results.md)"""
     stage2_learning_starts: int = 0  # stage-2 env steps during which the pretrained transformer acts before any update
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
@@ -223,8 +223,7 @@ class Learner:
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
         # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets. Dropout only in
         # updates: the actors act in eval mode. The online critics stay in train mode: cuDNN's LSTM backward needs it, and
-        # Q1 then scores the actor's action with the dropout its own loss is fit with (as dropout critics do in DroQ);
-        # the targets run in eval mode.
+        # Q1 then scores the actor's action with the dropout its own loss is fit with (as dropout critics do in DroQ).
         self.actor, self.actor_target = (Actor(*lstm).to(device).eval() for _ in range(2))
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*lstm).to(device) for _ in range(4))
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
@@ -964,9 +963,8 @@ def show_mujoco_warnings_once(seen: set[str] = set()) -> None:  # shared
         mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
 
 
-# ---- The POMDP mask: which entries of the observation the policies see ------------------------------------------------
-# env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs, default arguments (checked
-# against qpos and qvel in tests/test_lstm.py). Ant-v5 appends 78 contact forces (27-104): both masks drop them.
+# The POMDP mask's table, env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs with
+# default arguments (checked against qpos and qvel in tests/test_lstm.py); neither mask keeps Ant-v5's contact forces (27-104).
 POMDP_LAYOUTS = {
     "HalfCheetah-v4": (17, range(8), range(8, 17)), "HalfCheetah-v5": (17, range(8), range(8, 17)),
     "Hopper-v4": (11, range(5), range(5, 11)), "Hopper-v5": (11, range(5), range(5, 11)),
@@ -1015,8 +1013,7 @@ def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tup
 
 # own version: gymnasium envs only, each env masked as it is made (the POMDP mask)
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
-    """The run's training or evaluation envs: gymnasium's SyncVectorEnv of masked envs, adapted; envs.note is the start
-    line that says what the mask keeps."""
+    """The run's training or evaluation envs: gymnasium's SyncVectorEnv of masked envs, adapted; envs.note: what they keep."""
     kept = []
 
     def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for check_spaces' refusal
