@@ -140,10 +140,11 @@ class Args:
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
 class Actor(nn.Module):
-    """The accelerator's actor pi_phi: window w_t [B, C, obs_dim] -> a in [-1, 1], from the top LSTM layer's last step."""
+    """The accelerator's actor pi_phi: window w_t [B, C, obs_dim] -> a in [-1, 1], from the top LSTM layer's last step.
+    Each call starts from zero state (nothing carried between windows); nn.LSTM's dropout acts between layers only."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int, dropout: float):
-        super().__init__()  # the LSTM starts from zero state at every call; its dropout acts between layers only
+        super().__init__()
         self.lstm = nn.LSTM(obs_dim, hidden_dim, num_layers, batch_first=True, dropout=dropout if num_layers > 1 else 0.0)
         self.head = nn.Linear(hidden_dim, act_dim)
 
