@@ -1,15 +1,20 @@
-"""TD3 Accelerator with an LSTM accelerator on partially observable MuJoCo (Alg. 1-4 of the paper; docs/method.md).
+"""TD3 Accelerator with an LSTM accelerator on partially observable MuJoCo (Alg. 1-4 of the method's paper; docs/method.md).
 
-An LSTM actor-critic learns the task by TD3 from windows of the last C observations and, while it learns, trains a
-transformer actor by behaviour cloning on the same windows (stage 1). Then the transformer takes over, keeps the
-LSTM critics and is fine-tuned online by TD3 (stage 2). The observations hide the positions by default (the paper's
-POMDP tasks). It is td3_accel_mlp.py with an LSTM accelerator and an observation mask (`diff` the two).
+An LSTM actor-critic learns the task by TD3 and, while it learns, trains a transformer actor by behaviour
+cloning on windows of its own trajectories (stage 1). Then the transformer takes over, keeps the accelerator's
+critics and is fine-tuned online by TD3 with a small replay buffer (stage 2).
+
+The LSTM reads the same windows of the last C observations, which hide the positions by default (the paper's POMDP
+tasks): it is td3_accel_mlp.py with an LSTM accelerator and an observation mask (`diff` the two).
 
     python td3_accel_lstm_pomdp.py --env-id HalfCheetah-v4                   # velocities only
     python td3_accel_lstm_pomdp.py --env-id Hopper-v5 --pomdp-keep positions
     python td3_accel_lstm_pomdp.py --env-id Pendulum-v1 --obs-indices 0,1    # any gymnasium env: the kept entries
 
-Read it top to bottom as td3_accel_mlp.py; machinery follows the divider `# === Beyond the algorithm ===`.
+Read it top to bottom: Args, environments, networks, windows and buffers, the update (one per algorithm, both
+stages), evaluation, stage 1, the hand-over, stage 2, `train`. The env adapters, the command line, checkpoints,
+resume, signals, videos and --evaluate follow the divider `# === Beyond the algorithm ===`. Blocks marked `# shared`
+are the same code in every script (a test checks it).
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import signal
 import sys
 import time
 import warnings
+import zipfile
 from dataclasses import asdict, dataclass, field, fields
 from typing import Callable, Literal, Optional
 
@@ -36,16 +42,18 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-import zipfile
 
 SCRIPT_NAME = "td3_accel_lstm_pomdp"
 
 
 @dataclass
 class Args:
-    """TD3 Accelerator on partially observable MuJoCo: an LSTM accelerator trains a transformer by behaviour cloning
-    (stage 1), then the transformer is fine-tuned with the LSTM critics (stage 2). Examples: `--env-id HalfCheetah-v4`
-    (velocities only). Gymnasium envs only (default depends on the env family: there is one)."""
+    """TD3 Accelerator: an LSTM accelerator trains a transformer actor by behaviour cloning (stage 1), then the
+    transformer is fine-tuned online with the accelerator's critics (stage 2).
+
+    Examples: `python td3_accel_lstm_pomdp.py --env-id HalfCheetah-v4`; resume: `--checkpoint runs/RUN/checkpoints/latest.pt`.
+    The values are the paper's TD3 + LSTM table for partially observable MuJoCo (the policies see the velocities by
+    default); gymnasium envs only."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -95,12 +103,12 @@ class Args:
     stage2_actor_lr: float = 3e-5  # Adam learning rate of the pretrained transformer in stage 2 (scratch: learning_rate)
     stage2_carry_transitions: Optional[int] = None
     """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
-    were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2)"""
+    were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2; docs/results.md)"""
     stage2_learning_starts: int = 0  # stage-2 env steps during which the pretrained transformer acts before any update
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
     eval_episodes: int = 10  # deterministic episodes per evaluation of each policy
-    num_eval_envs: int = 10  # parallel evaluation envs, each runs its share of eval_episodes
+    num_eval_envs: int = 10  # parallel evaluation envs sharing eval_episodes
     dense_eval_steps: int = 10_000  # env steps after the switch evaluated every dense_eval_frequency steps (the hand-over dip)
     dense_eval_frequency: int = 1_000  # env steps between evaluations right after the switch
     log_frequency: int = 1_000  # env steps between TensorBoard scalars of losses and SPS
@@ -127,29 +135,17 @@ class Args:
 # rescales them): envs.reset(seed) -> o_0 [N, obs_dim]; envs.step(a) -> (next_obs, final_obs, reward, terminated,
 # done, finished): next_obs is the reset observation where an episode ended (done), final_obs the true o_{t+1}, and
 # finished the (env, stats) of each episode that ended. Truncation is not termination: only `terminated` stops a bootstrap.
-# Here gymnasium envs only, each masked before it is vectorized (the POMDP mask).
-
-
-# ---- Partial observability: the policies see only some entries of each observation ----------------------------------
-def mask_observations(env: gym.Env, indices: tuple[int, ...]) -> gym.Env:
-    """The env with only the observation entries `indices`, in that order, and the reduced Box space."""
-    space, kept = env.observation_space, np.asarray(indices, dtype=np.int64)
-    box = gym.spaces.Box(space.low[kept], space.high[kept], dtype=space.dtype)
-    return gym.wrappers.TransformObservation(env, lambda observation: observation[kept], box)
+# Here gymnasium envs only, each masked before it is vectorized (the POMDP mask, after the divider).
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
-def window_lstm(obs_dim: int, hidden_dim: int, num_layers: int, dropout: float) -> nn.LSTM:
-    """nn.LSTM over a window [B, C, obs_dim] from zero state at every call; its dropout acts between layers only."""
-    return nn.LSTM(obs_dim, hidden_dim, num_layers, batch_first=True, dropout=dropout if num_layers > 1 else 0.0)
-
-
 class Actor(nn.Module):
-    """The accelerator's actor pi_phi: window w_t [B, C, obs_dim] -> a in [-1, 1], from the top LSTM layer's last step."""
+    """The accelerator's actor pi_phi: window w_t [B, C, obs_dim] -> a in [-1, 1], from the top LSTM layer's last step.
+    Each call starts from zero state (nothing carried between windows); nn.LSTM's dropout acts between layers only."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int, dropout: float):
         super().__init__()
-        self.lstm = window_lstm(obs_dim, hidden_dim, num_layers, dropout)
+        self.lstm = nn.LSTM(obs_dim, hidden_dim, num_layers, batch_first=True, dropout=dropout if num_layers > 1 else 0.0)
         self.head = nn.Linear(hidden_dim, act_dim)
 
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
@@ -162,7 +158,7 @@ class QNetwork(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, num_layers: int, dropout: float):
         super().__init__()
-        self.lstm = window_lstm(obs_dim, hidden_dim, num_layers, dropout)
+        self.lstm = nn.LSTM(obs_dim, hidden_dim, num_layers, batch_first=True, dropout=dropout if num_layers > 1 else 0.0)
         self.net = nn.Sequential(nn.Linear(hidden_dim + act_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, hidden_dim),
                                  nn.ReLU(), nn.Linear(hidden_dim, 1))  # fmt: skip
 
@@ -226,9 +222,9 @@ class Learner:
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
         lstm = (obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout)
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
-        # Alg. 1, lines 1-2: the LSTM actor and twin critics, the transformer, all with targets. The actors act in eval
-        # mode. The online critics stay in train mode: cuDNN's LSTM backward needs it, and Q1 then scores the actor's
-        # action with the dropout its own loss is fit with (as dropout critics do in DroQ); the targets run in eval mode.
+        # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets. Dropout only in
+        # updates: the actors act in eval mode. The online critics stay in train mode: cuDNN's LSTM backward needs it, and
+        # Q1 then scores the actor's action with the dropout its own loss is fit with (as dropout critics do in DroQ).
         self.actor, self.actor_target = (Actor(*lstm).to(device).eval() for _ in range(2))
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*lstm).to(device) for _ in range(4))
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
@@ -377,8 +373,7 @@ class ReplayBuffer:  # shared
 # ---- Updates ---------------------------------------------------------------------------------------------------------
 # own version: the TD3 steps clip the gradient norm (--max-grad-norm)
 def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer, max_norm=math.inf):
-    """One optimizer step on the loss, watched for NaN and inf (LossMonitor), its gradient norm clipped to max_norm;
-    returns the loss detached."""
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor), its gradient norm clipped; returns it detached."""
     learner.monitor.watch(name, loss)
     optimizer.zero_grad()
     loss.backward()
@@ -406,11 +401,10 @@ def td3_update(learner: Learner, actor: str, batch: Batch, update_count: int, ar
     stats = {"qf_loss": qf_loss, "qf1_values": qf1_values.detach()}
     if update_count % args.policy_frequency == 0:
         # Alg. 1, lines 17-20 / Alg. 2, lines 10-13: the deterministic policy gradient through Q1 (dropout on), then
-        # the soft target updates. Q1's encoding of w_t does not depend on the actor: without a graph, the backward
-        # pass skips the critic's LSTM and the gradient is the same.
-        policy.train()  # (cuDNN's LSTM backward also needs train mode)
+        # the soft target updates.
+        policy.train()
         actions = policy(batch.windows)
-        with torch.no_grad():
+        with torch.no_grad():  # Q1's encoding of w_t does not depend on the actor: the same gradient, no LSTM backward
             critic_features = learner.qf1.features(batch.windows)
         actor_loss = -learner.qf1.value(critic_features, actions).mean()
         stats["actor_loss"] = gradient_step(learner, "actor_loss", actor_loss, optimizer, args.max_grad_norm)
@@ -896,37 +890,6 @@ def own_checks(a: Args) -> list[tuple[bool, str]]:
     return [(env_family(a.env_id) == "gymnasium", maniskill)]
 
 
-# ---- The POMDP mask: which entries of the observation the policies see ------------------------------------------------
-# env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs, default arguments (checked
-# against qpos and qvel in tests/test_lstm.py). Ant-v5 appends 78 contact forces (27-104): both masks drop them.
-POMDP_LAYOUTS = {
-    "HalfCheetah-v4": (17, range(8), range(8, 17)), "HalfCheetah-v5": (17, range(8), range(8, 17)),
-    "Hopper-v4": (11, range(5), range(5, 11)), "Hopper-v5": (11, range(5), range(5, 11)),
-    "Walker2d-v4": (17, range(8), range(8, 17)), "Walker2d-v5": (17, range(8), range(8, 17)),
-    "Ant-v4": (27, range(13), range(13, 27)), "Ant-v5": (105, range(13), range(13, 27)),
-}  # fmt: skip
-
-
-def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tuple[int, ...]:
-    """The entries of an n-entry observation the policies see: --obs-indices, else POMDP_LAYOUTS' (or all) entries."""
-    layout = POMDP_LAYOUTS.get(env_id)
-    if obs_indices is not None:
-        try:
-            kept = tuple(int(part) for part in obs_indices.split(","))
-        except ValueError:
-            raise UsageError(f"--obs-indices takes comma-separated integers such as 3,4,5 (got '{obs_indices}')")
-    elif keep == "all":
-        kept = tuple(range(n))
-    elif layout is None:
-        raise UsageError(f"no POMDP index table entry for {env_id} (the table has {', '.join(POMDP_LAYOUTS)}): choose "
-                         "the kept entries with --obs-indices (such as 3,4,5) or pass --pomdp-keep all")  # fmt: skip
-    else:
-        kept = tuple(layout[2] if keep == "velocities" else layout[1])
-    if outside := [i for i in kept if not 0 <= i < n]:
-        raise UsageError(f"--obs-indices {outside[0]} is out of range: {env_id} has {n} entries (0-{n - 1})")
-    return kept
-
-
 @dataclass
 class Setup:  # shared
     """What a run starts from: its settings, counters and run directory, and the checkpoint it resumes (if any)."""
@@ -1001,6 +964,42 @@ def show_mujoco_warnings_once(seen: set[str] = set()) -> None:  # shared
         mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
 
 
+# The POMDP mask's table, env id: (observation size, position entries, velocity entries) of gymnasium's MuJoCo envs with
+# default arguments (checked against qpos and qvel in tests/test_lstm.py); neither mask keeps Ant-v5's contact forces (27-104).
+POMDP_LAYOUTS = {
+    "HalfCheetah-v4": (17, range(8), range(8, 17)), "HalfCheetah-v5": (17, range(8), range(8, 17)),
+    "Hopper-v4": (11, range(5), range(5, 11)), "Hopper-v5": (11, range(5), range(5, 11)),
+    "Walker2d-v4": (17, range(8), range(8, 17)), "Walker2d-v5": (17, range(8), range(8, 17)),
+    "Ant-v4": (27, range(13), range(13, 27)), "Ant-v5": (105, range(13), range(13, 27)),
+}  # fmt: skip
+
+
+def pomdp_indices(env_id: str, keep: str, obs_indices: str | None, n: int) -> tuple[int, ...]:
+    """The entries of an n-entry observation the policies see: --obs-indices, else POMDP_LAYOUTS' (or all) entries."""
+    if obs_indices is not None:
+        try:
+            kept = tuple(int(part) for part in obs_indices.split(","))
+        except ValueError:
+            raise UsageError(f"--obs-indices takes comma-separated integers such as 3,4,5 (got '{obs_indices}')")
+    elif keep == "all":
+        kept = tuple(range(n))
+    elif env_id not in POMDP_LAYOUTS:
+        raise UsageError(f"no POMDP index table entry for {env_id} (the table has {', '.join(POMDP_LAYOUTS)}): choose "
+                         "the kept entries with --obs-indices (such as 3,4,5) or pass --pomdp-keep all")  # fmt: skip
+    else:
+        kept = tuple(POMDP_LAYOUTS[env_id][2 if keep == "velocities" else 1])
+    if outside := [i for i in kept if not 0 <= i < n]:
+        raise UsageError(f"--obs-indices {outside[0]} is out of range: {env_id} has {n} entries (0-{n - 1})")
+    return kept
+
+
+def mask_observations(env: gym.Env, indices: tuple[int, ...]) -> gym.Env:
+    """The env with only the observation entries `indices`, in that order, and the reduced Box space."""
+    space, kept = env.observation_space, np.asarray(indices, dtype=np.int64)
+    box = gym.spaces.Box(space.low[kept], space.high[kept], dtype=space.dtype)
+    return gym.wrappers.TransformObservation(env, lambda observation: observation[kept], box)
+
+
 def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:  # shared
     """The spaces these scripts handle, else one UsageError line; returns the action bounds."""
     if not isinstance(act_space, gym.spaces.Box):
@@ -1013,13 +1012,12 @@ def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tup
     return low, high
 
 
-# own version: each env masked as it is made (the POMDP mask)
+# own version: gymnasium envs only, each env masked as it is made (the POMDP mask)
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
-    """Each env masked as it is made; the note is the start line that says what the mask keeps."""
-
+    """The run's training or evaluation envs: gymnasium's SyncVectorEnv of masked envs, adapted; envs.note: what they keep."""
     kept = []
 
-    def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for VecEnv's usual refusal
+    def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for check_spaces' refusal
         if all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
             kept[:] = pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0])
             env = mask_observations(env, kept)
@@ -1032,17 +1030,17 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
     return envs
 
 
-# own version: gymnasium envs only, each wrapped by the POMDP mask
+# own version: gymnasium envs only, made here, each env wrapped by `wrap` (the POMDP mask)
 class VecEnv:
-    """td3_accel_mlp.py's vector env for gymnasium envs only, each env wrapped by `wrap` (the POMDP mask)."""
+    """A gymnasium vector env as the algorithm sees it (the Environments section above says how)."""
 
     def __init__(self, env_id: str, num_envs: int, device: torch.device, render=False, wrap: Callable = lambda env: env):
+        self.envs = envs = make_gymnasium_env(env_id, num_envs, render, wrap)
         self.family, self.num_envs, self.device = "gymnasium", num_envs, device
-        self.envs = make_gymnasium_env(env_id, num_envs, render, wrap)
-        low, high = check_spaces(env_id, self.envs.single_observation_space, self.envs.single_action_space)
-        self.obs_dim, self.act_dim = self.envs.single_observation_space.shape[0], len(low)
+        low, high = check_spaces(env_id, envs.single_observation_space, envs.single_action_space)
+        self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], len(low)
         self.act_low, self.act_scale = low, (high - low) / 2
-        self.returns, self.lengths = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
+        self.returns, self.lengths = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=np.int64)
 
     def tensor(self, x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x, np.float32), device=self.device)
