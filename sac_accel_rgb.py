@@ -284,12 +284,12 @@ class Learner:
     """Every network and optimizer of both stages."""
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
-        mlp = (args.cnn_features + obs_dim, act_dim, args.hidden_dim)  # the actor and critics read o_t encoded
+        sizes = (args.cnn_features + obs_dim, act_dim, args.hidden_dim)  # the actor and critics read o_t encoded
         config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
         # Alg. 1, lines 1-2: the accelerator's actor, twin critics with targets, the transformer (SAC: no target actors).
         self.encoder = Encoder(args.camera_size, args.cnn_features).to(device)  # the critics' CNN; their targets read it too
-        self.actor = Actor(*mlp).to(device)
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*mlp).to(device) for _ in range(4))
+        self.actor = Actor(*sizes).to(device)
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*sizes).to(device) for _ in range(4))
         self.transformer = TransformerActor(obs_dim, 2 * act_dim, *config, args.camera_size, args.cnn_features).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:

@@ -224,11 +224,11 @@ class Learner:
     """Every network and optimizer of both stages."""
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
-        mlp = (obs_dim, act_dim, args.hidden_dim)
+        sizes = (obs_dim, act_dim, args.hidden_dim)
         config = (args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
         # Alg. 1, lines 1-2: the accelerator's actor, twin critics with targets, the transformer (SAC: no target actors).
-        self.actor = Actor(*mlp).to(device)
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*mlp).to(device) for _ in range(4))
+        self.actor = Actor(*sizes).to(device)
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*sizes).to(device) for _ in range(4))
         self.transformer = TransformerActor(obs_dim, 2 * act_dim, *config).to(device)
         self.temperature, self.target_entropy = Temperature().to(device), -float(act_dim)
         for target, online in [(self.qf1_target, self.qf1), (self.qf2_target, self.qf2)]:

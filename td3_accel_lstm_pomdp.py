@@ -220,13 +220,13 @@ class Learner:
     """Every network and optimizer of both stages."""
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
-        lstm = (obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout)
+        sizes = (obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout)
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
         # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets. Dropout only in
         # updates: the actors act in eval mode. The online critics stay in train mode: cuDNN's LSTM backward needs it, and
         # Q1 then scores the actor's action with the dropout its own loss is fit with (as dropout critics do in DroQ).
-        self.actor, self.actor_target = (Actor(*lstm).to(device).eval() for _ in range(2))
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*lstm).to(device) for _ in range(4))
+        self.actor, self.actor_target = (Actor(*sizes).to(device).eval() for _ in range(2))
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*sizes).to(device) for _ in range(4))
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
         for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
             getattr(self, f"{name}_target").load_state_dict(getattr(self, name).state_dict())
@@ -1023,7 +1023,7 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
             env = mask_observations(env, kept)
         return env
 
-    envs = VecEnv(args.env_id, num_envs, device, render, mask)
+    envs = VecEnv(make_gymnasium_env(args.env_id, num_envs, render, mask), args.env_id, family, device)
     n = envs.envs.envs[0].env.observation_space.shape[0]
     source = "--obs-indices" if args.obs_indices is not None else f"--pomdp-keep {args.pomdp_keep}"
     envs.note = f"  observation ({source}): entries {','.join(map(str, kept))} of {n}, size {n} -> {len(kept)}"
@@ -1034,9 +1034,8 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
 class VecEnv:
     """A gymnasium vector env as the algorithm sees it (the Environments section above says how)."""
 
-    def __init__(self, env_id: str, num_envs: int, device: torch.device, render=False, wrap: Callable = lambda env: env):
-        self.envs = envs = make_gymnasium_env(env_id, num_envs, render, wrap)
-        self.family, self.num_envs, self.device = "gymnasium", num_envs, device
+    def __init__(self, envs, env_id: str, family: str, device: torch.device):
+        self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
         low, high = check_spaces(env_id, envs.single_observation_space, envs.single_action_space)
         self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], len(low)
         self.act_low, self.act_scale = low, (high - low) / 2

@@ -204,12 +204,12 @@ class Learner:
     """Every network and optimizer of both stages."""
 
     def __init__(self, args: Args, obs_dim: int, act_dim: int, device: torch.device):
-        mlp = (obs_dim, act_dim, args.hidden_dim)
+        sizes = (obs_dim, act_dim, args.hidden_dim)
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
         # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets. Dropout only in
         # updates: the transformer acts in eval mode.
-        self.actor, self.actor_target = (Actor(*mlp).to(device).eval() for _ in range(2))
-        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*mlp).to(device) for _ in range(4))
+        self.actor, self.actor_target = (Actor(*sizes).to(device).eval() for _ in range(2))
+        self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*sizes).to(device) for _ in range(4))
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
         for name in ("actor", "qf1", "qf2", "transformer"):  # theta' <- theta; targets move by soft updates only
             getattr(self, f"{name}_target").load_state_dict(getattr(self, name).state_dict())

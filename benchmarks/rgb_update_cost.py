@@ -143,7 +143,7 @@ def main():
 
 def env_seconds(args: rgb.Args, device: torch.device, steps: int) -> float:
     """Seconds per step of PullCube-v1 with the script's camera set-up and one env, random actions."""
-    envs = rgb.VecEnv(args, "maniskill", device, 1)
+    envs = rgb.make_vec_env(args, "maniskill", device, 1)
     envs.reset(seed=0)
     envs.step(torch.rand(1, envs.act_dim, device=device) * 2 - 1)
     start = time.perf_counter()

@@ -297,9 +297,7 @@ def pytest_terminal_summary(terminalreporter):
 
 
 def gym_vec_env(module, env_id, num_envs):
-    """A script's gymnasium VecEnv on the CPU (the LSTM script's runs gymnasium envs only: no family, no controller)."""
-    if module.SCRIPT_NAME == "td3_accel_lstm_pomdp":
-        return module.VecEnv(env_id, num_envs, torch.device("cpu"))
+    """A script's gymnasium VecEnv on the CPU."""
     return module.VecEnv(module.make_gymnasium_env(env_id, num_envs), env_id, "gymnasium", torch.device("cpu"))
 
 
