@@ -11,9 +11,9 @@ critics and is fine-tuned online by TD3 with a small replay buffer (stage 2).
     python td3_accel_mlp.py --checkpoint runs/RUN/checkpoints/latest.pt   # resume
 
 Read it top to bottom: Args, environments, networks, windows and buffers, the update (one per algorithm, both
-stages), evaluation, stage 1, the hand-over, stage 2, `train`. The env adapters, the command line, checkpoints,
-resume, signals, videos and --evaluate follow the divider `# === Beyond the algorithm ===`. Blocks marked `# shared`
-are the same code in every script (a test checks it).
+stages), evaluation, stage 1, the switch and the hand-over, stage 2, `train`. The env adapters, the command line,
+checkpoints, resume, signals, videos and --evaluate follow the divider `# === Beyond the algorithm ===`. Blocks
+marked `# shared` are the same code in every script (a test checks it).
 """
 
 from __future__ import annotations
@@ -195,11 +195,6 @@ def soft_update(learner: Learner, names: tuple[str, ...], tau: float) -> None:  
     torch._foreach_lerp_([p for name in names for p in getattr(learner, f"{name}_target").parameters()], online, tau)
 
 
-def adam(params, lr: float) -> torch.optim.Adam:  # shared
-    """The fused kernel: about 10% faster than the default per-parameter loop for these nets on CPU."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
-
-
 class Learner:
     """Every network and optimizer of both stages."""
 
@@ -234,11 +229,6 @@ class Learner:
         if stage1:
             policies["accelerator"] = self.actor
         return policies
-
-
-def actor_lr_in_stage2(args: Args, from_scratch: bool) -> float:  # shared
-    """stage2_actor_lr is tuned for a pretrained transformer; the from-scratch baseline uses learning_rate."""
-    return args.learning_rate if from_scratch else args.stage2_actor_lr
 
 
 # ---- Windows and buffers ---------------------------------------------------------------------------------------------
@@ -436,27 +426,6 @@ def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len
     return episodes
 
 
-def eval_metric(stats: dict) -> float:  # shared
-    """What the switch rules compare: the success rate where the task has one (ManiSkill), else the return."""
-    return stats["success_once"] if "success_once" in stats else stats["return"]
-
-
-def why_stage1_ends(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:  # shared
-    """Why stage 1 ends at this evaluation, or None. transformer_evals: the evals since BC began."""
-    if global_step >= args.stage1_steps:
-        return f"stage1_steps budget of {args.stage1_steps} spent"
-    if args.stage2_steps == 0 or not transformer_evals:
-        return None
-    if args.switch_threshold is not None and transformer_evals[-1] >= args.switch_threshold:
-        return f"transformer eval {transformer_evals[-1]:.3f} reached switch_threshold {args.switch_threshold}"
-    p = args.switch_patience
-    if p is not None and len(transformer_evals) > p:  # Keras EarlyStopping's rule: equal to the best is no gain
-        best_before = max(transformer_evals[:-p])
-        if max(transformer_evals[-p:]) <= best_before + args.switch_min_delta:
-            return f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"  # fmt: skip
-    return None
-
-
 def run_evaluation(args: Args, learner: Learner, eval_envs, run: RunState, log, stage1: bool, again=None):  # shared
     """Evaluate the learner's policies on the same seeded episodes, new ones at each evaluation (`again`: the episodes
     of the earlier evaluation of that index); log them."""
@@ -529,7 +498,33 @@ def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, l
             save("latest")
 
 
-# ---- The hand-over (Alg. 2, line 1) ----------------------------------------------------------------------------------
+# ---- The switch and the hand-over (Alg. 2, line 1) -------------------------------------------------------------------
+def eval_metric(stats: dict) -> float:  # shared
+    """What the switch rules compare: the success rate where the task has one (ManiSkill), else the return."""
+    return stats["success_once"] if "success_once" in stats else stats["return"]
+
+
+def why_stage1_ends(args: Args, global_step: int, transformer_evals: list[float]) -> Optional[str]:  # shared
+    """Why stage 1 ends at this evaluation, or None. transformer_evals: the evals since BC began."""
+    if global_step >= args.stage1_steps:
+        return f"stage1_steps budget of {args.stage1_steps} spent"
+    if args.stage2_steps == 0 or not transformer_evals:
+        return None
+    if args.switch_threshold is not None and transformer_evals[-1] >= args.switch_threshold:
+        return f"transformer eval {transformer_evals[-1]:.3f} reached switch_threshold {args.switch_threshold}"
+    p = args.switch_patience
+    if p is not None and len(transformer_evals) > p:  # Keras EarlyStopping's rule: equal to the best is no gain
+        best_before = max(transformer_evals[:-p])
+        if max(transformer_evals[-p:]) <= best_before + args.switch_min_delta:
+            return f"transformer eval plateaued: no gain above {args.switch_min_delta} over {best_before:.3f} in {p} evaluations"  # fmt: skip
+    return None
+
+
+def actor_lr_in_stage2(args: Args, from_scratch: bool) -> float:  # shared
+    """stage2_actor_lr is tuned for a pretrained transformer; the from-scratch baseline uses learning_rate."""
+    return args.learning_rate if from_scratch else args.stage2_actor_lr
+
+
 def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared
     """The transformer takes over the critics (targets, Adam state); returns a new buffer with the newest stage-1 data."""
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
@@ -1173,6 +1168,11 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
         getattr(rb, k)[: state["size"]].copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
+
+
+def adam(params, lr: float) -> torch.optim.Adam:  # shared
+    """The Learner's Adam with the fused kernel: about 10% faster than the default per-parameter loop here on CPU."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 # What a checkpoint holds of the Learner, by attribute (an attribute that is None at the time is left out).
