@@ -79,7 +79,9 @@ def test_help_describes_the_run(script, capsys):
         script.main(["--help"])
     assert e.value.code == 0
     out = capsys.readouterr().out
-    assert "Examples" in out and "{auto,cpu,cuda}" in out and "default depends on the env family" in out
+    assert "Examples" in out and "{auto,cpu,cuda}" in out
+    if any(script.FAMILY_DEFAULTS.values()):  # the LSTM script runs one family: its defaults do not depend on it
+        assert "default depends on the env family" in out
 
 
 @pytest.mark.slow
