@@ -90,13 +90,14 @@ def experiments() -> dict[str, list[Run]]:
                 Run(td3, env, "buffer20k", s, ["--stage2-buffer-size", "20000"], after=stage1(s)),
             )] for name, env, seed_list in (("halfcheetah_td3", hc, (4, 5)),)},
         # Hopper-v4: one stage-1-only run per seed (its stage1.pt), then every arm from it, today's default last (the
-        # issue's "if time allows"); the arms' order runs both of a seed's rules before the next seed's.
+        # issue's "if time allows"); the arms' order runs both of a seed's rules before the next seed's. Stage 2 is 30k
+        # steps (the rule's first 10k inside): a 50k-step Hopper arm ran at about 27 SPS here, too long for 9 arms.
         "stage2_rule_hopper_td3": [
             *[Run(td3, "Hopper-v4", "stage1", s, ["--stage1-steps", "100000", "--stage2-steps", "0", *HALFCHEETAH_TD3]) for s in seeds(3)],
-            *[Run(td3, "Hopper-v4", name, s, ["--stage2-steps", "50000", *flags], after=("stage1", s)) for s in seeds(3)
+            *[Run(td3, "Hopper-v4", name, s, ["--stage2-steps", "30000", *flags], after=("stage1", s)) for s in seeds(3)
               for name, flags in (("paper_stage2", ["--stage2-actor-lr", "3e-4", "--stage2-carry-transitions", "0"]),
                                   ("buffer20k", ["--stage2-buffer-size", "20000"]))],
-            *[Run(td3, "Hopper-v4", "default", s, ["--stage2-steps", "50000"], after=("stage1", s)) for s in seeds(3)],
+            *[Run(td3, "Hopper-v4", "default", s, ["--stage2-steps", "30000"], after=("stage1", s)) for s in seeds(3)],
         ],
         # The same three rules for SAC on HalfCheetah at a CPU scale: the paper's SAC transformer (C 5, 2 layers) runs
         # stage 2 at about 4 SPS on one core (speed.md), 3.5 h per 50k-step arm, so here the transformer is TD3's size
