@@ -27,6 +27,7 @@ import signal
 import sys
 import time
 import warnings
+import zipfile
 from dataclasses import asdict, dataclass, field, fields
 from typing import Callable, Literal, Optional
 
@@ -36,7 +37,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-import zipfile
 
 SCRIPT_NAME = "sac_accel_state"
 

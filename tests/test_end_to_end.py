@@ -59,7 +59,8 @@ def test_accelerator_alone_baseline(script, spec, tmp_path, monkeypatch):
     assert steps_of(tags, "eval/accelerator_return") == [100, 200, 300]  # the whole budget; switch rules off
     assert steps_of(tags, "eval/transformer_return") == [200, 300]  # from the first BC round (200) on
     assert "charts/switch_step" not in tags and max(steps_of(tags, "losses/actor_loss")) == 300
-    assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == ["final.pt"]  # no stage1.pt
+    # BC trained the transformer: stage1.pt is saved, so a stage 2 can start from it later
+    assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == ["final.pt", "stage1.pt"]
     final = load_checkpoint_file(run_dir, "final")
     assert final["run"]["stage"] == 1 and final["run"]["stage1_done"] and "actor" in final["learner"]
 
@@ -72,6 +73,7 @@ def test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer(
     tags = scalars(run_dir)
     assert steps_of(tags, "eval/accelerator_return") == [100, 200]
     assert "eval/transformer_return" not in tags and "losses/bc_loss" not in tags
+    assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == ["final.pt"]  # no transformer to start stage 2 from
     capsys.readouterr()
     final = os.path.join(run_dir, "checkpoints", "final.pt")
     code, _ = run_script(script, ["--checkpoint", final, "--evaluate"], tmp_path, monkeypatch)
