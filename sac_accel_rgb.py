@@ -151,22 +151,6 @@ class Obs:
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
-def gaussian_head(out: torch.Tensor, log_std_min: float = -5.0, log_std_max: float = 2.0):  # shared
-    """A head's output -> (pre-tanh mean, log-std), the log-std soft-clamped by tanh rescaling (CleanRL's bounds)."""
-    mean, log_std = out.chunk(2, -1)
-    return mean, log_std_min + 0.5 * (log_std_max - log_std_min) * (torch.tanh(log_std) + 1)
-
-
-def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
-    """a = tanh(u), u = mean + std * eps (reparameterised), and log pi(a) [B] = log N(u) - sum log(1 - a^2 + 1e-6): the
-    tanh correction for actions in [-1, 1] (VecEnv rescales them), equal to CleanRL's log(scale * (1 - a^2) + 1e-6)
-    for bounds of +-1. Written out: torch.distributions.Normal checks its arguments, a host sync per call."""
-    eps = torch.randn_like(mean)
-    action = torch.tanh(mean + log_std.exp() * eps)
-    log_prob = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi) - torch.log(1 - action.pow(2) + 1e-6)
-    return action, log_prob.sum(1)
-
-
 class Encoder(nn.Module):
     """The layers of ManiSkill's SAC-RGBD baseline CNN (with PyTorch's default init: the baseline zeroes its biases),
     uint8 [B, H, W, 3] -> [B, features]; 64x64 and 128x128 end on a 4x4x64 map."""
@@ -183,6 +167,22 @@ class Encoder(nn.Module):
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         return self.fc(self.cnn(rgb.permute(0, 3, 1, 2).float() / 255))
+
+
+def gaussian_head(out: torch.Tensor, log_std_min: float = -5.0, log_std_max: float = 2.0):  # shared
+    """A head's output -> (pre-tanh mean, log-std), the log-std soft-clamped by tanh rescaling (CleanRL's bounds)."""
+    mean, log_std = out.chunk(2, -1)
+    return mean, log_std_min + 0.5 * (log_std_max - log_std_min) * (torch.tanh(log_std) + 1)
+
+
+def sample_action(mean: torch.Tensor, log_std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # shared
+    """a = tanh(u), u = mean + std * eps (reparameterised), and log pi(a) [B] = log N(u) - sum log(1 - a^2 + 1e-6): the
+    tanh correction for actions in [-1, 1] (VecEnv rescales them), equal to CleanRL's log(scale * (1 - a^2) + 1e-6)
+    for bounds of +-1. Written out: torch.distributions.Normal checks its arguments, a host sync per call."""
+    eps = torch.randn_like(mean)
+    action = torch.tanh(mean + log_std.exp() * eps)
+    log_prob = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi) - torch.log(1 - action.pow(2) + 1e-6)
+    return action, log_prob.sum(1)
 
 
 class Actor(nn.Module):
