@@ -210,20 +210,6 @@ class QNetwork(nn.Module):
         return self.net(torch.cat([obs, actions], 1)).squeeze(1)
 
 
-def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
-    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
-    *lower, top = encoder.layers
-    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
-        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
-    for layer in lower:
-        x = layer(x, src_mask=causal_mask, is_causal=True)
-    h = top.norm1(x)
-    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, -1:], h, h, need_weights=False)[0])
-    y = y + top.dropout2(top.linear2(top.dropout(top.activation(top.linear1(top.norm2(y))))))
-    return y[:, 0]
-
-
 # own version: each frame embedded by its own CNN, joined with its state
 class TransformerActor(nn.Module):
     """Transformer actor pi_theta: window [B, C] of Obs -> (pre-tanh mean, log-std) from the last token; own frame CNN."""
@@ -248,13 +234,6 @@ class TransformerActor(nn.Module):
     def embed_frames(self, rgb: torch.Tensor) -> torch.Tensor:
         """The transformer's CNN on frames [..., H, W, 3] -> [..., cnn_features]."""
         return self.frame_encoder(rgb.flatten(0, -4)).view(*rgb.shape[:-3], -1)
-
-
-def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor) -> torch.Tensor:
-    """Frames [B, C, H, W, 3] through the CNN once per distinct frame (T's windows share most) -> [B, C, cnn_features]."""
-    frames = rgb.flatten(0, 1)
-    unique, inverse = torch.unique(frames.flatten(1), dim=0, return_inverse=True)  # pixel-equal frames count once
-    return transformer.embed_frames(unique.view(-1, *frames.shape[1:]))[inverse].view(*rgb.shape[:2], -1)
 
 
 class Temperature(nn.Module):  # shared
@@ -745,7 +724,8 @@ def train(argv: list[str]) -> None:  # shared
 
 
 # === Beyond the algorithm ===
-# The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
+# The machinery: non-finite checks, logging, the command line, env adapters, checkpoints and resume, speed-ups (the
+# last-token encoder, fused Adam), signals, videos, --evaluate.
 
 
 @dataclass
@@ -1249,6 +1229,27 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
         getattr(rb, k)[: state["size"]].copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
+
+
+def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
+    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
+    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
+    *lower, top = encoder.layers
+    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
+        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
+    for layer in lower:
+        x = layer(x, src_mask=causal_mask, is_causal=True)
+    h = top.norm1(x)
+    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, -1:], h, h, need_weights=False)[0])
+    y = y + top.dropout2(top.linear2(top.dropout(top.activation(top.linear1(top.norm2(y))))))
+    return y[:, 0]
+
+
+def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor) -> torch.Tensor:
+    """Frames [B, C, H, W, 3] through the CNN once per distinct frame (T's windows share most) -> [B, C, cnn_features]."""
+    frames = rgb.flatten(0, 1)
+    unique, inverse = torch.unique(frames.flatten(1), dim=0, return_inverse=True)  # pixel-equal frames count once
+    return transformer.embed_frames(unique.view(-1, *frames.shape[1:]))[inverse].view(*rgb.shape[:2], -1)
 
 
 def adam(params, lr: float) -> torch.optim.Adam:  # shared

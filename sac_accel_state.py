@@ -163,20 +163,6 @@ class QNetwork(nn.Module):  # shared
         return self.net(torch.cat([windows[:, -1], actions], 1)).squeeze(1)
 
 
-def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
-    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
-    *lower, top = encoder.layers
-    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
-        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
-    for layer in lower:
-        x = layer(x, src_mask=causal_mask, is_causal=True)
-    h = top.norm1(x)
-    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, -1:], h, h, need_weights=False)[0])
-    y = y + top.dropout2(top.linear2(top.dropout(top.activation(top.linear1(top.norm2(y))))))
-    return y[:, 0]
-
-
 # own version: a Gaussian head (pre-tanh mean and log-std)
 class TransformerActor(nn.Module):
     """Transformer actor pi_theta: window [B, C, obs_dim] -> (pre-tanh mean, log-std) from the last token."""
@@ -658,7 +644,8 @@ def train(argv: list[str]) -> None:  # shared
 
 
 # === Beyond the algorithm ===
-# The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
+# The machinery: non-finite checks, logging, the command line, env adapters, checkpoints and resume, speed-ups (the
+# last-token encoder, fused Adam), signals, videos, --evaluate.
 
 
 @dataclass
@@ -1192,6 +1179,20 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
         getattr(rb, k)[: state["size"]].copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
+
+
+def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
+    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
+    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
+    *lower, top = encoder.layers
+    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
+        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
+    for layer in lower:
+        x = layer(x, src_mask=causal_mask, is_causal=True)
+    h = top.norm1(x)
+    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, -1:], h, h, need_weights=False)[0])
+    y = y + top.dropout2(top.linear2(top.dropout(top.activation(top.linear1(top.norm2(y))))))
+    return y[:, 0]
 
 
 def adam(params, lr: float) -> torch.optim.Adam:  # shared

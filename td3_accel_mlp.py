@@ -12,8 +12,8 @@ critics and is fine-tuned online by TD3 with a small replay buffer (stage 2).
 
 Read it top to bottom: Args, environments, networks, windows and buffers, the update (one per algorithm, both
 stages), evaluation, stage 1, the switch and the hand-over, stage 2, `train`. The env adapters, the command line,
-checkpoints, resume, signals, videos and --evaluate follow the divider `# === Beyond the algorithm ===`. Blocks
-marked `# shared` are the same code in every script (a test checks it).
+checkpoints, resume, speed-ups, signals, videos and --evaluate follow the divider `# === Beyond the algorithm ===`.
+Blocks marked `# shared` are the same code in every script (a test checks it).
 """
 
 from __future__ import annotations
@@ -154,20 +154,6 @@ class QNetwork(nn.Module):  # shared
 
     def forward(self, windows: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([windows[:, -1], actions], 1)).squeeze(1)
-
-
-def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
-    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
-    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
-    *lower, top = encoder.layers
-    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
-        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
-    for layer in lower:
-        x = layer(x, src_mask=causal_mask, is_causal=True)
-    h = top.norm1(x)
-    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, -1:], h, h, need_weights=False)[0])
-    y = y + top.dropout2(top.linear2(top.dropout(top.activation(top.linear1(top.norm2(y))))))
-    return y[:, 0]
 
 
 class TransformerActor(nn.Module):  # shared
@@ -633,7 +619,8 @@ def train(argv: list[str]) -> None:  # shared
 
 
 # === Beyond the algorithm ===
-# The machinery: non-finite checks, logging, the command line, checkpoints and resume, signals, videos, --evaluate.
+# The machinery: non-finite checks, logging, the command line, env adapters, checkpoints and resume, speed-ups (the
+# last-token encoder, fused Adam), signals, videos, --evaluate.
 
 
 @dataclass
@@ -1168,6 +1155,20 @@ def load_buffer(rb: ReplayBuffer, state: dict) -> ReplayBuffer:  # shared
         getattr(rb, k)[: state["size"]].copy_(state[k])
     rb.pos, rb.size = state["pos"], state["size"]
     return rb
+
+
+def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_mask: torch.Tensor) -> torch.Tensor:  # shared
+    """encoder(x, causal mask)[:, -1], its top layer for the last query only (0.55-0.66 of the time: last_token_cost.py).
+    It repeats nn.TransformerEncoderLayer's pre-LN forward: any other layer runs the whole encoder instead."""
+    *lower, top = encoder.layers
+    if not (top.norm_first and type(top) is nn.TransformerEncoderLayer):
+        return encoder(x, mask=causal_mask, is_causal=True)[:, -1]
+    for layer in lower:
+        x = layer(x, src_mask=causal_mask, is_causal=True)
+    h = top.norm1(x)
+    y = x[:, -1:] + top.dropout1(top.self_attn(h[:, -1:], h, h, need_weights=False)[0])
+    y = y + top.dropout2(top.linear2(top.dropout(top.activation(top.linear1(top.norm2(y))))))
+    return y[:, 0]
 
 
 def adam(params, lr: float) -> torch.optim.Adam:  # shared
