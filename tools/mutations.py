@@ -1700,6 +1700,22 @@ MUTATIONS = [
         new="    if False:\n",
         tests=(BUFFERS + "test_encode_last_token_equals_the_full_encoder_at_the_last_token",),
     ),
+    Mutation(
+        "M198",
+        "an accelerator-alone run (--stage2-steps 0) that trained the transformer writes no stage1.pt to start stage 2 from",
+        old="            if args.stage2_steps > 0 or args.bc_epochs > 0:  # with --stage2-steps 0",
+        new="            if args.stage2_steps > 0:  # with --stage2-steps 0",
+        tests=(E2E + "test_accelerator_alone_baseline",),
+        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
+    ),
+    Mutation(
+        "M199",
+        "a run without BC writes a stage1.pt whose transformer never trained",
+        old="            if args.stage2_steps > 0 or args.bc_epochs > 0:  # with --stage2-steps 0",
+        new="            if True:  # with --stage2-steps 0",
+        tests=(E2E + "test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer",),
+        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
+    ),
 ]
 
 
