@@ -27,7 +27,11 @@ errors 0 in 1918 s after a 513 s baseline (td3_accel_mlp 80, sac_accel_state 82,
 sac_accel_rgb 58). On 2026-12-24 the
 one-update restructure rewrote 34 mutations' texts, merged M89, M128 and M177 into M87, M127 and M96, and added
 M197: those and the ones whose code moved (M141, M142, M187, M191, M23, M35) ran again, one core, --no-baseline
-after the fast tier passed, and M171 (its text moved): caught 64/64 runs; the whole set has not been re-run since. Each
+after the fast tier passed, and M171 (its text moved): caught 64/64 runs. On 2026-12-25 the one-read restructure
+(definitions moved, the LSTM and RGB scripts worded and laid out as their family's other script) left every text
+matching (--list); M61, M143, M168 (their code or tests changed) and the new M198-M199 ran, one core, --no-baseline:
+caught 12/12 runs (M198-M199 on the three state-vector scripts; the RGB script's e2e runs skip). The whole set has
+not been re-run since 2026-12-23. Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
@@ -1706,7 +1710,7 @@ MUTATIONS = [
         old="            if args.stage2_steps > 0 or args.bc_epochs > 0:  # with --stage2-steps 0",
         new="            if args.stage2_steps > 0:  # with --stage2-steps 0",
         tests=(E2E + "test_accelerator_alone_baseline",),
-        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
+        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state"),  # the RGB copy of train is the same code
     ),
     Mutation(
         "M199",
@@ -1714,7 +1718,7 @@ MUTATIONS = [
         old="            if args.stage2_steps > 0 or args.bc_epochs > 0:  # with --stage2-steps 0",
         new="            if True:  # with --stage2-steps 0",
         tests=(E2E + "test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer",),
-        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state", "sac_accel_rgb"),
+        scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state"),  # the RGB copy of train is the same code
     ),
 ]
 
