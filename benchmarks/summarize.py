@@ -14,9 +14,10 @@ stage-2 rule is met on a seed where that lowest eval is at least 90% of the tran
 that can be negative: not decided); the configuration's line says whether every seed meets it. The threshold
 reached is the delivered policy's: the transformer's curve where a stage 2 ran (its stage-1 evals count).
 
-`--paired BASE`: for every other configuration of the same env, the per-seed differences of the final eval
-(configuration minus BASE) over the seeds both have, their mean and its bootstrap interval: for arms started from
-the same seed's stage-1 checkpoint. `--unpaired BASE`: the difference of the final means with a two-sample
+`--last K`: a seed's final value is the mean of its last K evals instead of its last one (a check of how much the
+verdicts rest on one noisy evaluation, as on Hopper). `--paired BASE`: for every other configuration of the same
+env, the per-seed differences of the final eval (configuration minus BASE) over the seeds both have, their mean and
+its bootstrap interval: for arms started from the same seed's stage-1 checkpoint. `--unpaired BASE`: the difference of the final means with a two-sample
 bootstrap interval (each configuration's seeds resampled on their own): for independent arms. Verdict: "ends
 above" or "ends below" only where the interval excludes zero, else "level (difference within noise)".
 
@@ -165,11 +166,14 @@ def main() -> int:
     parser.add_argument("--share", type=float, default=0.9, help="threshold as a share of the reference's final mean")
     parser.add_argument("--threshold", type=float, help="a fixed threshold instead of --reference and --share")
     parser.add_argument("--dip-window", type=int, default=10_000)
+    parser.add_argument("--last", type=int, default=1, help="final: the mean of each seed's last LAST evals (default 1)")
     parser.add_argument("--paired", metavar="BASE", help="per-seed differences of every other configuration against BASE")
     parser.add_argument("--unpaired", metavar="BASE", help="difference of the final means against BASE (independent arms)")
     parser.add_argument("--source", help="configuration holding the accelerator evals of runs started from its stage1.pt "
                         "(default: the --paired BASE)")  # fmt: skip
     options = parser.parse_args()
+    if options.last < 1:
+        parser.error(f"--last must be at least 1 (got {options.last})")
     fmt = ".0f" if options.metric == "return" else ".2f"
     for env, configs in load(options.runs).items():
         print(f"== {env}")
@@ -178,13 +182,16 @@ def main() -> int:
         for config, seeds in configs.items():
             policy = final_policy(next(iter(seeds.values())))
             values = {seed: curve(s, policy, options.metric) for seed, s in seeds.items()}
-            last = {seed: (int(v[0][-1]), float(v[2][-1]), float(v[1][-1])) for seed, v in values.items()}
+            last = {
+                seed: (int(v[0][-1]), float(np.mean(v[2][-options.last :])), float(v[1][-1])) for seed, v in values.items()
+            }
             finals[config] = {seed: x[1] for seed, x in last.items()}
             per_seed = ", ".join(f"seed {seed}: {v:{fmt}} at {step} ({hours(seeds[seed], step, t)})"
                                  for seed, (step, v, t) in last.items())  # fmt: skip
             x = np.array(list(finals[config].values()))
             spread = f" +- {sample_std(x):{fmt}} (sample std over seeds, ddof 1), {interval(bootstrap_ci(x), fmt)} of the mean"
-            print(f"{config} ({policy}, {len(seeds)} seeds): final {x.mean():{fmt}}"
+            final = "final" if options.last == 1 else f"final (mean of the last {options.last} evals)"
+            print(f"{config} ({policy}, {len(seeds)} seeds): {final} {x.mean():{fmt}}"
                   f"{spread if len(x) > 1 else ' (1 seed: no std, no interval)'}; {per_seed}")  # fmt: skip
             sources = configs.get(source, {}) if source != config else {}
             rule = [handover(seed, s, (source, sources.get(seed)), options, fmt) for seed, s in seeds.items()]

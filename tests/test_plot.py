@@ -362,6 +362,10 @@ def test_summarize_prints_success_rates_with_two_decimals(tmp_path, monkeypatch,
     monkeypatch.setattr("sys.argv", ["summarize.py", str(tmp_path), "--metric", "success_at_end"])
     assert summarize.main() == 0
     assert "final 0.60 +- 0.14" in capsys.readouterr().out
+    # --last 2: each seed's mean of its last two evals, (0.5 + 0.9) / 2 and (0.6 + 0.8) / 2
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(tmp_path), "--metric", "success", "--last", "2"])
+    assert summarize.main() == 0
+    assert "sac_only (accelerator, 2 seeds): final (mean of the last 2 evals) 0.70 +- 0.00" in capsys.readouterr().out
 
 
 def test_bootstrap_interval_of_the_mean_and_of_a_difference():
