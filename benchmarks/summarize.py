@@ -17,9 +17,10 @@ reached is the delivered policy's: the transformer's curve where a stage 2 ran (
 `--last K`: a seed's final value is the mean of its last K evals instead of its last one (a check of how much the
 verdicts rest on one noisy evaluation, as on Hopper). `--paired BASE`: for every other configuration of the same
 env, the per-seed differences of the final eval (configuration minus BASE) over the seeds both have, their mean and
-its bootstrap interval: for arms started from the same seed's stage-1 checkpoint. `--unpaired BASE`: the difference of the final means with a two-sample
-bootstrap interval (each configuration's seeds resampled on their own): for independent arms. Verdict: "ends
-above" or "ends below" only where the interval excludes zero, else "level (difference within noise)".
+its bootstrap interval: for arms started from the same seed's stage-1 checkpoint. `--unpaired BASE`: the difference
+of the final means with a two-sample bootstrap interval (each configuration's seeds resampled on their own): for
+independent arms. Verdict: "ends above" or "ends below" only where the interval excludes zero, else "level
+(difference within noise)".
 
 Intervals: percentile bootstrap, 10,000 resamples with replacement of the seeds' values (a numpy Generator with a
 fixed seed, so the output is reproducible), the 2.5th and 97.5th percentiles of the resampled means. With 3 seeds
