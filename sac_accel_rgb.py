@@ -694,7 +694,7 @@ def train(argv: list[str]) -> None:  # shared
         print(note, flush=True)
     learner = Learner(args, envs.obs_dim, envs.act_dim, setup.device)
     trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, setup.device)
-    rb, rollout = start_or_resume(setup, envs, learner, trajectories, stage1_buffer, stage2_buffer)  # Alg. 1, line 3
+    rb, rollout = resume_or_start(setup, envs, learner, trajectories, stage1_buffer, stage2_buffer)  # Alg. 1, line 3
     log = Logger(setup.run_dir, args, run)
 
     def save(name: str) -> str:
@@ -995,21 +995,36 @@ def start_run(argv: list[str]) -> Setup:  # shared
     return Setup(args, family, device, run, run_dir, checkpoint, reseed="seed" in given)
 
 
-def start_or_resume(setup: Setup, envs: VecEnv, learner: Learner, trajectories, stage1_buffer, stage2_buffer):  # shared
+def resume_or_start(setup: Setup, envs: VecEnv, learner: Learner, trajectories, stage1_buffer, stage2_buffer):  # shared
     """(replay buffer, rollout): fresh (Alg. 1, line 3: the stage-1 buffer, none where no stage-1 loop runs), or the
-    checkpoint's learner, RNG stream, buffer of the stage that continues and episodes in flight."""
+    checkpoint's learner as the stage it was in, RNG stream, buffer of the stage that continues, episodes in flight."""
     args, run, checkpoint = setup.args, setup.run, setup.checkpoint
     for name in Learner.MODULES if args.compile else ():
         getattr(learner, name).compile()
-    if checkpoint:
-        run.stage1_done = run.stage1_done or run.global_step >= args.stage1_steps  # a budget spent: the hand-over is next
-        rb = resume(args, checkpoint, learner, run, stage1_buffer, stage2_buffer, setup.reseed)
+    if not checkpoint:
+        return (None if run.stage1_done else stage1_buffer()), Rollout(envs, args.context_len, args.seed, 0)
+    run.stage1_done = run.stage1_done or run.global_step >= args.stage1_steps  # a budget spent: the hand-over is next
+    if run.stage == 2:
+        learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
+    restore_learner(learner, checkpoint, args.checkpoint)
+    if setup.reseed:  # a --seed given at the resume starts a new RNG stream: branched runs differ in every random number
+        torch.manual_seed(args.seed)
+    else:  # the saved stream continues: the resumed run replays the uninterrupted one
+        torch.set_rng_state(checkpoint["rng"]["torch"])
+        if torch.cuda.is_available() and args.device != "cpu" and "cuda" in checkpoint["rng"]:
+            torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
+    saved = checkpoint["buffer"]
+    if run.stage == 1 and run.stage1_done:  # straight to the hand-over: the stage-1 buffer at its saved size, for the carry
+        rb = load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None
     else:
-        rb = None if run.stage1_done else stage1_buffer()
+        rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
+        if saved["capacity"] != rb.capacity:
+            raise UsageError(f"{args.checkpoint} holds a replay buffer of {saved['capacity']} slots, this run's has "
+                             f"{rb.capacity}: a resume keeps the buffer size of its stage")  # fmt: skip
+        load_buffer(rb, saved)
     rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
-    if checkpoint:
-        continue_episodes(checkpoint, envs, rollout, trajectories, setup.reseed)
-        setup.checkpoint = None  # restored: its buffer copy is freed
+    continue_episodes(checkpoint, envs, rollout, trajectories, setup.reseed)
+    setup.checkpoint = None  # restored: its buffer copy is freed
     return rb, rollout
 
 
@@ -1145,9 +1160,8 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     if rollout.episode_ids.device.type == "cuda":
         rng["cuda"] = torch.cuda.get_rng_state()
     learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
-    buffer = buffer_state(rb) if rb is not None else None
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
-                 rng=rng, buffer=buffer, episodes=episodes)  # fmt: skip
+                 rng=rng, buffer=buffer_state(rb) if rb is not None else None, episodes=episodes)  # fmt: skip
     folder, tmp = os.path.dirname(path), f"{path}.tmp"
     os.makedirs(folder, exist_ok=True)
     try:  # atomic and durable: a crash or power loss never leaves a truncated or empty checkpoint under its name
@@ -1163,46 +1177,16 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
         with contextlib.suppress(OSError):
             os.remove(tmp)
         kept = max(glob.glob(os.path.join(folder, "*.pt")), key=os.path.getmtime, default=None)
-        raise CheckpointError(f"cannot write {path} ({first_line(e)}): it needs about "
-                              f"{nbytes(state) / 2**20:.1f} MiB, {shutil.disk_usage(folder).free / 2**20:.1f} MiB are free on "
-                              f"its disk; " + (f"{kept} is intact, resume with: {resume_command(kept)}" if kept
+        raise CheckpointError(f"cannot write {path} ({first_line(e)}): {shutil.disk_usage(folder).free / 2**20:.1f} MiB "
+                              "are free on its disk; " + (f"{kept} is intact, resume with: {resume_command(kept)}" if kept
                               else "no earlier checkpoint of this run exists"))  # fmt: skip
-    print(f"  checkpoint: {path} (with the replay buffer, {nbytes(buffer) / 2**20:.1f} MiB)")
+    print(f"  checkpoint: {path} ({os.path.getsize(path) / 2**20:.1f} MiB with the replay buffer)")
     return path
-
-
-def nbytes(x) -> int:  # shared
-    """Bytes of the tensors in a nested checkpoint entry."""
-    if isinstance(x, dict | list | tuple):
-        return sum(nbytes(v) for v in (x.values() if isinstance(x, dict) else x))
-    return x.nbytes if torch.is_tensor(x) else 0
 
 
 def resume_command(path: str) -> str:  # shared
     """The command that resumes from `path`, runnable where it is printed (the script by the path it was started with)."""
     return f"python {shlex.quote(os.path.relpath(__file__))} --checkpoint {shlex.quote(path)}"
-
-
-def resume(args: Args, checkpoint: dict, learner: Learner, run: RunState, stage1_buffer, stage2_buffer, reseed):  # shared
-    """Restore the learner as the stage it was in, the RNG stream and the buffer of the stage that continues (or None)."""
-    if run.stage == 2:
-        learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
-    restore_learner(learner, checkpoint, args.checkpoint)
-    if reseed:  # a --seed given at the resume starts a new RNG stream: branched runs differ in every random number
-        torch.manual_seed(args.seed)
-    else:  # the saved stream continues: the resumed run replays the uninterrupted one
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        if torch.cuda.is_available() and args.device != "cpu" and "cuda" in checkpoint["rng"]:
-            torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
-    saved = checkpoint["buffer"]
-    if run.stage == 1 and run.stage1_done:  # straight to the hand-over
-        # Only read by the carry: the stage-1 buffer at its saved size, whatever --buffer-size says now.
-        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None
-    rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
-    if saved["capacity"] != rb.capacity:
-        raise UsageError(f"{args.checkpoint} holds a replay buffer of {saved['capacity']} slots, this run's has "
-                         f"{rb.capacity}: a resume keeps the buffer size of its stage")  # fmt: skip
-    return load_buffer(rb, saved)
 
 
 def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared

@@ -48,7 +48,7 @@ def test_the_template_shares_the_mechanisms_every_script_needs():
     blocks = shared_blocks("td3_accel_mlp")
     for needed in ("UsageError", "resolve_args", "validate", "ContextWindow", "TrajectoryBuffer", "ReplayBuffer",
                    "LossMonitor", "play_episodes", "load_checkpoint", "why_stage1_ends", "RunState", "Rollout", "hand_over",
-                   "stopping_safely", "write_checkpoint", "resume", "run_evaluation", "Logger", "train", "main"):  # fmt: skip
+                   "stopping_safely", "write_checkpoint", "resume_or_start", "run_evaluation", "Logger", "train", "main"):  # fmt: skip
         assert needed in blocks, needed
 
 

@@ -180,8 +180,8 @@ MUTATIONS = [
     Mutation(
         "M8",
         "a resume ignores the saved replay buffer",
-        old="    return load_buffer(rb, saved)\n",
-        new="    return rb\n",
+        old="        load_buffer(rb, saved)\n",
+        new="",
         tests=(RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
     ),
     Mutation(
@@ -574,8 +574,8 @@ MUTATIONS = [
     Mutation(
         "M57",
         "stage 2 from a stage-1 checkpoint ignores the transitions its buffer holds for the carry",
-        old='        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
-        new="        return None\n",
+        old='        rb = load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
+        new="        rb = None\n",
         tests=(CARRY + "test_a_real_hand_over_carries_the_newest_stage1_transitions",),
     ),
     Mutation(
@@ -624,7 +624,7 @@ MUTATIONS = [
     Mutation(
         "M62",
         "a --seed given at resume is ignored: the saved RNG stream always continues",
-        old="    if reseed:  # a --seed given at the resume",
+        old="    if setup.reseed:  # a --seed given at the resume",
         new="    if False:  # a --seed given at the resume",
         tests=(RESUME + "test_a_seed_given_at_resume_starts_a_new_rng_stream_and_none_continues_the_saved_one",),
     ),
@@ -641,8 +641,8 @@ MUTATIONS = [
     Mutation(
         "M64",
         "a stage-2 checkpoint saves no buffer (a resume restarts it empty)",
-        old="    buffer = buffer_state(rb) if rb is not None else None\n",
-        new="    buffer = buffer_state(rb) if rb is not None and run.stage == 1 else None\n",
+        old="buffer=buffer_state(rb) if rb is not None else None,",
+        new="buffer=buffer_state(rb) if rb is not None and run.stage == 1 else None,",
         tests=(RESUME + "test_a_stage2_resume_keeps_the_carried_transitions",),
     ),
     Mutation(
@@ -703,8 +703,8 @@ MUTATIONS = [
     Mutation(
         "M73",
         "a run whose stage 1 never runs still allocates the stage-1 buffer",
-        old="        rb = None if run.stage1_done else stage1_buffer()\n",
-        new="        rb = stage1_buffer()\n",
+        old="        return (None if run.stage1_done else stage1_buffer()), Rollout(",
+        new="        return stage1_buffer(), Rollout(",
         tests=(CARRY + "test_a_run_allocates_only_the_buffers_of_the_stages_it_runs",),
     ),
     # Each TD3 update against a plain computation (tests/test_updates_td3.py).
@@ -1465,16 +1465,16 @@ MUTATIONS = [
     Mutation(
         "M162",
         "an RGB resume ignores the saved replay buffer",
-        old="    return load_buffer(rb, saved)\n",
-        new="    return rb\n",
+        old="        load_buffer(rb, saved)\n",
+        new="",
         tests=(RGB + "test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
         scripts=RGB_ONLY,
     ),
     Mutation(
         "M163",
         "the RGB from-scratch baseline allocates a stage-1 buffer",
-        old="        rb = None if run.stage1_done else stage1_buffer()\n",
-        new="        rb = stage1_buffer()\n",
+        old="        return (None if run.stage1_done else stage1_buffer()), Rollout(",
+        new="        return stage1_buffer(), Rollout(",
         tests=(RGB + "test_transformer_from_scratch_allocates_only_the_stage2_buffer",),
         scripts=RGB_ONLY,
     ),
@@ -1489,8 +1489,8 @@ MUTATIONS = [
     Mutation(
         "M165",
         "RGB stage 2 from a stage-1 checkpoint allocates an empty stage-1-size buffer instead of reading the carry",
-        old='        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
-        new='        return stage1_buffer(saved["capacity"]) if args.carry else None\n',
+        old='        rb = load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
+        new='        rb = stage1_buffer(saved["capacity"]) if args.carry else None\n',
         tests=(RGB + "test_stage2_from_a_mid_episode_stage1_checkpoint_pairs_no_frame_with_another_episode",),
         scripts=RGB_ONLY,
     ),
@@ -1656,7 +1656,7 @@ MUTATIONS = [
     Mutation(
         "M191",
         "a resumed run keeps the loaded checkpoint (a second copy of the buffer) for the whole run",
-        old="        setup.checkpoint = None  # restored: its buffer copy is freed\n",
+        old="    setup.checkpoint = None  # restored: its buffer copy is freed\n",
         new="",
         tests=(RESUME + "test_a_resume_frees_the_loaded_checkpoint_once_restored",),
     ),
