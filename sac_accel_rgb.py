@@ -44,8 +44,7 @@ SCRIPT_NAME = "sac_accel_rgb"
 class Args:
     """SAC Accelerator: a CNN accelerator trains a transformer by behaviour cloning (stage 1), then the transformer is
     fine-tuned with the accelerator's critics and temperature (stage 2). Examples: `--env-id PullCube-v1`. The values
-    are ManiSkill's on a CPU; where the default depends on the env family and the device, FAMILY_DEFAULTS (after the
-    divider) says what a GPU changes."""
+    are ManiSkill's on a CPU; FAMILY_DEFAULTS (after the divider) says what a GPU changes."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -86,8 +85,7 @@ class Args:
     stage2_batch_size: int = 256  # stage-2 minibatch
     stage2_actor_lr: float = 3e-5  # Adam learning rate of the pretrained transformer in stage 2 (scratch: learning_rate)
     stage2_carry_transitions: Optional[int] = None
-    """newest stage-1 slots copied into the stage-2 buffer at the hand-over, so the critics keep their data (it removed
-    the hand-over dip, docs/results.md); default: half of stage2_buffer_size; 0: empty, the paper's stage 2"""
+    """newest stage-1 slots carried into the stage-2 buffer at the hand-over (default: half its size; 0: the paper's none)"""
     stage2_learning_starts: int = 5_000  # stage-2 env steps the pretrained transformer acts before updates
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
@@ -117,37 +115,10 @@ class Args:
 
 # ---- Environments ----------------------------------------------------------------------------------------------------
 # The algorithm sees N envs as torch tensors on the training device, actions in [-1, 1] (VecEnv, after the divider,
-# rescales them): envs.reset(seed) -> o_0, an Obs [N]; envs.step(a) -> (next_obs, final_obs, reward, terminated,
-# done, finished): next_obs is the reset observation where an episode ended (done), final_obs the true o_{t+1}, and
-# finished the (env, stats) of each episode that ended. Truncation is not termination: only `terminated` stops a bootstrap.
-@dataclass
-class Obs:
-    """Camera frames and robot states of a batch (or of windows), indexed together: obs[idx], windows[:, -1]."""
-
-    rgb: torch.Tensor  # uint8 [..., H, W, 3], as ManiSkill renders it
-    state: torch.Tensor  # float32 [..., state_dim]
-
-    @property
-    def shape(self) -> torch.Size:  # the batch (and window) dimensions, as a tensor's leading ones
-        return self.state.shape[:-1]
-
-    def map(self, fn: Callable, *others: Obs) -> Obs:  # fn on the frames, then on the states (of this and the others)
-        return Obs(fn(self.rgb, *(o.rgb for o in others)), fn(self.state, *(o.state for o in others)))
-
-    def __getitem__(self, index) -> Obs:
-        return self.map(lambda x: x[index])
-
-    def __setitem__(self, index, other: Obs) -> None:
-        self.rgb[index], self.state[index] = other.rgb, other.state
-
-    def where(self, done: torch.Tensor, other: Obs) -> Obs:  # this Obs where done [N], else other
-        return self.map(lambda x, y: torch.where(done.reshape(-1, *[1] * (x.dim() - 1)), x, y), other)
-
-    def repeat_step(self, context_len: int) -> Obs:  # [N, ...] -> [N, C, ...]: C copies (a window padded with o_0)
-        return self.map(lambda x: x[:, None].expand(-1, context_len, *x.shape[1:]).clone())
-
-    def append_step(self, newest: Obs) -> Obs:  # [N, C, ...], [N, ...] -> the window one step on
-        return self.map(lambda w, x: torch.cat([w[:, 1:], x[:, None]], 1), newest)
+# rescales them), each observation an Obs (after the divider): uint8 camera frames [..., H, W, 3] and robot states
+# [..., state_dim], indexed and windowed as one tensor. envs.reset(seed) -> o_0 [N]; envs.step(a) -> (next_obs, final_obs,
+# reward, terminated, done, finished): next_obs is the reset observation where an episode ended (done), final_obs the
+# true o_{t+1}, and finished the (env, stats) of each episode that ended. Only `terminated` stops a bootstrap.
 
 
 # ---- Networks --------------------------------------------------------------------------------------------------------
@@ -245,13 +216,6 @@ class Temperature(nn.Module):  # shared
 
     def forward(self) -> torch.Tensor:
         return self.log_alpha.exp()
-
-
-@torch.no_grad()
-def soft_update(learner: Learner, names: tuple[str, ...], tau: float) -> None:  # shared
-    """theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets, in one fused foreach kernel."""
-    online = [p for name in names for p in getattr(learner, name).parameters()]
-    torch._foreach_lerp_([p for name in names for p in getattr(learner, f"{name}_target").parameters()], online, tau)
 
 
 class Learner:
@@ -415,15 +379,8 @@ class ReplayBuffer:
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
-def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:  # shared
-    """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
-    learner.monitor.watch(name, loss)
-    optimizer.zero_grad()
-    loss.backward()
-    optimizer.step()
-    return loss.detach()
-
-
+# gradient_step: zero_grad, backward, step, the loss watched for NaN and inf. soft_update(learner, names, tau):
+# theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets. Both follow the divider.
 def sac_actor_loss(learner: Learner, output: tuple[torch.Tensor, torch.Tensor], encoded: torch.Tensor):
     """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)] (a reparameterised, alpha fixed) from the actor's
     output, and log pi; encoded: o_t as the critics read it."""
@@ -434,10 +391,9 @@ def sac_actor_loss(learner: Learner, output: tuple[torch.Tensor, torch.Tensor], 
 
 # own version: images: the critics and pi_phi read o_t through the critic CNN, pi_theta its windows through its own
 def sac_update(learner: Learner, actor: str, batch: Batch, args: Args, frames: Optional[torch.Tensor] = None) -> dict:
-    """One SAC update, for the actor named `actor` with its Adam: "actor" (pi_phi, stage 1) or "transformer" (pi_theta,
-    stage 2, with `frames`: w_t's frames embedded once by its own CNN, which has no dropout). The critics, the actor,
-    the temperature and the critic targets, each once. The critic CNN is trained by the critic loss alone: pi_phi reads
-    its encoding detached."""
+    """One SAC update for the actor named `actor` with its Adam: "actor" (pi_phi, stage 1) or "transformer" (pi_theta,
+    stage 2, `frames`: w_t's frames embedded once by its own CNN, without dropout): the critics, the actor, the
+    temperature and the critic targets, each once. The critic CNN learns by the critic loss alone (pi_phi: detached)."""
     policy, optimizer = getattr(learner, actor), getattr(learner, f"{actor}_optimizer")
     # Alg. 1, lines 10-13 / Alg. 2, lines 5-8, for SAC: the clipped double-Q soft target, a' sampled from the policy.
     with torch.no_grad():
@@ -484,9 +440,8 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     def output(w: Obs):  # pi_theta(w), each distinct frame of the minibatch through the CNN once
         return transformer(w, embed_distinct_frames(transformer, w.rgb))
 
-    with torch.no_grad():  # held-out figure: T is fresh, the transformer has not seen it yet
+    with torch.no_grad():  # held-out figure (T is fresh), in minibatches: a full T's frames at once take gigabytes
         transformer.eval()
-        # In minibatches: C frames per window through the CNN at once would take gigabytes for a full T.
         n, B = trajectories.size, args.bc_batch_size
         chunks = [(windows[i : i + B], labels[i : i + B]) for i in range(0, n, B)]
         fresh_loss = sum(bc_loss_of(output(w), y) * len(y) for w, y in chunks) / n
@@ -505,28 +460,9 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
-@torch.no_grad()
-def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
-    """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
-    window = ContextWindow(envs.reset(seed=seed), context_len)
-    quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
-    counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
-    frames = [render_first(envs)] if video else None
-    while len(episodes) < num_episodes:
-        next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
-        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
-            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
-        for i, stats in finished:
-            if counts[i] < quotas[i]:
-                counts[i] += 1
-                episodes.append(stats)
-        window.advance(next_obs, done)
-    return episodes
-
-
 def run_evaluation(args: Args, learner: Learner, eval_envs, run: RunState, log, stage1: bool, again=None):  # shared
-    """Evaluate the learner's policies on the same seeded episodes, new ones at each evaluation (`again`: the episodes
-    of the earlier evaluation of that index); log them."""
+    """Evaluate the learner's policies by deterministic episodes (play_episodes, after the divider), seeded alike for
+    both, new ones at each evaluation (`again`: the episodes of the earlier evaluation of that index); log them."""
     began, results, index = time.time(), {}, run.eval_count if again is None else again
     seed = args.seed + 1_000_000 + index * args.num_eval_envs
     record = args.capture_video and index % args.video_frequency == 0
@@ -725,7 +661,7 @@ def train(argv: list[str]) -> None:  # shared
 
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, env adapters, checkpoints and resume, speed-ups (the
-# last-token encoder, fused Adam), signals, videos, --evaluate.
+# last-token encoder, fused Adam), signals, the evaluation episodes and videos, --evaluate.
 
 
 @dataclass
@@ -776,6 +712,22 @@ class LossMonitor:  # shared
         sums = self.sums.cpu().numpy() if host_sums is None else host_sums
         if not np.isfinite(sums).all():
             raise NonFiniteLoss(", ".join(n for n, v in zip(self.names, sums) if not np.isfinite(v)))
+
+
+@torch.no_grad()
+def soft_update(learner: Learner, names: tuple[str, ...], tau: float) -> None:  # shared
+    """theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets, in one fused foreach kernel."""
+    online = [p for name in names for p in getattr(learner, name).parameters()]
+    torch._foreach_lerp_([p for name in names for p in getattr(learner, f"{name}_target").parameters()], online, tau)
+
+
+def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:  # shared
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
+    learner.monitor.watch(name, loss)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
@@ -1070,6 +1022,36 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
     return VecEnv(envs, family, device)
 
 
+@dataclass
+class Obs:
+    """Camera frames and robot states of a batch (or of windows), indexed together: obs[idx], windows[:, -1]."""
+
+    rgb: torch.Tensor  # uint8 [..., H, W, 3], as ManiSkill renders it
+    state: torch.Tensor  # float32 [..., state_dim]
+
+    @property
+    def shape(self) -> torch.Size:  # the batch (and window) dimensions, as a tensor's leading ones
+        return self.state.shape[:-1]
+
+    def map(self, fn: Callable, *others: Obs) -> Obs:  # fn on the frames, then on the states (of this and the others)
+        return Obs(fn(self.rgb, *(o.rgb for o in others)), fn(self.state, *(o.state for o in others)))
+
+    def __getitem__(self, index) -> Obs:
+        return self.map(lambda x: x[index])
+
+    def __setitem__(self, index, other: Obs) -> None:
+        self.rgb[index], self.state[index] = other.rgb, other.state
+
+    def where(self, done: torch.Tensor, other: Obs) -> Obs:  # this Obs where done [N], else other
+        return self.map(lambda x, y: torch.where(done.reshape(-1, *[1] * (x.dim() - 1)), x, y), other)
+
+    def repeat_step(self, context_len: int) -> Obs:  # [N, ...] -> [N, C, ...]: C copies (a window padded with o_0)
+        return self.map(lambda x: x[:, None].expand(-1, context_len, *x.shape[1:]).clone())
+
+    def append_step(self, newest: Obs) -> Obs:  # [N, C, ...], [N, ...] -> the window one step on
+        return self.map(lambda w, x: torch.cat([w[:, 1:], x[:, None]], 1), newest)
+
+
 # own version: observations as Obs (frames never visit the host), ManiSkill only
 class VecEnv:
     """A ManiSkill vector env with one camera as the algorithm sees it (the Environments section above says how)."""
@@ -1113,6 +1095,25 @@ def maniskill_step(envs: VecEnv, env_actions: torch.Tensor):
         finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
     # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
     return obs, final_obs, envs.tensor(reward), envs.tensor(terminated), done, finished
+
+
+@torch.no_grad()
+def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
+    """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
+    window = ContextWindow(envs.reset(seed=seed), context_len)
+    quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
+    counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
+    frames = [render_first(envs)] if video else None
+    while len(episodes) < num_episodes:
+        next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
+        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
+            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
+        for i, stats in finished:
+            if counts[i] < quotas[i]:
+                counts[i] += 1
+                episodes.append(stats)
+        window.advance(next_obs, done)
+    return episodes
 
 
 def render_first(envs: VecEnv) -> np.ndarray:  # shared

@@ -193,13 +193,6 @@ class Temperature(nn.Module):  # shared
         return self.log_alpha.exp()
 
 
-@torch.no_grad()
-def soft_update(learner: Learner, names: tuple[str, ...], tau: float) -> None:  # shared
-    """theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets, in one fused foreach kernel."""
-    online = [p for name in names for p in getattr(learner, name).parameters()]
-    torch._foreach_lerp_([p for name in names for p in getattr(learner, f"{name}_target").parameters()], online, tau)
-
-
 class Learner:
     """Every network and optimizer of both stages."""
 
@@ -348,15 +341,8 @@ class ReplayBuffer:  # shared
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
-def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:  # shared
-    """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
-    learner.monitor.watch(name, loss)
-    optimizer.zero_grad()
-    loss.backward()
-    optimizer.step()
-    return loss.detach()
-
-
+# gradient_step: zero_grad, backward, step, the loss watched for NaN and inf. soft_update(learner, names, tau):
+# theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets. Both follow the divider.
 def sac_actor_loss(learner: Learner, actor: nn.Module, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """SAC's policy loss E[alpha log pi(a|w) - min_i Q_i(o_t, a)] (a reparameterised, alpha fixed), and log pi."""
     actions, log_pi = sample_action(*actor(windows))
@@ -424,28 +410,9 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
-@torch.no_grad()
-def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
-    """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
-    window = ContextWindow(envs.reset(seed=seed), context_len)
-    quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
-    counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
-    frames = [render_first(envs)] if video else None
-    while len(episodes) < num_episodes:
-        next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
-        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
-            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
-        for i, stats in finished:
-            if counts[i] < quotas[i]:
-                counts[i] += 1
-                episodes.append(stats)
-        window.advance(next_obs, done)
-    return episodes
-
-
 def run_evaluation(args: Args, learner: Learner, eval_envs, run: RunState, log, stage1: bool, again=None):  # shared
-    """Evaluate the learner's policies on the same seeded episodes, new ones at each evaluation (`again`: the episodes
-    of the earlier evaluation of that index); log them."""
+    """Evaluate the learner's policies by deterministic episodes (play_episodes, after the divider), seeded alike for
+    both, new ones at each evaluation (`again`: the episodes of the earlier evaluation of that index); log them."""
     began, results, index = time.time(), {}, run.eval_count if again is None else again
     seed = args.seed + 1_000_000 + index * args.num_eval_envs
     record = args.capture_video and index % args.video_frequency == 0
@@ -645,7 +612,7 @@ def train(argv: list[str]) -> None:  # shared
 
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, env adapters, checkpoints and resume, speed-ups (the
-# last-token encoder, fused Adam), signals, videos, --evaluate.
+# last-token encoder, fused Adam), signals, the evaluation episodes and videos, --evaluate.
 
 
 @dataclass
@@ -696,6 +663,22 @@ class LossMonitor:  # shared
         sums = self.sums.cpu().numpy() if host_sums is None else host_sums
         if not np.isfinite(sums).all():
             raise NonFiniteLoss(", ".join(n for n, v in zip(self.names, sums) if not np.isfinite(v)))
+
+
+@torch.no_grad()
+def soft_update(learner: Learner, names: tuple[str, ...], tau: float) -> None:  # shared
+    """theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets, in one fused foreach kernel."""
+    online = [p for name in names for p in getattr(learner, name).parameters()]
+    torch._foreach_lerp_([p for name in names for p in getattr(learner, f"{name}_target").parameters()], online, tau)
+
+
+def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer) -> torch.Tensor:  # shared
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor); returns it detached."""
+    learner.monitor.watch(name, loss)
+    optimizer.zero_grad()
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
@@ -1063,6 +1046,25 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: C
         return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
         raise UsageError(f"cannot make env '{env_id}': {e}")
+
+
+@torch.no_grad()
+def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
+    """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
+    window = ContextWindow(envs.reset(seed=seed), context_len)
+    quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
+    counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
+    frames = [render_first(envs)] if video else None
+    while len(episodes) < num_episodes:
+        next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
+        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
+            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
+        for i, stats in finished:
+            if counts[i] < quotas[i]:
+                counts[i] += 1
+                episodes.append(stats)
+        window.advance(next_obs, done)
+    return episodes
 
 
 def render_first(envs: VecEnv) -> np.ndarray:  # shared

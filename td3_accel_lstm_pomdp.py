@@ -13,8 +13,8 @@ tasks): it is td3_accel_mlp.py with an LSTM accelerator and an observation mask 
 
 Read it top to bottom: Args, environments, networks, windows and buffers, the update (one per algorithm, both
 stages), evaluation, stage 1, the switch and the hand-over, stage 2, `train`. The env adapters, the command line,
-checkpoints, resume, speed-ups, signals, videos and --evaluate follow the divider `# === Beyond the algorithm ===`.
-Blocks marked `# shared` are the same code in every script (a test checks it).
+checkpoints, resume, speed-ups, signals, the evaluation episodes, videos and --evaluate follow the divider
+`# === Beyond the algorithm ===`. Blocks marked `# shared` are the same code in every script (a test checks it).
 """
 
 from __future__ import annotations
@@ -190,13 +190,6 @@ class TransformerActor(nn.Module):  # shared
         return torch.tanh(self.head(self.norm(encode_last_token(self.encoder, x, self.causal_mask))))
 
 
-@torch.no_grad()
-def soft_update(learner: Learner, names: tuple[str, ...], tau: float) -> None:  # shared
-    """theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets, in one fused foreach kernel."""
-    online = [p for name in names for p in getattr(learner, name).parameters()]
-    torch._foreach_lerp_([p for name in names for p in getattr(learner, f"{name}_target").parameters()], online, tau)
-
-
 class Learner:
     """Every network and optimizer of both stages."""
 
@@ -347,18 +340,8 @@ class ReplayBuffer:  # shared
 
 
 # ---- Updates ---------------------------------------------------------------------------------------------------------
-# own version: the TD3 steps clip the gradient norm (--max-grad-norm)
-def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer, max_norm=math.inf):
-    """One optimizer step on the loss, watched for NaN and inf (LossMonitor), its gradient norm clipped; returns it detached."""
-    learner.monitor.watch(name, loss)
-    optimizer.zero_grad()
-    loss.backward()
-    if max_norm < math.inf:
-        nn.utils.clip_grad_norm_(optimizer.param_groups[0]["params"], max_norm, foreach=True)
-    optimizer.step()
-    return loss.detach()
-
-
+# gradient_step: zero_grad, backward, norm clip, step, the loss watched for NaN and inf. soft_update(learner, names, tau):
+# theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets. Both follow the divider.
 # own version: the critics encode w_t by LSTM (Q1's encoding for the actor step without a graph); steps clip the gradient
 def td3_update(learner: Learner, actor: str, batch: Batch, update_count: int, args: Args) -> dict:
     """One TD3 update, for the actor named `actor` with its target and Adam: "actor" (pi_phi, stage 1) or "transformer"
@@ -420,28 +403,9 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
 
 
 # ---- Evaluation and logging ------------------------------------------------------------------------------------------
-@torch.no_grad()
-def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
-    """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
-    window = ContextWindow(envs.reset(seed=seed), context_len)
-    quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
-    counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
-    frames = [render_first(envs)] if video else None
-    while len(episodes) < num_episodes:
-        next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
-        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
-            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
-        for i, stats in finished:
-            if counts[i] < quotas[i]:
-                counts[i] += 1
-                episodes.append(stats)
-        window.advance(next_obs, done)
-    return episodes
-
-
 def run_evaluation(args: Args, learner: Learner, eval_envs, run: RunState, log, stage1: bool, again=None):  # shared
-    """Evaluate the learner's policies on the same seeded episodes, new ones at each evaluation (`again`: the episodes
-    of the earlier evaluation of that index); log them."""
+    """Evaluate the learner's policies by deterministic episodes (play_episodes, after the divider), seeded alike for
+    both, new ones at each evaluation (`again`: the episodes of the earlier evaluation of that index); log them."""
     began, results, index = time.time(), {}, run.eval_count if again is None else again
     seed = args.seed + 1_000_000 + index * args.num_eval_envs
     record = args.capture_video and index % args.video_frequency == 0
@@ -647,7 +611,7 @@ def train(argv: list[str]) -> None:  # shared
 
 # === Beyond the algorithm ===
 # The machinery: non-finite checks, logging, the command line, env adapters, checkpoints and resume, speed-ups (the
-# last-token encoder, fused Adam), signals, videos, --evaluate.
+# last-token encoder, fused Adam), signals, the evaluation episodes and videos, --evaluate.
 
 
 @dataclass
@@ -698,6 +662,25 @@ class LossMonitor:  # shared
         sums = self.sums.cpu().numpy() if host_sums is None else host_sums
         if not np.isfinite(sums).all():
             raise NonFiniteLoss(", ".join(n for n, v in zip(self.names, sums) if not np.isfinite(v)))
+
+
+@torch.no_grad()
+def soft_update(learner: Learner, names: tuple[str, ...], tau: float) -> None:  # shared
+    """theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets, in one fused foreach kernel."""
+    online = [p for name in names for p in getattr(learner, name).parameters()]
+    torch._foreach_lerp_([p for name in names for p in getattr(learner, f"{name}_target").parameters()], online, tau)
+
+
+# own version: the TD3 steps clip the gradient norm (--max-grad-norm)
+def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: torch.optim.Optimizer, max_norm=math.inf):
+    """One optimizer step on the loss, watched for NaN and inf (LossMonitor), its gradient norm clipped; returns the loss."""
+    learner.monitor.watch(name, loss)
+    optimizer.zero_grad()
+    loss.backward()
+    if max_norm < math.inf:
+        nn.utils.clip_grad_norm_(optimizer.param_groups[0]["params"], max_norm, foreach=True)
+    optimizer.step()
+    return loss.detach()
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
@@ -1070,6 +1053,25 @@ def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: C
         return gym.vector.SyncVectorEnv([thunk] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     except (gym.error.Error, ImportError, AttributeError) as e:  # unknown id, missing module, bad entry point
         raise UsageError(f"cannot make env '{env_id}': {e}")
+
+
+@torch.no_grad()
+def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len: int, seed: int, video=None):  # shared
+    """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
+    window = ContextWindow(envs.reset(seed=seed), context_len)
+    quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
+    counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
+    frames = [render_first(envs)] if video else None
+    while len(episodes) < num_episodes:
+        next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
+        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
+            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
+        for i, stats in finished:
+            if counts[i] < quotas[i]:
+                counts[i] += 1
+                episodes.append(stats)
+        window.advance(next_obs, done)
+    return episodes
 
 
 def render_first(envs: VecEnv) -> np.ndarray:  # shared

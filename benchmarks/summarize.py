@@ -20,7 +20,8 @@ env, the per-seed differences of the final eval (configuration minus BASE) over 
 its bootstrap interval: for arms started from the same seed's stage-1 checkpoint. `--unpaired BASE`: the difference
 of the final means with a two-sample bootstrap interval (each configuration's seeds resampled on their own): for
 independent arms. Verdict: "ends above" or "ends below" only where the interval excludes zero, else "level
-(difference within noise)".
+(difference within noise)". `--ratio BASE`: every configuration's final evals divided by BASE's mean final, seed by
+seed, and their mean (a stage-2 rule against the paper's stage 2, comparable across settings of different scales).
 
 Intervals: percentile bootstrap, 10,000 resamples with replacement of the seeds' values (a numpy Generator with a
 fixed seed, so the output is reproducible), the 2.5th and 97.5th percentiles of the resampled means. With 3 seeds
@@ -159,6 +160,21 @@ def compare(finals: dict, base: str | None, paired: bool, fmt: str) -> None:
         print(f"  {config}: {text}, {interval(lo_hi, '+' + fmt)}: {verdict(*lo_hi) if lo_hi else 'no verdict (1 seed)'}")
 
 
+def ratios(finals: dict, base: str | None) -> None:
+    """Each configuration's per-seed finals as shares of `base`'s mean final, and their mean."""
+    if base is None:
+        return
+    reference = float(np.mean(list(finals[base].values())))
+    print(f"as a share of {base.split('__')[-1]}'s mean final ({reference:.4g}), seed by seed:")
+    for config, per_seed in finals.items():
+        shares = np.array(list(per_seed.values())) / reference
+        print(
+            f"  {config}: "
+            + ", ".join(f"seed {seed}: {v:.3f}" for seed, v in zip(per_seed, shares))
+            + f"; mean {shares.mean():.3f}"
+        )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+")
@@ -170,6 +186,7 @@ def main() -> int:
     parser.add_argument("--last", type=int, default=1, help="final: the mean of each seed's last LAST evals (default 1)")
     parser.add_argument("--paired", metavar="BASE", help="per-seed differences of every other configuration against BASE")
     parser.add_argument("--unpaired", metavar="BASE", help="difference of the final means against BASE (independent arms)")
+    parser.add_argument("--ratio", metavar="BASE", help="every configuration's finals as shares of BASE's mean final")
     parser.add_argument("--source", help="configuration holding the accelerator evals of runs started from its stage1.pt "
                         "(default: the --paired BASE)")  # fmt: skip
     options = parser.parse_args()
@@ -204,6 +221,7 @@ def main() -> int:
                       f"{len(rule)} seeds, {every}")  # fmt: skip
         compare(finals, find_config(configs, options.paired), True, fmt)
         compare(finals, find_config(configs, options.unpaired), False, fmt)
+        ratios(finals, find_config(configs, options.ratio))
         reference = find_config(configs, options.reference)
         if reference is not None or options.threshold is not None:
             if options.threshold is not None:

@@ -423,6 +423,13 @@ def test_summarize_paired_differences_use_the_seeds_both_have(paired, monkeypatc
     assert "  Hopper-v4__accel: seed 1: -10, seed 2: -20, seed 3: -30; mean -20, 95% CI [-30, -10]: ends below\n" in (
         capsys.readouterr().out
     )
+    # --ratio: finals over accel's mean final (1400): 1010 / 1400, 1420 / 1400, 1830 / 1400, 1400 / 1400
+    monkeypatch.setattr("sys.argv", ["summarize.py", str(paired), "--ratio", "accel"])
+    assert summarize.main() == 0
+    out = capsys.readouterr().out
+    assert "as a share of accel's mean final (1400), seed by seed:\n" in out
+    assert "  Hopper-v4__arm: seed 1: 0.721, seed 2: 1.014, seed 3: 1.307, seed 4: 1.000; mean 1.011\n" in out
+    assert "  Hopper-v4__accel: seed 1: 0.714, seed 2: 1.000, seed 3: 1.286; mean 1.000\n" in out
     # Unpaired, the seeds' spread (1000 to 1800) swamps the same +20: within noise.
     monkeypatch.setattr("sys.argv", ["summarize.py", str(paired), "--unpaired", "accel"])
     assert summarize.main() == 0
