@@ -32,8 +32,11 @@ after the fast tier passed, and M171 (its text moved): caught 64/64 runs. On 202
 matching (--list); M61, M143, M168 (their code or tests changed) and the new M198-M199 ran, one core, --no-baseline:
 caught 12/12 runs (M198-M199 on the three state-vector scripts; the RGB script's e2e runs skip). Later that day
 `resume_or_start` (start_or_resume and resume in one) rewrote M8, M57, M62, M64, M73, M162, M163, M165 and M191:
-caught 21/21 runs (--no-baseline, one core beside two training runs, 339 s). The whole set has not been re-run
-since 2026-12-23. Each
+caught 21/21 runs (--no-baseline, one core beside two training runs, 339 s). Then every mutation of two scripts,
+with the baseline, one job beside one or two training runs: td3_accel_mlp caught 96/97 in 813 s, and the survivor,
+M66, showed that its test had skipped on every script since `VecEnv._step_maniskill` became `maniskill_step` (the
+test fixed, M66 caught on both scripts it applies to); sac_accel_state caught 98/98 in 1227 s. The LSTM and RGB
+scripts' whole sets have not been re-run since 2026-12-23. Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
