@@ -44,7 +44,7 @@ SCRIPT_NAME = "sac_accel_rgb"
 class Args:
     """SAC Accelerator: a CNN accelerator trains a transformer by behaviour cloning (stage 1), then the transformer is
     fine-tuned with the accelerator's critics and temperature (stage 2). Examples: `--env-id PullCube-v1`. The values
-    are ManiSkill's on a CPU; FAMILY_DEFAULTS (after the divider) says what a GPU changes."""
+    are ManiSkill's on a CPU; where the default depends on the env family and the device, FAMILY_DEFAULTS says."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
