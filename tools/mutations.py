@@ -35,8 +35,8 @@ caught 12/12 runs (M198-M199 on the three state-vector scripts; the RGB script's
 caught 21/21 runs (--no-baseline, one core beside two training runs, 339 s). Then every mutation of two scripts,
 with the baseline, one job beside one or two training runs: td3_accel_mlp caught 96/97 in 813 s, and the survivor,
 M66, showed that its test had skipped on every script since `VecEnv._step_maniskill` became `maniskill_step` (the
-test fixed, M66 caught on both scripts it applies to); sac_accel_state caught 98/98 in 1227 s. The LSTM and RGB
-scripts' whole sets have not been re-run since 2026-12-23. Each
+test fixed, M66 caught on both scripts it applies to); sac_accel_state caught 98/98 in 1227 s, td3_accel_lstm_pomdp
+103/103 in 898 s, sac_accel_rgb 58/58 in 737 s: the whole set, 356 runs, all caught. Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
