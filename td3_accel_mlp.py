@@ -876,31 +876,38 @@ def resume_or_start(setup: Setup, envs: VecEnv, learner: Learner, trajectories, 
     args, run, checkpoint = setup.args, setup.run, setup.checkpoint
     for name in Learner.MODULES if args.compile else ():
         getattr(learner, name).compile()
-    if not checkpoint:
-        return (None if run.stage1_done else stage1_buffer()), Rollout(envs, args.context_len, args.seed, 0)
-    run.stage1_done = run.stage1_done or run.global_step >= args.stage1_steps  # a budget spent: the hand-over is next
-    if run.stage == 2:
-        learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
-    restore_learner(learner, checkpoint, args.checkpoint)
-    if setup.reseed:  # a --seed given at the resume starts a new RNG stream: branched runs differ in every random number
-        torch.manual_seed(args.seed)
-    else:  # the saved stream continues: the resumed run replays the uninterrupted one
-        torch.set_rng_state(checkpoint["rng"]["torch"])
-        if torch.cuda.is_available() and args.device != "cpu" and "cuda" in checkpoint["rng"]:
-            torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
-    saved = checkpoint["buffer"]
-    if run.stage == 1 and run.stage1_done:  # straight to the hand-over: the stage-1 buffer at its saved size, for the carry
-        rb = load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None
+    if checkpoint:
+        run.stage1_done = run.stage1_done or run.global_step >= args.stage1_steps  # a budget spent: the hand-over is next
+        if run.stage == 2:
+            learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
+        restore_learner(learner, checkpoint, args.checkpoint)
+        if setup.reseed:  # a --seed given at the resume starts a new RNG stream: branched runs differ in every random number
+            torch.manual_seed(args.seed)
+        else:  # the saved stream continues: the resumed run replays the uninterrupted one
+            torch.set_rng_state(checkpoint["rng"]["torch"])
+            if torch.cuda.is_available() and args.device != "cpu" and "cuda" in checkpoint["rng"]:
+                torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
+        rb = restored_buffer(args, checkpoint, run, stage1_buffer, stage2_buffer)
     else:
-        rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
-        if saved["capacity"] != rb.capacity:
-            raise UsageError(f"{args.checkpoint} holds a replay buffer of {saved['capacity']} slots, this run's has "
-                             f"{rb.capacity}: a resume keeps the buffer size of its stage")  # fmt: skip
-        load_buffer(rb, saved)
+        rb = None if run.stage1_done else stage1_buffer()
     rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
-    continue_episodes(checkpoint, envs, rollout, trajectories, setup.reseed)
-    setup.checkpoint = None  # restored: its buffer copy is freed
+    if checkpoint:
+        continue_episodes(checkpoint, envs, rollout, trajectories, setup.reseed)
+        setup.checkpoint = None  # restored: its buffer copy is freed
     return rb, rollout
+
+
+def restored_buffer(args: Args, checkpoint: dict, run: RunState, stage1_buffer, stage2_buffer):  # shared
+    """The saved buffer of the stage that continues; straight to the hand-over, the stage-1 buffer at its saved size
+    for the carry (None without one)."""
+    saved = checkpoint["buffer"]
+    if run.stage == 1 and run.stage1_done:
+        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None
+    rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
+    if saved["capacity"] != rb.capacity:
+        raise UsageError(f"{args.checkpoint} holds a replay buffer of {saved['capacity']} slots, this run's has "
+                         f"{rb.capacity}: a resume keeps the buffer size of its stage")  # fmt: skip
+    return load_buffer(rb, saved)
 
 
 def plan_line(args: Args) -> str:  # shared

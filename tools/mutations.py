@@ -36,7 +36,9 @@ caught 21/21 runs (--no-baseline, one core beside two training runs, 339 s). The
 with the baseline, one job beside one or two training runs: td3_accel_mlp caught 96/97 in 813 s, and the survivor,
 M66, showed that its test had skipped on every script since `VecEnv._step_maniskill` became `maniskill_step` (the
 test fixed, M66 caught on both scripts it applies to); sac_accel_state caught 98/98 in 1227 s, td3_accel_lstm_pomdp
-103/103 in 898 s, sac_accel_rgb 58/58 in 737 s: the whole set, 356 runs, all caught. Each
+103/103 in 898 s, sac_accel_rgb 58/58 in 737 s: the whole set, 356 runs, all caught. Splitting the buffer choice out
+of `resume_or_start` (`restored_buffer`) gave M8, M57, M62, M73, M163, M165 and M191 their earlier texts back: with
+M64 and M162, caught 21/21. Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
@@ -185,8 +187,8 @@ MUTATIONS = [
     Mutation(
         "M8",
         "a resume ignores the saved replay buffer",
-        old="        load_buffer(rb, saved)\n",
-        new="",
+        old="    return load_buffer(rb, saved)\n",
+        new="    return rb\n",
         tests=(RESUME + "test_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
     ),
     Mutation(
@@ -579,8 +581,8 @@ MUTATIONS = [
     Mutation(
         "M57",
         "stage 2 from a stage-1 checkpoint ignores the transitions its buffer holds for the carry",
-        old='        rb = load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
-        new="        rb = None\n",
+        old='        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
+        new="        return None\n",
         tests=(CARRY + "test_a_real_hand_over_carries_the_newest_stage1_transitions",),
     ),
     Mutation(
@@ -629,8 +631,8 @@ MUTATIONS = [
     Mutation(
         "M62",
         "a --seed given at resume is ignored: the saved RNG stream always continues",
-        old="    if setup.reseed:  # a --seed given at the resume",
-        new="    if False:  # a --seed given at the resume",
+        old="        if setup.reseed:  # a --seed given at the resume",
+        new="        if False:  # a --seed given at the resume",
         tests=(RESUME + "test_a_seed_given_at_resume_starts_a_new_rng_stream_and_none_continues_the_saved_one",),
     ),
     Mutation(
@@ -708,8 +710,8 @@ MUTATIONS = [
     Mutation(
         "M73",
         "a run whose stage 1 never runs still allocates the stage-1 buffer",
-        old="        return (None if run.stage1_done else stage1_buffer()), Rollout(",
-        new="        return stage1_buffer(), Rollout(",
+        old="        rb = None if run.stage1_done else stage1_buffer()\n",
+        new="        rb = stage1_buffer()\n",
         tests=(CARRY + "test_a_run_allocates_only_the_buffers_of_the_stages_it_runs",),
     ),
     # Each TD3 update against a plain computation (tests/test_updates_td3.py).
@@ -1470,16 +1472,16 @@ MUTATIONS = [
     Mutation(
         "M162",
         "an RGB resume ignores the saved replay buffer",
-        old="        load_buffer(rb, saved)\n",
-        new="",
+        old="    return load_buffer(rb, saved)\n",
+        new="    return rb\n",
         tests=(RGB + "test_sigterm_saves_and_the_printed_resume_restores_networks_optimizers_rng_buffer_and_run_length",),
         scripts=RGB_ONLY,
     ),
     Mutation(
         "M163",
         "the RGB from-scratch baseline allocates a stage-1 buffer",
-        old="        return (None if run.stage1_done else stage1_buffer()), Rollout(",
-        new="        return stage1_buffer(), Rollout(",
+        old="        rb = None if run.stage1_done else stage1_buffer()\n",
+        new="        rb = stage1_buffer()\n",
         tests=(RGB + "test_transformer_from_scratch_allocates_only_the_stage2_buffer",),
         scripts=RGB_ONLY,
     ),
@@ -1494,8 +1496,8 @@ MUTATIONS = [
     Mutation(
         "M165",
         "RGB stage 2 from a stage-1 checkpoint allocates an empty stage-1-size buffer instead of reading the carry",
-        old='        rb = load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
-        new='        rb = stage1_buffer(saved["capacity"]) if args.carry else None\n',
+        old='        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
+        new='        return stage1_buffer(saved["capacity"]) if args.carry else None\n',
         tests=(RGB + "test_stage2_from_a_mid_episode_stage1_checkpoint_pairs_no_frame_with_another_episode",),
         scripts=RGB_ONLY,
     ),
@@ -1661,7 +1663,7 @@ MUTATIONS = [
     Mutation(
         "M191",
         "a resumed run keeps the loaded checkpoint (a second copy of the buffer) for the whole run",
-        old="    setup.checkpoint = None  # restored: its buffer copy is freed\n",
+        old="        setup.checkpoint = None  # restored: its buffer copy is freed\n",
         new="",
         tests=(RESUME + "test_a_resume_frees_the_loaded_checkpoint_once_restored",),
     ),
