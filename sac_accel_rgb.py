@@ -15,6 +15,7 @@ Read it top to bottom as td3_accel_mlp.py; machinery follows the divider `# === 
 from __future__ import annotations
 
 import contextlib
+import functools
 import glob
 import io
 import itertools
@@ -36,6 +37,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from torch.utils.tensorboard import SummaryWriter
 
 SCRIPT_NAME = "sac_accel_rgb"
 
@@ -731,8 +733,7 @@ def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: to
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
-    """Step the training envs: one transfer carries the actions and the loss sums, so a non-finite loss stops the run
-    at the next env step (after at most that step's updates) without a sync of its own."""
+    """Step the training envs; the same transfer carries the loss sums: a non-finite loss stops the run at the next step."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
     monitor.check(host[actions.numel() :])
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
@@ -744,11 +745,8 @@ class Logger:  # shared
     EVAL_TAGS = {"return": "_return", "success_once": "_success", "success_at_end": "_success_at_end"}  # eval/<policy><tag>
 
     def __init__(self, run_dir: str, args: Args, run: RunState):
-        from torch.utils.tensorboard import SummaryWriter
-
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
-        table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-        self.writer.add_text("hyperparameters", table)
+        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))  # fmt: skip
         self.time, self.step, self.excluded, self.sps = time.time(), run.global_step, 0.0, float("nan")
         self.cpu_origin = time.process_time() - run.cpu_seconds  # charts/cpu_time adds up the CPU seconds of all pieces
 
@@ -997,34 +995,25 @@ def plan_line(args: Args) -> str:  # shared
     return f"stage 1: {stage1}; stage 2: {stage2 if args.stage2_steps else 'none (the accelerator alone)'}"
 
 
-@contextlib.contextmanager
-def maniskill_errors(env_id: str):  # shared
-    """ManiSkill's failures (a bad controller name, no Vulkan device, ...) as one UsageError line at the end."""
-    try:
-        yield
-    except Exception as e:  # ManiSkill raises assorted types
-        if isinstance(e, UsageError):
-            raise
-        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
-            raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
-                             ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
-        raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
-
-
 # own version: ManiSkill only, obs_mode rgb with one camera of camera_size pixels, flattened to {"rgb", "state"}
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
     """The run's training or evaluation envs: ManiSkill's vector env with one camera, adapted."""
     from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-    with maniskill_errors(args.env_id):
+    try:
         cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
         env = gym.make(args.env_id, num_envs=num_envs, obs_mode="rgb", control_mode=args.control_mode, render_backend="gpu" if cuda else "cpu",
                        sensor_configs=dict(width=args.camera_size, height=args.camera_size),
                        sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
-        if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
-            raise UsageError(f"{args.env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
-        env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
+    except Exception as e:  # ManiSkill raises assorted types: a bad controller name, no Vulkan device, ...
+        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
+            raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
+                             ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
+        raise UsageError(f"cannot make ManiSkill env '{args.env_id}': {e}")
+    if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
+        raise UsageError(f"{args.env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
+    env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
     envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
     return VecEnv(envs, family, device)
 
@@ -1109,32 +1098,24 @@ def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len
     """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
     window = ContextWindow(envs.reset(seed=seed), context_len)
     quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
-    counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
-    frames = [render_first(envs)] if video else None
+    counts, episodes, frames, recording = np.zeros(envs.num_envs, dtype=np.int64), [], [], video is not None
     while len(episodes) < num_episodes:
+        if recording:  # env 0's frame, uint8 [H, W, 3]: ManiSkill renders every env at once
+            frames.append(envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render())
         next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
-        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
-            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
+        recording = recording and not done[0]  # at done[0] the env has reset: its final frame is gone, the episode whole
         for i, stats in finished:
             if counts[i] < quotas[i]:
                 counts[i] += 1
                 episodes.append(stats)
         window.advance(next_obs, done)
+    if video:
+        import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
+
+        fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
+        os.makedirs(os.path.dirname(video), exist_ok=True)
+        imageio.mimwrite(video, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the size as rendered
     return episodes
-
-
-def render_first(envs: VecEnv) -> np.ndarray:  # shared
-    """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
-    return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
-
-
-def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # shared
-    """Writes the frames as an mp4; returns None, the frames of no video."""
-    import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
-
-    fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 
 
 def first_line(e: Exception) -> str:  # shared
@@ -1244,9 +1225,7 @@ def embed_distinct_frames(transformer: TransformerActor, rgb: torch.Tensor) -> t
     return transformer.embed_frames(unique.view(-1, *frames.shape[1:]))[inverse].view(*rgb.shape[:2], -1)
 
 
-def adam(params, lr: float) -> torch.optim.Adam:  # shared
-    """The Learner's Adam with the fused kernel: about 10% faster than the default per-parameter loop here on CPU."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
+adam = functools.partial(torch.optim.Adam, fused=True)  # the fused kernel: about 10% faster than Adam's loop here on CPU
 
 
 # What a checkpoint holds of the Learner, by attribute (an attribute that is None at the time is left out).

@@ -10,10 +10,9 @@ critics and is fine-tuned online by TD3 with a small replay buffer (stage 2).
     python td3_accel_mlp.py --stage2-steps 0             # the MLP accelerator alone
     python td3_accel_mlp.py --checkpoint runs/RUN/checkpoints/latest.pt   # resume
 
-Read it top to bottom: Args, environments, networks, windows and buffers, the update (one per algorithm, both
-stages), evaluation, stage 1, the switch and the hand-over, stage 2, `train`. The env adapters, the command line,
-checkpoints, resume, speed-ups, signals, the evaluation episodes, videos and --evaluate follow the divider
-`# === Beyond the algorithm ===`. Blocks marked `# shared` are the same code in every script (a test checks it).
+Top to bottom: Args, environments, networks, windows and buffers, the update (one per algorithm, both stages),
+evaluation, stage 1, the hand-over, stage 2, `train`; the machinery follows `# === Beyond the algorithm ===`.
+Blocks marked `# shared` are the same code in every script (a test checks it).
 """
 
 from __future__ import annotations
@@ -41,6 +40,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from torch.utils.tensorboard import SummaryWriter
 
 SCRIPT_NAME = "td3_accel_mlp"
 
@@ -48,11 +48,9 @@ SCRIPT_NAME = "td3_accel_mlp"
 @dataclass
 class Args:
     """TD3 Accelerator: an MLP accelerator trains a transformer actor by behaviour cloning (stage 1), then the
-    transformer is fine-tuned online with the accelerator's critics (stage 2).
-
-    Examples: `python td3_accel_mlp.py --env-id HalfCheetah-v4`; resume: `--checkpoint runs/RUN/checkpoints/latest.pt`.
-    The values are gymnasium's (MuJoCo); where the default depends on the env family, 'ManiSkill: ...' says what
-    ManiSkill ids get (FAMILY_DEFAULTS, after the divider)."""
+    transformer is fine-tuned online with the accelerator's critics (stage 2). Examples: `--env-id HalfCheetah-v4`;
+    resume: `--checkpoint runs/RUN/checkpoints/latest.pt`. The values are gymnasium's (MuJoCo); where the default
+    depends on the env family, 'ManiSkill: ...' says what ManiSkill ids get."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -201,19 +199,15 @@ class Learner:
         self.transformer_optimizer = adam(self.transformer.parameters(), actor_lr)
 
     def policies(self, stage1: bool, bc_steps: int) -> dict[str, Callable]:
-        """Deterministic policies on windows [N, C, obs_dim]: the transformer (once BC has trained it, or in stage 2)
-        and, in stage 1, the accelerator."""
+        """Deterministic policies on windows: the transformer once BC has trained it (or in stage 2), in stage 1 pi_phi."""
         self.transformer.eval()
         policies = {"transformer": self.transformer} if bc_steps > 0 or not stage1 else {}
-        if stage1:
-            policies["accelerator"] = self.actor
-        return policies
+        return {**policies, "accelerator": self.actor} if stage1 else policies
 
 
 # ---- Windows and buffers ---------------------------------------------------------------------------------------------
 class ContextWindow:  # shared
-    """Rolling windows of the last C observations of each env's current episode: after a reset all C slots hold the
-    episode's first observation (left padding with o_0, never a window across episodes)."""
+    """Rolling windows of each env's last C observations; after a reset all C slots hold o_0 (never two episodes)."""
 
     def __init__(self, first_obs: torch.Tensor, context_len: int):
         self.windows = first_obs[:, None].repeat(1, context_len, 1)
@@ -396,8 +390,7 @@ def run_evaluation(args: Args, learner: Learner, eval_envs, run: RunState, log, 
 
 # ---- Stage 1: acceleration (Alg. 1) ----------------------------------------------------------------------------------
 def run_stage1(args, envs, eval_envs, learner, rb, trajectories, rollout, run, log, save) -> str:
-    """The accelerator learns by TD3 and trains the transformer by BC, until an evaluation ends stage 1 (one is forced
-    once the budget is spent); returns the switch reason."""
+    """The accelerator learns by TD3 and trains the transformer by BC until an evaluation ends stage 1; returns why."""
     N, latest = args.num_envs, {}
     while True:
         safe_point()  # SIGINT/SIGTERM stop the run here, between env steps (after the divider)
@@ -657,8 +650,7 @@ def gradient_step(learner: Learner, name: str, loss: torch.Tensor, optimizer: to
 
 
 def env_step(envs: VecEnv, monitor: LossMonitor, actions: torch.Tensor):  # shared
-    """Step the training envs: one transfer carries the actions and the loss sums, so a non-finite loss stops the run
-    at the next env step (after at most that step's updates) without a sync of its own."""
+    """Step the training envs; the same transfer carries the loss sums: a non-finite loss stops the run at the next step."""
     host = torch.cat([actions.flatten(), monitor.sums]).cpu().numpy()
     monitor.check(host[actions.numel() :])
     return envs.step(actions, host[: actions.numel()].reshape(actions.shape))
@@ -670,11 +662,8 @@ class Logger:  # shared
     EVAL_TAGS = {"return": "_return", "success_once": "_success", "success_at_end": "_success_at_end"}  # eval/<policy><tag>
 
     def __init__(self, run_dir: str, args: Args, run: RunState):
-        from torch.utils.tensorboard import SummaryWriter
-
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
-        table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-        self.writer.add_text("hyperparameters", table)
+        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))  # fmt: skip
         self.time, self.step, self.excluded, self.sps = time.time(), run.global_step, 0.0, float("nan")
         self.cpu_origin = time.process_time() - run.cpu_seconds  # charts/cpu_time adds up the CPU seconds of all pieces
 
@@ -733,8 +722,7 @@ def main(argv: Optional[list[str]] = None) -> None:  # shared
         sys.exit(2)
 
 
-# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; on a CPU ManiSkill
-# simulates one env per instance).
+# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; a CPU simulates one env).
 FAMILY_DEFAULTS = {
     "maniskill": dict(gamma=0.8, tau=0.01, batch_size=600, buffer_size=50_000, learning_starts=600, utd=0.5,
                       stage1_steps=100_000, stage2_steps=100_000, stage2_buffer_size=10_000,
@@ -928,42 +916,21 @@ def show_mujoco_warnings_once(seen: set[str] = set()) -> None:  # shared
         mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
 
 
-@contextlib.contextmanager
-def maniskill_errors(env_id: str):  # shared
-    """ManiSkill's failures (a bad controller name, no Vulkan device, ...) as one UsageError line at the end."""
-    try:
-        yield
-    except Exception as e:  # ManiSkill raises assorted types
-        if isinstance(e, UsageError):
-            raise
-        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
-            raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
-                             ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
-        raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
-
-
-def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:  # shared
-    """The spaces these scripts handle, else one UsageError line; returns the action bounds."""
-    if not isinstance(act_space, gym.spaces.Box):
-        raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise UsageError(f"{env_id} must have a flat Box observation space (got {obs_space})")
-    low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
-    if not (np.isfinite(low).all() and np.isfinite(high).all()):
-        raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
-    return low, high
-
-
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:  # shared
     """The run's training or evaluation envs: gymnasium's SyncVectorEnv or ManiSkill's vector env, adapted."""
     if family == "gymnasium":
         return VecEnv(make_gymnasium_env(args.env_id, num_envs, render), args.env_id, family, device)
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-    with maniskill_errors(args.env_id):
+    try:
         cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
         env = gym.make(args.env_id, num_envs=num_envs, obs_mode="state", control_mode=args.control_mode, render_backend="gpu" if cuda else "cpu",
                        sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
+    except Exception as e:  # ManiSkill raises assorted types: a bad controller name, no Vulkan device, ...
+        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
+            raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
+                             ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
+        raise UsageError(f"cannot make ManiSkill env '{args.env_id}': {e}")
     envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
     return VecEnv(envs, args.env_id, family, device)
 
@@ -973,8 +940,15 @@ class VecEnv:  # shared
 
     def __init__(self, envs, env_id: str, family: str, device: torch.device):
         self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
-        low, high = check_spaces(env_id, envs.single_observation_space, envs.single_action_space)
-        self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], len(low)
+        obs_space, act_space = envs.single_observation_space, envs.single_action_space  # the spaces these scripts handle:
+        if not isinstance(act_space, gym.spaces.Box):
+            raise UsageError(f"{env_id} has {type(act_space).__name__} actions; this script needs continuous (Box) actions")
+        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+            raise UsageError(f"{env_id} must have a flat Box observation space (got {obs_space})")
+        low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
+        self.obs_dim, self.act_dim = obs_space.shape[0], len(low)
         self.act_low, self.act_scale = low, (high - low) / 2  # numpy for gymnasium, and on the device for ManiSkill:
         self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
         self.returns, self.lengths = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=np.int64)
@@ -1036,32 +1010,24 @@ def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len
     """Deterministic episodes on windows as in training, a quota per eval env fixed in advance; video: env 0's first."""
     window = ContextWindow(envs.reset(seed=seed), context_len)
     quotas = num_episodes // envs.num_envs + (np.arange(envs.num_envs) < num_episodes % envs.num_envs)
-    counts, episodes = np.zeros(envs.num_envs, dtype=np.int64), []
-    frames = [render_first(envs)] if video else None
+    counts, episodes, frames, recording = np.zeros(envs.num_envs, dtype=np.int64), [], [], video is not None
     while len(episodes) < num_episodes:
+        if recording:  # env 0's frame, uint8 [H, W, 3]: ManiSkill renders every env at once
+            frames.append(envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render())
         next_obs, _, _, _, done, finished = envs.step(policy(window.windows))
-        if frames is not None:  # at done[0] the env has already reset: its final frame is gone, the episode complete
-            frames = write_video(video, frames, envs) if done[0] else [*frames, render_first(envs)]
+        recording = recording and not done[0]  # at done[0] the env has reset: its final frame is gone, the episode whole
         for i, stats in finished:
             if counts[i] < quotas[i]:
                 counts[i] += 1
                 episodes.append(stats)
         window.advance(next_obs, done)
+    if video:
+        import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
+
+        fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
+        os.makedirs(os.path.dirname(video), exist_ok=True)
+        imageio.mimwrite(video, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the size as rendered
     return episodes
-
-
-def render_first(envs: VecEnv) -> np.ndarray:  # shared
-    """The first env's current frame, uint8 [H, W, 3] (the envs were made with render=True)."""
-    return envs.envs.render()[0].cpu().numpy() if envs.family == "maniskill" else envs.envs.envs[0].render()
-
-
-def write_video(path: str, frames: list[np.ndarray], envs: VecEnv) -> None:  # shared
-    """Writes the frames as an mp4; returns None, the frames of no video."""
-    import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
-
-    fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    imageio.mimwrite(path, frames, fps=float(fps), macro_block_size=1)  # macro_block_size 1: the frame size as rendered
 
 
 def first_line(e: Exception) -> str:  # shared
@@ -1164,9 +1130,7 @@ def encode_last_token(encoder: nn.TransformerEncoder, x: torch.Tensor, causal_ma
     return y[:, 0]
 
 
-def adam(params, lr: float) -> torch.optim.Adam:  # shared
-    """The Learner's Adam with the fused kernel: about 10% faster than the default per-parameter loop here on CPU."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
+adam = functools.partial(torch.optim.Adam, fused=True)  # the fused kernel: about 10% faster than Adam's loop here on CPU
 
 
 # What a checkpoint holds of the Learner, by attribute (an attribute that is None at the time is left out).
@@ -1175,9 +1139,8 @@ Learner.OPTIMIZERS = ("actor_optimizer", "q_optimizer", "transformer_optimizer",
 
 
 def simulator(env: gym.Env):  # shared
-    """(the unwrapped env, its TimeLimit wrappers, MuJoCo or None) where the whole state of the env can be read back:
-    gymnasium's own MuJoCo envs (mj_getState's integration state) and classic-control envs (their numpy `state`,
-    Pendulum), behind wrappers with no state but TimeLimit's step count; else None (custom and ManiSkill envs)."""
+    """(the unwrapped env, its TimeLimit wrappers, MuJoCo or None) where the env's whole state can be read back: gymnasium's
+    MuJoCo envs (mj_getState) and classic-control ones (numpy `state`) behind stateless wrappers; else None."""
     stateless = (gym.Wrapper, gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker, gym.wrappers.TransformObservation)
     limits = []
     while isinstance(env, gym.Wrapper):
@@ -1186,11 +1149,8 @@ def simulator(env: gym.Env):  # shared
         limits, env = limits + [env] * isinstance(env, gym.wrappers.TimeLimit), env.env
     mj = sys.modules.get("mujoco")
     mujoco_env = mj is not None and isinstance(getattr(env, "data", None), mj.MjData)
-    if not type(env).__module__.startswith("gymnasium.envs.") or not (
-        mujoco_env or isinstance(getattr(env, "state", None), np.ndarray)
-    ):
-        return None
-    return env, limits, mj if mujoco_env else None
+    readable = type(env).__module__.startswith("gymnasium.envs.") and (mujoco_env or isinstance(getattr(env, "state", None), np.ndarray))  # fmt: skip
+    return (env, limits, mj if mujoco_env else None) if readable else None
 
 
 def episodes_in_flight(envs: VecEnv, rollout: Rollout, trajectories) -> Optional[dict]:  # shared
@@ -1206,9 +1166,8 @@ def episodes_in_flight(envs: VecEnv, rollout: Rollout, trajectories) -> Optional
         else:
             spec = mj.mjtState.mjSTATE_INTEGRATION
             mj.mj_getState(env.model, env.data, sim := np.empty(mj.mj_stateSize(env.model, spec)), spec)
-        sims.append(
-            dict(sim=torch.as_tensor(sim), rng=env.np_random.bit_generator.state, elapsed=[t._elapsed_steps for t in limits])
-        )
+        rng, elapsed = env.np_random.bit_generator.state, [t._elapsed_steps for t in limits]
+        sims.append(dict(sim=torch.as_tensor(sim), rng=rng, elapsed=elapsed))
     return dict(envs=sims, returns=torch.as_tensor(envs.returns), lengths=torch.as_tensor(envs.lengths), obs=rollout.obs,
                 windows=rollout.window.windows, episode_ids=rollout.episode_ids, episode_steps=rollout.episode_steps,
                 bc_windows=trajectories.windows[: trajectories.size].clone(), bc_labels=trajectories.labels[: trajectories.size].clone())  # fmt: skip
