@@ -263,8 +263,7 @@ class Learner:
 # ---- Windows and buffers ---------------------------------------------------------------------------------------------
 # own version: windows of Obs (frames and states)
 class ContextWindow:
-    """Rolling windows of the last C observations of each env's current episode: after a reset all C slots hold the
-    episode's first observation (left padding with o_0, never a window across episodes)."""
+    """Rolling windows of each env's last C observations; after a reset all C slots hold o_0 (never two episodes)."""
 
     def __init__(self, first_obs: Obs, context_len: int):
         self.windows = first_obs.repeat_step(context_len)
@@ -384,8 +383,7 @@ class ReplayBuffer:
 # gradient_step: zero_grad, backward, step, the loss watched for NaN and inf. soft_update(learner, names, tau):
 # theta' <- tau * theta + (1 - tau) * theta' for the named networks' targets. Both follow the divider.
 def sac_actor_loss(learner: Learner, output: tuple[torch.Tensor, torch.Tensor], encoded: torch.Tensor):
-    """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)] (a reparameterised, alpha fixed) from the actor's
-    output, and log pi; encoded: o_t as the critics read it."""
+    """SAC's policy loss E[alpha log pi(a|.) - min_i Q_i(o_t, a)] (alpha fixed) from the actor's output, and log pi."""
     actions, log_pi = sample_action(*output)
     q = torch.min(learner.qf1(encoded, actions), learner.qf2(encoded, actions))
     return (learner.temperature().detach() * log_pi - q).mean(), log_pi
@@ -636,10 +634,8 @@ def train(argv: list[str]) -> None:  # shared
     log = Logger(setup.run_dir, args, run)
 
     def save(name: str) -> str:
-        run.cpu_seconds, episodes = log.cpu_seconds(), episodes_in_flight(envs, rollout, trajectories)
-        return write_checkpoint(
-            os.path.join(setup.run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, episodes
-        )
+        run.cpu_seconds, path = log.cpu_seconds(), os.path.join(setup.run_dir, "checkpoints", f"{name}.pt")
+        return write_checkpoint(path, args, run, learner, rb, rollout, episodes_in_flight(envs, rollout, trajectories))
 
     with stopping_safely(save, run, setup.run_dir, [log.writer, envs, eval_envs]):
         at_switch = run.stage == 1 and run.stage1_done  # already: --stage1-steps 0, or a stage-1 checkpoint
@@ -1145,9 +1141,8 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     """Networks, optimizers, counters, RNG, the buffer's filled slots and the episodes in flight, written atomically."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
-    rng = {"torch": torch.get_rng_state()}
-    if rollout.episode_ids.device.type == "cuda":
-        rng["cuda"] = torch.cuda.get_rng_state()
+    cuda = rollout.episode_ids.device.type == "cuda"
+    rng = {"torch": torch.get_rng_state(), **({"cuda": torch.cuda.get_rng_state()} if cuda else {})}
     learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
                  rng=rng, buffer=buffer_state(rb) if rb is not None else None, episodes=episodes)  # fmt: skip

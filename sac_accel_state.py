@@ -585,10 +585,8 @@ def train(argv: list[str]) -> None:  # shared
     log = Logger(setup.run_dir, args, run)
 
     def save(name: str) -> str:
-        run.cpu_seconds, episodes = log.cpu_seconds(), episodes_in_flight(envs, rollout, trajectories)
-        return write_checkpoint(
-            os.path.join(setup.run_dir, "checkpoints", f"{name}.pt"), args, run, learner, rb, rollout, episodes
-        )
+        run.cpu_seconds, path = log.cpu_seconds(), os.path.join(setup.run_dir, "checkpoints", f"{name}.pt")
+        return write_checkpoint(path, args, run, learner, rb, rollout, episodes_in_flight(envs, rollout, trajectories))
 
     with stopping_safely(save, run, setup.run_dir, [log.writer, envs, eval_envs]):
         at_switch = run.stage == 1 and run.stage1_done  # already: --stage1-steps 0, or a stage-1 checkpoint
@@ -1089,9 +1087,8 @@ def write_checkpoint(path: str, args: Args, run: RunState, learner: Learner, rb,
     """Networks, optimizers, counters, RNG, the buffer's filled slots and the episodes in flight, written atomically."""
     learner.monitor.check()  # never save a poisoned state
     run.next_episode_id = int(rollout.episode_ids.max()) + 1
-    rng = {"torch": torch.get_rng_state()}
-    if rollout.episode_ids.device.type == "cuda":
-        rng["cuda"] = torch.cuda.get_rng_state()
+    cuda = rollout.episode_ids.device.type == "cuda"
+    rng = {"torch": torch.get_rng_state(), **({"cuda": torch.cuda.get_rng_state()} if cuda else {})}
     learner_state = {n: p.state_dict() for n in learner.MODULES + learner.OPTIMIZERS if (p := getattr(learner, n)) is not None}
     state = dict(format=CHECKPOINT_FORMAT, script=SCRIPT_NAME, args=asdict(args), run=asdict(run), learner=learner_state,
                  rng=rng, buffer=buffer_state(rb) if rb is not None else None, episodes=episodes)  # fmt: skip
