@@ -46,7 +46,7 @@ SCRIPT_NAME = "sac_accel_rgb"
 class Args:
     """SAC Accelerator: a CNN accelerator trains a transformer by behaviour cloning (stage 1), then the transformer is
     fine-tuned with the accelerator's critics and temperature (stage 2). Examples: `--env-id PullCube-v1`. The values
-    are ManiSkill's on a CPU; where the default depends on the env family and the device, FAMILY_DEFAULTS says."""
+    are ManiSkill's on a CPU."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
@@ -79,7 +79,7 @@ class Args:
     bc_batch_size: int = 256  # BC minibatch
     bc_learning_rate: float = 3e-4  # Adam learning rate of the transformer during BC
     # the switch: stage 1 ends at the first evaluation where a rule holds, or when its budget is spent
-    switch_threshold: Optional[float] = None  # switch once the transformer's eval reaches this (return; ManiSkill: success)
+    switch_threshold: Optional[float] = None  # switch once the transformer's eval (success rate, else return) reaches this
     switch_patience: Optional[int] = None  # switch once the last switch_patience evals bring no gain over the best before them
     switch_min_delta: float = 0.0  # gain over the earlier best that switch_patience counts as improvement (must be exceeded)
     # stage 2: online fine-tuning
@@ -91,13 +91,13 @@ class Args:
     stage2_learning_starts: int = 5_000  # stage-2 env steps the pretrained transformer acts before updates
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
-    eval_episodes: int = 10  # deterministic episodes per evaluation of each policy (ManiSkill on a GPU: 16)
-    num_eval_envs: int = 1  # parallel evaluation envs sharing eval_episodes (ManiSkill: 16 on a GPU, 1 on a CPU)
+    eval_episodes: int = 10  # deterministic episodes per evaluation of each policy
+    num_eval_envs: int = 1  # parallel evaluation envs sharing eval_episodes
     dense_eval_steps: int = 10_000  # env steps after the switch evaluated every dense_eval_frequency steps (the hand-over dip)
     dense_eval_frequency: int = 1_000  # env steps between evaluations right after the switch
     log_frequency: int = 1_000  # env steps between TensorBoard scalars of losses and SPS
     # this machine
-    num_envs: int = 1  # parallel training envs (ManiSkill: 50 on a GPU, 1 on a CPU)
+    num_envs: int = 1  # parallel training envs
     control_mode: str = "pd_ee_delta_pos"  # ManiSkill controller
     device: Literal["auto", "cpu", "cuda"] = "auto"  # training device; auto takes CUDA when torch sees it
     torch_deterministic: bool = True  # cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way
@@ -806,6 +806,8 @@ FAMILY_DEFAULTS = {
     "maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
     "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
 }  # fmt: skip
+families = "; ".join(f"{family}: " + ", ".join(f"{k}={v}" for k, v in d.items()) for family, d in FAMILY_DEFAULTS.items())
+Args.__doc__ = f"{Args.__doc__} Where the default depends on the env family, ManiSkill ids get: {families}."  # --help
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)

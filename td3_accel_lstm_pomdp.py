@@ -92,7 +92,7 @@ class Args:
     bc_state_noise: float = 0.0  # std of Gaussian noise added to pushed windows, labelled on the noised window
     ascent: bool = False  # after each BC step, also ascend the accelerator's critic Q1 (Alg. 4)
     # the switch: stage 1 ends at the first evaluation where a rule holds, or when its budget is spent
-    switch_threshold: Optional[float] = None  # switch once the transformer's eval return reaches this
+    switch_threshold: Optional[float] = None  # switch once the transformer's eval (success rate, else return) reaches this
     switch_patience: Optional[int] = None  # switch once the last switch_patience evals bring no gain over the best before them
     switch_min_delta: float = 0.0  # gain over the earlier best that switch_patience counts as improvement (must be exceeded)
     # stage 2: online fine-tuning

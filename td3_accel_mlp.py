@@ -49,22 +49,21 @@ SCRIPT_NAME = "td3_accel_mlp"
 class Args:
     """TD3 Accelerator: an MLP accelerator trains a transformer actor by behaviour cloning (stage 1), then the
     transformer is fine-tuned online with the accelerator's critics (stage 2). Examples: `--env-id HalfCheetah-v4`;
-    resume: `--checkpoint runs/RUN/checkpoints/latest.pt`. The values are gymnasium's (MuJoCo); where the default
-    depends on the env family, 'ManiSkill: ...' says what ManiSkill ids get."""
+    resume: `--checkpoint runs/RUN/checkpoints/latest.pt`. The values are gymnasium's (MuJoCo)."""
 
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
     env_id: str = "HalfCheetah-v4"  # gymnasium id (MuJoCo, 'module:Env-v0', ...) or ManiSkill id (PushCube-v1, PullCube-v1)
-    stage1_steps: int = 300_000  # stage-1 budget in env steps; 0: the transformer from scratch (ManiSkill: 100_000)
-    stage2_steps: int = 200_000  # stage-2 env steps after the switch; 0: the accelerator alone (ManiSkill: 100_000)
+    stage1_steps: int = 300_000  # stage-1 budget in env steps; 0: the transformer from scratch
+    stage2_steps: int = 200_000  # stage-2 env steps after the switch; 0: the accelerator alone
     # TD3 (the accelerator in stage 1, the transformer in stage 2)
-    gamma: float = 0.99  # discount factor (ManiSkill: 0.8)
-    tau: float = 0.005  # target smoothing coefficient of every target network (ManiSkill: 0.01)
+    gamma: float = 0.99  # discount factor
+    tau: float = 0.005  # target smoothing coefficient of every target network
     learning_rate: float = 3e-4  # Adam learning rate of the accelerator's actor and of the critics
-    batch_size: int = 256  # stage-1 minibatch (ManiSkill: 600)
-    buffer_size: int = 500_000  # stage-1 replay buffer (ManiSkill: 50_000)
-    learning_starts: int = 25_000  # env steps of uniform random actions before the accelerator learns (ManiSkill: 600)
-    utd: float = 1.0  # gradient steps per env step (ManiSkill: 0.5)
+    batch_size: int = 256  # stage-1 minibatch
+    buffer_size: int = 500_000  # stage-1 replay buffer
+    learning_starts: int = 25_000  # env steps of uniform random actions before the accelerator learns
+    utd: float = 1.0  # gradient steps per env step
     policy_noise: float = 0.2  # std of the target policy smoothing noise
     noise_clip: float = 0.5  # clip of the target policy smoothing noise
     exploration_noise: float = 0.1  # std of the Gaussian exploration noise
@@ -85,11 +84,11 @@ class Args:
     bc_state_noise: float = 0.0  # std of Gaussian noise added to pushed windows, labelled on the noised state
     ascent: bool = False  # after each BC step, also ascend the accelerator's critic Q1 (Alg. 4)
     # the switch: stage 1 ends at the first evaluation where a rule holds, or when its budget is spent
-    switch_threshold: Optional[float] = None  # switch once the transformer's eval reaches this (return; ManiSkill: success)
+    switch_threshold: Optional[float] = None  # switch once the transformer's eval (success rate, else return) reaches this
     switch_patience: Optional[int] = None  # switch once the last switch_patience evals bring no gain over the best before them
     switch_min_delta: float = 0.0  # gain over the earlier best that switch_patience counts as improvement (must be exceeded)
     # stage 2: online fine-tuning
-    stage2_buffer_size: int = 100_000  # stage-2 replay buffer (ManiSkill: 10_000)
+    stage2_buffer_size: int = 100_000  # stage-2 replay buffer
     stage2_batch_size: int = 256  # stage-2 minibatch
     stage2_actor_lr: float = 3e-5  # Adam learning rate of the pretrained transformer in stage 2 (scratch: learning_rate)
     stage2_carry_transitions: Optional[int] = None
@@ -98,13 +97,13 @@ class Args:
     stage2_learning_starts: int = 0  # stage-2 env steps during which the pretrained transformer acts before any update
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
-    eval_episodes: int = 10  # deterministic episodes per evaluation of each policy (ManiSkill on a GPU: 16)
-    num_eval_envs: int = 10  # parallel evaluation envs sharing eval_episodes (ManiSkill: 16 on a GPU, 1 on a CPU)
+    eval_episodes: int = 10  # deterministic episodes per evaluation of each policy
+    num_eval_envs: int = 10  # parallel evaluation envs sharing eval_episodes
     dense_eval_steps: int = 10_000  # env steps after the switch evaluated every dense_eval_frequency steps (the hand-over dip)
     dense_eval_frequency: int = 1_000  # env steps between evaluations right after the switch
     log_frequency: int = 1_000  # env steps between TensorBoard scalars of losses and SPS
     # this machine
-    num_envs: int = 1  # parallel training envs (ManiSkill: 50 on a GPU, 1 on a CPU)
+    num_envs: int = 1  # parallel training envs
     control_mode: str = "pd_ee_delta_pos"  # ManiSkill controller (gymnasium envs have none)
     device: Literal["auto", "cpu", "cuda"] = "auto"  # training device; auto takes CUDA when torch sees it
     torch_deterministic: bool = True  # cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way
@@ -727,6 +726,8 @@ FAMILY_DEFAULTS = {
                       num_envs=50, num_eval_envs=16, eval_episodes=16),
     "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
 }  # fmt: skip
+families = "; ".join(f"{family}: " + ", ".join(f"{k}={v}" for k, v in d.items()) for family, d in FAMILY_DEFAULTS.items())
+Args.__doc__ = f"{Args.__doc__} Where the default depends on the env family, ManiSkill ids get: {families}."  # --help
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
