@@ -2,8 +2,7 @@
 
 A small CNN actor-critic learns the task by SAC and, while it learns, trains a transformer actor by behaviour cloning
 on windows of its own trajectories (stage 1). Then the transformer takes over, keeps the accelerator's critics and
-temperature, and is fine-tuned online by SAC (stage 2). It is sac_accel_state.py with a camera frame beside the robot's
-state (`diff` them; docs/method.md says what images change).
+temperature, and is fine-tuned online by SAC (stage 2). It is sac_accel_state.py with a camera frame (`diff` them).
 
     python sac_accel_rgb.py --env-id PullCube-v1          # both stages (one camera and the robot's state)
     python sac_accel_rgb.py --stage1-steps 0              # the transformer from scratch
@@ -87,7 +86,8 @@ class Args:
     stage2_batch_size: int = 256  # stage-2 minibatch
     stage2_actor_lr: float = 3e-5  # Adam learning rate of the pretrained transformer in stage 2 (scratch: learning_rate)
     stage2_carry_transitions: Optional[int] = None
-    """newest stage-1 slots carried into the stage-2 buffer at the hand-over (default: half its size; 0: none, as the paper)"""
+    """newest stage-1 slots carried into the stage-2 buffer at the hand-over, so the critics keep the data they were fit
+    to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2; docs/results.md)"""
     stage2_learning_starts: int = 5_000  # stage-2 env steps the pretrained transformer acts before updates
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies

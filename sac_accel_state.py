@@ -51,7 +51,7 @@ class Args:
     exp_name: str = SCRIPT_NAME  # name of the experiment (part of the run directory under runs/)
     seed: int = 1  # seed of torch and of the environments; the same seed on CPU reproduces the run
     env_id: str = "HalfCheetah-v4"  # gymnasium id (MuJoCo, 'module:Env-v0', ...) or ManiSkill id (PushCube-v1, PullCube-v1)
-    stage1_steps: int = 100_000  # stage-1 budget in env steps (the paper's SAC HalfCheetah); 0: the transformer from scratch
+    stage1_steps: int = 100_000  # stage-1 budget in env steps; 0: the transformer from scratch
     stage2_steps: int = 50_000  # stage-2 env steps after the switch; 0: the accelerator alone
     # SAC (the accelerator in stage 1, the transformer in stage 2)
     gamma: float = 0.99  # discount factor
@@ -76,7 +76,7 @@ class Args:
     bc_epochs: int = 20  # passes over T per BC round (0: no BC)
     bc_batch_size: int = 256  # BC minibatch
     bc_learning_rate: float = 3e-4  # Adam learning rate of the transformer during BC
-    bc_state_noise: float = 0.0  # std of Gaussian noise added to pushed windows, labelled on the noised state
+    bc_state_noise: float = 0.0  # std of Gaussian noise added to pushed windows, labelled on the noised window
     ascent: bool = False  # after each BC step, also step on SAC's actor loss with the accelerator's critics (Alg. 4)
     # the switch: stage 1 ends at the first evaluation where a rule holds, or when its budget is spent
     switch_threshold: Optional[float] = None  # switch once the transformer's eval (success rate, else return) reaches this
@@ -87,8 +87,8 @@ class Args:
     stage2_batch_size: int = 256  # stage-2 minibatch
     stage2_actor_lr: float = 3e-5  # Adam learning rate of the pretrained transformer in stage 2 (scratch: learning_rate)
     stage2_carry_transitions: Optional[int] = None
-    """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep their data (it
-    removed the hand-over dip, docs/results.md); default: half of stage2_buffer_size; 0: empty, the paper's stage 2"""
+    """newest stage-1 slots carried into the stage-2 buffer at the hand-over, so the critics keep the data they were fit
+    to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2; docs/results.md)"""
     stage2_learning_starts: int = 1_000  # stage-2 env steps the pretrained transformer acts before updates
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
@@ -99,7 +99,7 @@ class Args:
     log_frequency: int = 1_000  # env steps between TensorBoard scalars of losses and SPS
     # this machine
     num_envs: int = 1  # parallel training envs
-    control_mode: str = "pd_ee_delta_pos"  # ManiSkill controller (gymnasium envs have none)
+    control_mode: str = "pd_ee_delta_pos"  # ManiSkill controller
     device: Literal["auto", "cpu", "cuda"] = "auto"  # training device; auto takes CUDA when torch sees it
     torch_deterministic: bool = True  # cudnn.deterministic on (and cudnn.benchmark off); CPU runs are deterministic either way
     compile: bool = False  # torch.compile the networks (for GPUs; it made CPU updates slower)
@@ -330,7 +330,7 @@ class ReplayBuffer:  # shared
         return Batch(obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how many. Episode
+        """Fill this (empty) buffer with the newest `count` slots of `source`, oldest first; returns how many. Episode
         ids and steps come along, each env's slots stay N apart: windows continue into what the same episodes add next."""
         count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
@@ -981,8 +981,8 @@ class VecEnv:  # shared
         if not (np.isfinite(low).all() and np.isfinite(high).all()):
             raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
         self.obs_dim, self.act_dim = obs_space.shape[0], len(low)
-        self.act_low, self.act_scale = low, (high - low) / 2  # numpy for gymnasium, and on the device for ManiSkill:
-        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))
+        self.act_low, self.act_scale = low, (high - low) / 2
+        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))  # ManiSkill
         self.returns, self.lengths = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=np.int64)
 
     def tensor(self, x) -> torch.Tensor:  # ManiSkill returns tensors, gymnasium arrays

@@ -100,9 +100,9 @@ class Args:
     stage2_batch_size: int = 256  # stage-2 minibatch
     stage2_actor_lr: float = 3e-5  # Adam learning rate of the pretrained transformer in stage 2 (scratch: learning_rate)
     stage2_carry_transitions: Optional[int] = None
-    """newest stage-1 transitions copied into the stage-2 buffer at the hand-over, so the critics keep the data they
-    were fit to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2; docs/results.md)"""
-    stage2_learning_starts: int = 0  # stage-2 env steps during which the pretrained transformer acts before any update
+    """newest stage-1 slots carried into the stage-2 buffer at the hand-over, so the critics keep the data they were fit
+    to (default: half of stage2_buffer_size; 0: an empty buffer, the paper's stage 2; docs/results.md)"""
+    stage2_learning_starts: int = 0  # stage-2 env steps the pretrained transformer acts before updates
     # evaluation and logging
     eval_frequency: int = 5_000  # env steps between evaluations of both policies
     eval_episodes: int = 10  # deterministic episodes per evaluation of each policy
@@ -195,8 +195,9 @@ class Learner:
         sizes = (obs_dim, act_dim, args.hidden_dim, args.lstm_layers, args.lstm_dropout)
         transformer = (obs_dim, act_dim, args.context_len, args.d_model, args.n_layers, args.n_heads, args.d_ff, args.dropout)
         # Alg. 1, lines 1-2: the accelerator's actor and twin critics, the transformer, all with targets. Dropout only in
-        # updates: the actors act in eval mode. The online critics stay in train mode: cuDNN's LSTM backward needs it, and
-        # Q1 then scores the actor's action with the dropout its own loss is fit with (as dropout critics do in DroQ).
+        # updates: the actors act in eval mode.
+        # The online critics stay in train mode: cuDNN's LSTM backward needs it, and Q1 then scores the actor's action
+        # with the dropout its own loss is fit with (as dropout critics do in DroQ).
         self.actor, self.actor_target = (Actor(*sizes).to(device).eval() for _ in range(2))
         self.qf1, self.qf2, self.qf1_target, self.qf2_target = (QNetwork(*sizes).to(device) for _ in range(4))
         self.transformer, self.transformer_target = (TransformerActor(*transformer).to(device).eval() for _ in range(2))
@@ -323,7 +324,7 @@ class ReplayBuffer:  # shared
         return Batch(obs, next_obs, self.actions[idx], self.rewards[idx], self.terminations[idx], windows, next_windows)
 
     def copy_newest(self, source: ReplayBuffer, count: int) -> int:
-        """Fill this (empty) buffer with the newest `count` transitions of `source`, oldest first; returns how many. Episode
+        """Fill this (empty) buffer with the newest `count` slots of `source`, oldest first; returns how many. Episode
         ids and steps come along, each env's slots stay N apart: windows continue into what the same episodes add next."""
         count = min(count, source.size, self.capacity) // self.num_envs * self.num_envs
         slots = (source.pos - count + torch.arange(count, device=self.device)) % source.capacity
@@ -758,8 +759,7 @@ COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video"
 POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
     buffer_size policy_frequency hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency
     bc_batch_size stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate
-    switch_patience bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers
-    max_grad_norm""".split()
+    switch_patience bc_learning_rate stage2_actor_lr utd tau video_frequency lstm_layers max_grad_norm""".split()
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v4: the buffer's filled slots only, and the episodes in flight
 
 
@@ -992,7 +992,7 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
     return envs
 
 
-# own version: gymnasium envs only, made here, each env wrapped by `wrap` (the POMDP mask)
+# own version: gymnasium envs only (no ManiSkill step)
 class VecEnv:
     """A gymnasium vector env as the algorithm sees it (the Environments section above says how)."""
 
