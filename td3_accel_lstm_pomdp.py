@@ -496,11 +496,11 @@ def actor_lr_in_stage2(args: Args, from_scratch: bool) -> float:  # shared
     return args.learning_rate if from_scratch else args.stage2_actor_lr
 
 
-def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared
+def hand_over(args, learner, stage1_rb, run, log, replay_buffer, reason):  # shared
     """The transformer takes over the critics (targets, Adam state); returns a new buffer with the newest stage-1 data."""
     run.stage, run.stage1_done, run.switch_step, run.switch_reason = 2, True, run.global_step, reason
     learner.start_stage2(lr := actor_lr_in_stage2(args, from_scratch=run.global_step == 0))
-    rb = stage2_buffer()
+    rb = replay_buffer(args.stage2_buffer_size)
     carried = rb.copy_newest(stage1_rb, args.carry) if stage1_rb is not None else 0
     print(f"== stage 2 at step {run.global_step}: {reason}")
     if carried:
@@ -551,14 +551,10 @@ def run_stage2(args, envs, eval_envs, learner, rb, rollout, run, log, save) -> N
 
 
 # ---- train: stage 1 -> hand-over -> stage 2 --------------------------------------------------------------------------
-def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable, Callable]:
-    """T, for one BC round of (window, label) pairs, and the makers of the stage-1 and stage-2 replay buffers."""
-
-    def replay_buffer(size: int) -> ReplayBuffer:
-        return ReplayBuffer(size, envs.obs_dim, envs.act_dim, args.num_envs, device)
-
+def make_buffers(args: Args, envs: VecEnv, device: torch.device) -> tuple[TrajectoryBuffer, Callable]:
+    """T, for one BC round of (window, label) pairs, and the maker of both stages' replay buffers (by capacity)."""
     T = TrajectoryBuffer(args.bc_frequency + args.num_envs, args.context_len, envs.obs_dim, envs.act_dim, device)
-    return T, lambda size=args.buffer_size: replay_buffer(size), lambda size=args.stage2_buffer_size: replay_buffer(size)
+    return T, lambda capacity: ReplayBuffer(capacity, envs.obs_dim, envs.act_dim, args.num_envs, device)
 
 
 def train(argv: list[str]) -> None:  # shared
@@ -573,8 +569,8 @@ def train(argv: list[str]) -> None:  # shared
     if note := getattr(envs, "note", None):  # a start line that an env maker may set (the LSTM script's mask)
         print(note, flush=True)
     learner = Learner(args, envs.obs_dim, envs.act_dim, setup.device)
-    trajectories, stage1_buffer, stage2_buffer = make_buffers(args, envs, setup.device)
-    rb, rollout = resume_or_start(setup, envs, learner, trajectories, stage1_buffer, stage2_buffer)  # Alg. 1, line 3
+    trajectories, replay_buffer = make_buffers(args, envs, setup.device)
+    rb, rollout = resume_or_start(setup, envs, learner, trajectories, replay_buffer)  # Alg. 1, line 3
     log = Logger(setup.run_dir, args, run)
 
     def save(name: str) -> str:
@@ -591,7 +587,7 @@ def train(argv: list[str]) -> None:  # shared
         if run.stage == 1 and args.stage2_steps > 0:
             if not args.carry:  # nothing to carry: stage 1's buffer is freed before stage 2's is made
                 rb = None
-            rb = hand_over(args, learner, rb, run, log, stage2_buffer, reason)
+            rb = hand_over(args, learner, rb, run, log, replay_buffer, reason)
             if at_switch and run.global_step > 0:  # the transformer at the switch, on stage 1's last evaluation's episodes
                 run_evaluation(args, learner, eval_envs, run, log, stage1=False, again=run.eval_count - 1)
         if run.stage == 2:
@@ -880,7 +876,7 @@ def start_run(argv: list[str]) -> Setup:  # shared
     return Setup(args, family, device, run, run_dir, checkpoint, reseed="seed" in given)
 
 
-def resume_or_start(setup: Setup, envs: VecEnv, learner: Learner, trajectories, stage1_buffer, stage2_buffer):  # shared
+def resume_or_start(setup: Setup, envs: VecEnv, learner: Learner, trajectories, replay_buffer: Callable):  # shared
     """(replay buffer, rollout): fresh (Alg. 1, line 3: the stage-1 buffer, none where no stage-1 loop runs), or the
     checkpoint's learner as the stage it was in, RNG stream, buffer of the stage that continues, episodes in flight."""
     args, run, checkpoint = setup.args, setup.run, setup.checkpoint
@@ -897,9 +893,9 @@ def resume_or_start(setup: Setup, envs: VecEnv, learner: Learner, trajectories, 
             torch.set_rng_state(checkpoint["rng"]["torch"])
             if torch.cuda.is_available() and args.device != "cpu" and "cuda" in checkpoint["rng"]:
                 torch.cuda.set_rng_state(checkpoint["rng"]["cuda"])
-        rb = restored_buffer(args, checkpoint, run, stage1_buffer, stage2_buffer)
+        rb = restored_buffer(args, checkpoint, run, replay_buffer)
     else:
-        rb = None if run.stage1_done else stage1_buffer()
+        rb = None if run.stage1_done else replay_buffer(args.buffer_size)
     rollout = Rollout(envs, args.context_len, args.seed + run.global_step, run.next_episode_id)
     if checkpoint:
         continue_episodes(checkpoint, envs, rollout, trajectories, setup.reseed)
@@ -907,13 +903,13 @@ def resume_or_start(setup: Setup, envs: VecEnv, learner: Learner, trajectories, 
     return rb, rollout
 
 
-def restored_buffer(args: Args, checkpoint: dict, run: RunState, stage1_buffer, stage2_buffer):  # shared
+def restored_buffer(args: Args, checkpoint: dict, run: RunState, replay_buffer: Callable):  # shared
     """The saved buffer of the stage that continues; straight to the hand-over, the stage-1 buffer at its saved size
     for the carry (None without one)."""
     saved = checkpoint["buffer"]
     if run.stage == 1 and run.stage1_done:
-        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None
-    rb = stage1_buffer() if run.stage == 1 else stage2_buffer()
+        return load_buffer(replay_buffer(saved["capacity"]), saved) if args.carry else None
+    rb = replay_buffer(args.buffer_size if run.stage == 1 else args.stage2_buffer_size)
     if saved["capacity"] != rb.capacity:
         raise UsageError(f"{args.checkpoint} holds a replay buffer of {saved['capacity']} slots, this run's has "
                          f"{rb.capacity}: a resume keeps the buffer size of its stage")  # fmt: skip

@@ -386,8 +386,8 @@ MUTATIONS = [
     Mutation(
         "M30",
         "stage 2 keeps the stage-1 replay buffer instead of a new small one",
-        old="    rb = stage2_buffer()\n    carried = rb.copy_newest(stage1_rb, args.carry) if stage1_rb is not None else 0\n",
-        new="    rb = stage1_rb if stage1_rb is not None else stage2_buffer()\n    carried = 0\n",
+        old="    rb = replay_buffer(args.stage2_buffer_size)\n    carried = rb.copy_newest(stage1_rb, args.carry) if stage1_rb is not None else 0\n",
+        new="    rb = stage1_rb if stage1_rb is not None else replay_buffer(args.stage2_buffer_size)\n    carried = 0\n",
         tests=(BUFFERS + "test_windows_and_episode_ends_in_a_real_run",),
     ),
     Mutation(
@@ -581,7 +581,7 @@ MUTATIONS = [
     Mutation(
         "M57",
         "stage 2 from a stage-1 checkpoint ignores the transitions its buffer holds for the carry",
-        old='        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
+        old='        return load_buffer(replay_buffer(saved["capacity"]), saved) if args.carry else None\n',
         new="        return None\n",
         tests=(CARRY + "test_a_real_hand_over_carries_the_newest_stage1_transitions",),
     ),
@@ -710,8 +710,8 @@ MUTATIONS = [
     Mutation(
         "M73",
         "a run whose stage 1 never runs still allocates the stage-1 buffer",
-        old="        rb = None if run.stage1_done else stage1_buffer()\n",
-        new="        rb = stage1_buffer()\n",
+        old="        rb = None if run.stage1_done else replay_buffer(args.buffer_size)\n",
+        new="        rb = replay_buffer(args.buffer_size)\n",
         tests=(CARRY + "test_a_run_allocates_only_the_buffers_of_the_stages_it_runs",),
     ),
     # Each TD3 update against a plain computation (tests/test_updates_td3.py).
@@ -1480,8 +1480,8 @@ MUTATIONS = [
     Mutation(
         "M163",
         "the RGB from-scratch baseline allocates a stage-1 buffer",
-        old="        rb = None if run.stage1_done else stage1_buffer()\n",
-        new="        rb = stage1_buffer()\n",
+        old="        rb = None if run.stage1_done else replay_buffer(args.buffer_size)\n",
+        new="        rb = replay_buffer(args.buffer_size)\n",
         tests=(RGB + "test_transformer_from_scratch_allocates_only_the_stage2_buffer",),
         scripts=RGB_ONLY,
     ),
@@ -1496,8 +1496,8 @@ MUTATIONS = [
     Mutation(
         "M165",
         "RGB stage 2 from a stage-1 checkpoint allocates an empty stage-1-size buffer instead of reading the carry",
-        old='        return load_buffer(stage1_buffer(saved["capacity"]), saved) if args.carry else None\n',
-        new='        return stage1_buffer(saved["capacity"]) if args.carry else None\n',
+        old='        return load_buffer(replay_buffer(saved["capacity"]), saved) if args.carry else None\n',
+        new='        return replay_buffer(saved["capacity"]) if args.carry else None\n',
         tests=(RGB + "test_stage2_from_a_mid_episode_stage1_checkpoint_pairs_no_frame_with_another_episode",),
         scripts=RGB_ONLY,
     ),
@@ -1569,8 +1569,8 @@ MUTATIONS = [
     Mutation(
         "M170",
         "a shared definition loses its marker in one script (an unmarked copy that could drift unseen)",
-        old="def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):  # shared\n",
-        new="def hand_over(args, learner, stage1_rb, run, log, stage2_buffer, reason):\n",
+        old="def hand_over(args, learner, stage1_rb, run, log, replay_buffer, reason):  # shared\n",
+        new="def hand_over(args, learner, stage1_rb, run, log, replay_buffer, reason):\n",
         tests=(SHARED + "test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own",),
         scripts=("td3_accel_lstm_pomdp",),
     ),
