@@ -818,8 +818,7 @@ COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video"
 POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
     buffer_size hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
     stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate
-    alpha_learning_rate switch_patience bc_learning_rate stage2_actor_lr utd tau video_frequency
-    camera_size cnn_features""".split()
+    alpha_learning_rate switch_patience bc_learning_rate stage2_actor_lr utd tau video_frequency camera_size cnn_features""".split()
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v4: the buffer's filled slots only, and the episodes in flight
 
 

@@ -377,7 +377,7 @@ def bc_round(learner: Learner, trajectories: TrajectoryBuffer, args: Args) -> di
     transformer.train()
     losses, ascent_losses = [], []
     for _ in range(args.bc_epochs):
-        order = torch.randperm(trajectories.size, device=windows.device)
+        order = torch.randperm(trajectories.size, device=labels.device)
         for first in range(0, trajectories.size, args.bc_batch_size):
             idx = order[first : first + args.bc_batch_size]
             w, y = windows[idx], labels[idx]

@@ -951,8 +951,8 @@ MUTATIONS = [
     Mutation(
         "M99",
         "BC minibatches in buffer order, not shuffled",
-        old="order = torch.randperm(trajectories.size, device=windows.device)",
-        new="order = torch.arange(trajectories.size, device=windows.device)",
+        old="order = torch.randperm(trajectories.size, device=labels.device)",
+        new="order = torch.arange(trajectories.size, device=labels.device)",
         tests=(TD3_UPDATES + "test_bc_round_matches_plain_bc_steps",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp"),
     ),
