@@ -1727,6 +1727,14 @@ MUTATIONS = [
         tests=(E2E + "test_accelerator_alone_without_bc_never_evaluates_the_untrained_transformer",),
         scripts=("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state"),  # the RGB copy of train is the same code
     ),
+    Mutation(
+        "M200",
+        "--help no longer says which defaults ManiSkill ids get (the generated FAMILY_DEFAULTS sentence dropped)",
+        old='Args.__doc__ = f"{Args.__doc__} Where the default depends on the env family, ManiSkill ids get: {families}."',
+        new="Args.__doc__ = Args.__doc__",
+        tests=(CLI + "test_help_describes_the_run",),
+        scripts=("td3_accel_mlp", "sac_accel_state", "sac_accel_rgb"),
+    ),
 ]
 
 
