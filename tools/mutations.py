@@ -38,7 +38,10 @@ M66, showed that its test had skipped on every script since `VecEnv._step_manisk
 test fixed, M66 caught on both scripts it applies to); sac_accel_state caught 98/98 in 1227 s, td3_accel_lstm_pomdp
 103/103 in 898 s, sac_accel_rgb 58/58 in 737 s: the whole set, 356 runs, all caught. Splitting the buffer choice out
 of `resume_or_start` (`restored_buffer`) gave M8, M57, M62, M73, M163, M165 and M191 their earlier texts back: with
-M64 and M162, caught 21/21. Each
+M64 and M162, caught 21/21. On 2026-12-25 (a later session) the shorter shared machinery (one replay-buffer
+maker, the video written in play_episodes, the ManiSkill errors in make_vec_env) rewrote M30, M57, M73, M99, M163,
+M165 and M170 and added M200; then the whole set ran with the baseline, --jobs 2: caught 359/359, survived 0,
+errors 0 in 2112 s (td3_accel_mlp 98, sac_accel_state 99, td3_accel_lstm_pomdp 103, sac_accel_rgb 59). Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
