@@ -742,7 +742,8 @@ class Logger:  # shared
 
     def __init__(self, run_dir: str, args: Args, run: RunState):
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
-        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))  # fmt: skip
+        table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+        self.writer.add_text("hyperparameters", table)
         self.time, self.step, self.excluded, self.sps = time.time(), run.global_step, 0.0, float("nan")
         self.cpu_origin = time.process_time() - run.cpu_seconds  # charts/cpu_time adds up the CPU seconds of all pieces
 
@@ -801,13 +802,15 @@ def main(argv: Optional[list[str]] = None) -> None:  # shared
         sys.exit(2)
 
 
-# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; a CPU: one env each).
+# What an env family changes in Args where no flag is given (the paper's ManiSkill tables; a CPU simulates one env).
 FAMILY_DEFAULTS = {
     "maniskill": dict(num_envs=50, num_eval_envs=16, eval_episodes=16),
     "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
 }  # fmt: skip
-families = "; ".join(f"{family}: " + ", ".join(f"{k}={v}" for k, v in d.items()) for family, d in FAMILY_DEFAULTS.items())
-Args.__doc__ = f"{Args.__doc__} Where the default depends on the env family, ManiSkill ids get: {families}."  # --help
+# --help's description (Args' docstring) ends with the table, so the help and the run cannot disagree.
+Args.__doc__ += " Where the default depends on the env family and the device: " + " ".join(
+    f"{family}: " + ", ".join(f"{k}={v}" for k, v in defaults.items()) + "." for family, defaults in FAMILY_DEFAULTS.items()
+)
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
@@ -816,9 +819,9 @@ LOCKED_FIELDS = """env_id num_envs control_mode camera_size hidden_dim cnn_featu
     n_heads d_ff dropout""".split()
 COMMAND_FIELDS = ("checkpoint", "device", "compile", "evaluate", "capture_video", "video_frequency")
 POSITIVE_FIELDS = """num_envs eval_episodes num_eval_envs eval_frequency dense_eval_frequency log_frequency batch_size
-    buffer_size hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size
+    buffer_size hidden_dim context_len d_model n_layers n_heads d_ff bc_frequency bc_batch_size camera_size cnn_features
     stage2_buffer_size stage2_batch_size checkpoint_frequency learning_rate q_learning_rate
-    alpha_learning_rate switch_patience bc_learning_rate stage2_actor_lr utd tau video_frequency camera_size cnn_features""".split()
+    alpha_learning_rate switch_patience bc_learning_rate stage2_actor_lr utd tau video_frequency""".split()
 CHECKPOINT_FORMAT = "accelerator-checkpoint-v4"  # v4: the buffer's filled slots only, and the episodes in flight
 
 
@@ -1106,7 +1109,7 @@ def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len
                 counts[i] += 1
                 episodes.append(stats)
         window.advance(next_obs, done)
-    if video:
+    if video is not None:
         import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
         fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30

@@ -685,7 +685,8 @@ class Logger:  # shared
 
     def __init__(self, run_dir: str, args: Args, run: RunState):
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
-        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))  # fmt: skip
+        table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+        self.writer.add_text("hyperparameters", table)
         self.time, self.step, self.excluded, self.sps = time.time(), run.global_step, 0.0, float("nan")
         self.cpu_origin = time.process_time() - run.cpu_seconds  # charts/cpu_time adds up the CPU seconds of all pieces
 
@@ -994,7 +995,7 @@ class VecEnv:
 
     def __init__(self, envs, env_id: str, family: str, device: torch.device):
         self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
-        obs_space, act_space = envs.single_observation_space, envs.single_action_space  # the spaces these scripts handle:
+        obs_space, act_space = envs.single_observation_space, envs.single_action_space  # else one UsageError line:
         if not isinstance(act_space, gym.spaces.Box):
             raise UsageError(f"{env_id} has {type(act_space).__name__} actions; this script needs continuous (Box) actions")
         if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
@@ -1056,7 +1057,7 @@ def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len
                 counts[i] += 1
                 episodes.append(stats)
         window.advance(next_obs, done)
-    if video:
+    if video is not None:
         import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
         fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
@@ -1183,8 +1184,9 @@ def simulator(env: gym.Env):  # shared
         limits, env = limits + [env] * isinstance(env, gym.wrappers.TimeLimit), env.env
     mj = sys.modules.get("mujoco")
     mujoco_env = mj is not None and isinstance(getattr(env, "data", None), mj.MjData)
-    readable = type(env).__module__.startswith("gymnasium.envs.") and (mujoco_env or isinstance(getattr(env, "state", None), np.ndarray))  # fmt: skip
-    return (env, limits, mj if mujoco_env else None) if readable else None
+    readable = mujoco_env or isinstance(getattr(env, "state", None), np.ndarray)
+    gymnasium_own = type(env).__module__.startswith("gymnasium.envs.")
+    return (env, limits, mj if mujoco_env else None) if readable and gymnasium_own else None
 
 
 def episodes_in_flight(envs: VecEnv, rollout: Rollout, trajectories) -> Optional[dict]:  # shared

@@ -656,7 +656,8 @@ class Logger:  # shared
 
     def __init__(self, run_dir: str, args: Args, run: RunState):
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
-        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))  # fmt: skip
+        table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
+        self.writer.add_text("hyperparameters", table)
         self.time, self.step, self.excluded, self.sps = time.time(), run.global_step, 0.0, float("nan")
         self.cpu_origin = time.process_time() - run.cpu_seconds  # charts/cpu_time adds up the CPU seconds of all pieces
 
@@ -722,8 +723,10 @@ FAMILY_DEFAULTS = {
                       num_envs=50, num_eval_envs=16, eval_episodes=16),
     "maniskill on a CPU": dict(num_envs=1, num_eval_envs=1, eval_episodes=10),
 }  # fmt: skip
-families = "; ".join(f"{family}: " + ", ".join(f"{k}={v}" for k, v in d.items()) for family, d in FAMILY_DEFAULTS.items())
-Args.__doc__ = f"{Args.__doc__} Where the default depends on the env family, ManiSkill ids get: {families}."  # --help
+# --help's description (Args' docstring) ends with the table, so the help and the run cannot disagree.
+Args.__doc__ += " Where the default depends on the env family and the device: " + " ".join(
+    f"{family}: " + ", ".join(f"{k}={v}" for k, v in defaults.items()) + "." for family, defaults in FAMILY_DEFAULTS.items()
+)
 
 
 # With --checkpoint, fields come from the checkpoint unless given; a flag that conflicts with LOCKED_FIELDS (envs, networks)
@@ -935,7 +938,7 @@ class VecEnv:  # shared
 
     def __init__(self, envs, env_id: str, family: str, device: torch.device):
         self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
-        obs_space, act_space = envs.single_observation_space, envs.single_action_space  # the spaces these scripts handle:
+        obs_space, act_space = envs.single_observation_space, envs.single_action_space  # else one UsageError line:
         if not isinstance(act_space, gym.spaces.Box):
             raise UsageError(f"{env_id} has {type(act_space).__name__} actions; this script needs continuous (Box) actions")
         if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
@@ -945,7 +948,7 @@ class VecEnv:  # shared
             raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
         self.obs_dim, self.act_dim = obs_space.shape[0], len(low)
         self.act_low, self.act_scale = low, (high - low) / 2
-        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))  # ManiSkill
+        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))  # ManiSkill's
         self.returns, self.lengths = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=np.int64)
 
     def tensor(self, x) -> torch.Tensor:  # ManiSkill returns tensors, gymnasium arrays
@@ -1016,7 +1019,7 @@ def play_episodes(policy: Callable, envs: VecEnv, num_episodes: int, context_len
                 counts[i] += 1
                 episodes.append(stats)
         window.advance(next_obs, done)
-    if video:
+    if video is not None:
         import imageio.v2 as imageio  # comes with mani-skill, as does its ffmpeg
 
         fps = (envs.envs.metadata if envs.family == "maniskill" else envs.envs.envs[0].metadata).get("render_fps") or 30
@@ -1143,8 +1146,9 @@ def simulator(env: gym.Env):  # shared
         limits, env = limits + [env] * isinstance(env, gym.wrappers.TimeLimit), env.env
     mj = sys.modules.get("mujoco")
     mujoco_env = mj is not None and isinstance(getattr(env, "data", None), mj.MjData)
-    readable = type(env).__module__.startswith("gymnasium.envs.") and (mujoco_env or isinstance(getattr(env, "state", None), np.ndarray))  # fmt: skip
-    return (env, limits, mj if mujoco_env else None) if readable else None
+    readable = mujoco_env or isinstance(getattr(env, "state", None), np.ndarray)
+    gymnasium_own = type(env).__module__.startswith("gymnasium.envs.")
+    return (env, limits, mj if mujoco_env else None) if readable and gymnasium_own else None
 
 
 def episodes_in_flight(envs: VecEnv, rollout: Rollout, trajectories) -> Optional[dict]:  # shared

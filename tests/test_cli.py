@@ -83,7 +83,7 @@ def test_help_describes_the_run(script, capsys):
     if any(script.FAMILY_DEFAULTS.values()):  # the LSTM script runs one family: its defaults do not depend on it
         assert "default depends on the env family" in out
         for family, defaults in script.FAMILY_DEFAULTS.items():  # generated from the table the run applies
-            assert f"{family}: " + ", ".join(f"{k}={v}" for k, v in defaults.items()) in out
+            assert f"{family}: " + ", ".join(f"{k}={v}" for k, v in defaults.items()) + "." in out
 
 
 @pytest.mark.slow

@@ -70,3 +70,35 @@ def test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own():
                     f"{name}.{block}: another script marks {block} as shared; mark it shared (identical) "
                     f"or '{OWN}<why it differs>'"
                 )
+
+
+# Shared lines outside any shared definition: a script's own version of a definition (or a module-level statement)
+# that holds them must hold them word for word, as the template does.
+SHARED_LINES = {
+    "the spaces check of VecEnv": (
+        ("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state"),
+        "if not isinstance(act_space, gym.spaces.Box):",
+        "self.obs_dim, self.act_dim = obs_space.shape[0], len(low)",
+    ),
+    "ManiSkill's errors in make_vec_env": (
+        ("td3_accel_mlp", "sac_accel_state", "sac_accel_rgb"),
+        "except Exception as e:  # ManiSkill raises",
+        'raise UsageError(f"cannot make ManiSkill env',
+    ),
+    "the fused Adam": (tuple(SCRIPTS), "adam = functools.partial(", "adam = functools.partial("),
+    "--help's env-family sentence": (("td3_accel_mlp", "sac_accel_state", "sac_accel_rgb"), "Args.__doc__ +=", ")"),
+}
+
+
+def test_shared_lines_outside_shared_definitions_are_the_same_words():
+    def excerpt(name, first, last):
+        lines = open(os.path.join(REPO, f"{name}.py")).read().splitlines()
+        start = next((i for i, line in enumerate(lines) if line.strip().startswith(first)), None)
+        assert start is not None, f"{name}: no line starts with {first!r}"
+        end = next(i for i in range(start, len(lines)) if lines[i].strip().startswith(last))
+        return "\n".join(lines[start : end + 1])
+
+    for what, (names, first, last) in SHARED_LINES.items():
+        expected = excerpt(names[0], first, last)
+        for name in names[1:]:
+            assert excerpt(name, first, last) == expected, f"{name}: {what} differs from {names[0]}'s"

@@ -1733,10 +1733,18 @@ MUTATIONS = [
     Mutation(
         "M200",
         "--help no longer says which defaults ManiSkill ids get (the generated FAMILY_DEFAULTS sentence dropped)",
-        old='Args.__doc__ = f"{Args.__doc__} Where the default depends on the env family, ManiSkill ids get: {families}."',
-        new="Args.__doc__ = Args.__doc__",
+        old='Args.__doc__ += " Where the default depends on the env family and the device: " + " ".join(',
+        new='Args.__doc__ += "" and " ".join(',
         tests=(CLI + "test_help_describes_the_run",),
         scripts=("td3_accel_mlp", "sac_accel_state", "sac_accel_rgb"),
+    ),
+    Mutation(
+        "M201",
+        "the LSTM script's copy of the spaces check drifts from the template's (its own VecEnv holds it)",
+        old='raise UsageError(f"{env_id} must have a flat Box observation space (got {obs_space})")',
+        new='raise UsageError(f"{env_id} needs a flat Box observation space (got {obs_space})")',
+        tests=(SHARED + "test_shared_lines_outside_shared_definitions_are_the_same_words",),
+        scripts=("td3_accel_lstm_pomdp",),
     ),
 ]
 
