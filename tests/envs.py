@@ -2,6 +2,7 @@
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
 
 
 class NanRewardPendulum(gym.Wrapper):
@@ -24,7 +25,16 @@ class ShortPendulum(gym.Wrapper):
         super().__init__(gym.make("Pendulum-v1", max_episode_steps=7))
 
 
+class CountingPendulum(PendulumEnv):
+    """Pendulum with state of its own beyond `state` (a step count): its episodes cannot be saved from `state` alone."""
+
+    def step(self, action):
+        self.count = getattr(self, "count", 0) + 1
+        return super().step(action)
+
+
 gym.register("NanReward-v0", entry_point=NanRewardPendulum)
+gym.register("CountingPendulum-v0", entry_point=CountingPendulum, max_episode_steps=200)
 gym.register("ShortPendulum-v0", entry_point=ShortPendulum)
 # HalfCheetah with 60-step episodes: a video of MuJoCo's offscreen renderer in seconds, not 1000 frames.
 gym.register("ShortCheetah-v0", entry_point="gymnasium.envs.mujoco.half_cheetah_v4:HalfCheetahEnv", max_episode_steps=60)

@@ -515,3 +515,21 @@ def test_a_resume_frees_the_loaded_checkpoint_once_restored(script, gym_spec, tm
     (tmp_path / "resume").mkdir()
     code, _ = run_script(script, ["--checkpoint", ck], tmp_path / "resume", monkeypatch)
     assert code == 0 and entry.calls == [True]
+
+
+def test_episodes_in_flight_are_saved_only_where_the_whole_env_state_can_be_read(script, gym_spec):
+    """gymnasium's own envs behind stateless wrappers are read back (MuJoCo's integration state, classic control's
+    numpy state); a custom env (its own counters, even a subclass of gymnasium's) or a custom wrapper is not: the
+    checkpoint then holds no episodes, and a resume restarts them."""
+    import tests.envs  # noqa: F401
+
+    for env_id, readable in [("Pendulum-v1", True), ("HalfCheetah-v4", True), ("tests.envs:Counter-v0", False),
+                             ("tests.envs:CountingPendulum-v0", False), ("tests.envs:ShortPendulum-v0", False)]:  # fmt: skip
+        envs = gym_vec_env(script, env_id, 1)
+        trajectories = script.TrajectoryBuffer(4, 2, envs.obs_dim, gym_spec["label_dim"](envs.act_dim), torch.device("cpu"))
+        rollout = script.Rollout(envs, 2, seed=0, first_episode_id=0)
+        saved = script.episodes_in_flight(envs, rollout, trajectories)
+        assert (saved is not None) == readable, env_id
+        if readable:
+            assert saved["envs"][0]["sim"].numel() > 0 and saved["envs"][0]["elapsed"] == [0]
+        envs.close()

@@ -41,7 +41,9 @@ of `resume_or_start` (`restored_buffer`) gave M8, M57, M62, M73, M163, M165 and 
 M64 and M162, caught 21/21. On 2026-12-25 (a later session) the shorter shared machinery (one replay-buffer
 maker, the video written in play_episodes, the ManiSkill errors in make_vec_env) rewrote M30, M57, M73, M99, M163,
 M165 and M170 and added M200; then the whole set ran with the baseline, --jobs 2: caught 359/359, survived 0,
-errors 0 in 2112 s (td3_accel_mlp 98, sac_accel_state 99, td3_accel_lstm_pomdp 103, sac_accel_rgb 59). Each
+errors 0 in 2112 s (td3_accel_mlp 98, sac_accel_state 99, td3_accel_lstm_pomdp 103, sac_accel_rgb 59). A review
+then added M201 (a copy of the spaces check drifts), M202 and M203 (exact resume trusts a custom env or wrapper):
+caught 7/7 with M200 and M170 re-run after the review's edits. Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
@@ -1745,6 +1747,20 @@ MUTATIONS = [
         new='raise UsageError(f"{env_id} needs a flat Box observation space (got {obs_space})")',
         tests=(SHARED + "test_shared_lines_outside_shared_definitions_are_the_same_words",),
         scripts=("td3_accel_lstm_pomdp",),
+    ),
+    Mutation(
+        "M202",
+        "exact resume trusts any env with a numpy `state` (a custom env's own counters would be lost)",
+        old="    return (env, limits, mj if mujoco_env else None) if readable and gymnasium_own else None",
+        new="    return (env, limits, mj if mujoco_env else None) if readable else None",
+        tests=(RESUME + "test_episodes_in_flight_are_saved_only_where_the_whole_env_state_can_be_read",),
+    ),
+    Mutation(
+        "M203",
+        "exact resume reads through any wrapper (a custom wrapper's own state would be lost)",
+        old="        if not isinstance(env, gym.wrappers.TimeLimit) and type(env) not in stateless:",
+        new="        if False:",
+        tests=(RESUME + "test_episodes_in_flight_are_saved_only_where_the_whole_env_state_can_be_read",),
     ),
 ]
 
