@@ -995,25 +995,34 @@ def plan_line(args: Args) -> str:  # shared
     return f"stage 1: {stage1}; stage 2: {stage2 if args.stage2_steps else 'none (the accelerator alone)'}"
 
 
+@contextlib.contextmanager
+def maniskill_errors(env_id: str):  # shared
+    """ManiSkill's failures (a bad controller name, no Vulkan device, ...) as one UsageError line at the end."""
+    try:
+        yield
+    except Exception as e:  # ManiSkill raises assorted types
+        if isinstance(e, UsageError):
+            raise
+        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
+            raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
+                             ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
+        raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
+
+
 # own version: ManiSkill only, obs_mode rgb with one camera of camera_size pixels, flattened to {"rgb", "state"}
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
     """The run's training or evaluation envs: ManiSkill's vector env with one camera, adapted."""
     from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-    try:
+    with maniskill_errors(args.env_id):
         cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
         env = gym.make(args.env_id, num_envs=num_envs, obs_mode="rgb", control_mode=args.control_mode, render_backend="gpu" if cuda else "cpu",
                        sensor_configs=dict(width=args.camera_size, height=args.camera_size),
                        sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
-    except Exception as e:  # ManiSkill raises assorted types: a bad controller name, no Vulkan device, ...
-        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
-            raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
-                             ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
-        raise UsageError(f"cannot make ManiSkill env '{args.env_id}': {e}")
-    if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
-        raise UsageError(f"{args.env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
-    env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
+        if len(env.unwrapped._sensors) != 1:  # the CNN reads one 3-channel frame
+            raise UsageError(f"{args.env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
+        env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
     envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
     return VecEnv(envs, family, device)
 

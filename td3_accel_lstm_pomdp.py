@@ -971,12 +971,24 @@ def mask_observations(env: gym.Env, indices: tuple[int, ...]) -> gym.Env:
     return gym.wrappers.TransformObservation(env, lambda observation: observation[kept], box)
 
 
+def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:  # shared
+    """The spaces these scripts handle, else one UsageError line; returns the action bounds."""
+    if not isinstance(act_space, gym.spaces.Box):
+        raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise UsageError(f"{env_id} must have a flat Box observation space (got {obs_space})")
+    low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
+    return low, high
+
+
 # own version: gymnasium envs only, each env masked as it is made (the POMDP mask)
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:
     """The run's training or evaluation envs: gymnasium's SyncVectorEnv of masked envs, adapted; envs.note: what they keep."""
     kept = []
 
-    def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for VecEnv's refusal
+    def mask(env: gym.Env) -> gym.Env:  # without Box spaces the env stays as it is, for check_spaces' refusal
         if all(isinstance(space, gym.spaces.Box) for space in (env.observation_space, env.action_space)):
             kept[:] = pomdp_indices(args.env_id, args.pomdp_keep, args.obs_indices, env.observation_space.shape[0])
             env = mask_observations(env, kept)
@@ -995,15 +1007,8 @@ class VecEnv:
 
     def __init__(self, envs, env_id: str, family: str, device: torch.device):
         self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
-        obs_space, act_space = envs.single_observation_space, envs.single_action_space  # else one UsageError line:
-        if not isinstance(act_space, gym.spaces.Box):
-            raise UsageError(f"{env_id} has {type(act_space).__name__} actions; this script needs continuous (Box) actions")
-        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-            raise UsageError(f"{env_id} must have a flat Box observation space (got {obs_space})")
-        low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
-        if not (np.isfinite(low).all() and np.isfinite(high).all()):
-            raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
-        self.obs_dim, self.act_dim = obs_space.shape[0], len(low)
+        low, high = check_spaces(env_id, envs.single_observation_space, envs.single_action_space)
+        self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], len(low)
         self.act_low, self.act_scale = low, (high - low) / 2
         self.returns, self.lengths = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=np.int64)
 

@@ -914,21 +914,42 @@ def show_mujoco_warnings_once(seen: set[str] = set()) -> None:  # shared
         mujoco.set_mju_user_warning(lambda m: m in seen or seen.add(m) or print(f"MuJoCo warning (shown once): {m.strip()}", file=sys.stderr))  # fmt: skip
 
 
+@contextlib.contextmanager
+def maniskill_errors(env_id: str):  # shared
+    """ManiSkill's failures (a bad controller name, no Vulkan device, ...) as one UsageError line at the end."""
+    try:
+        yield
+    except Exception as e:  # ManiSkill raises assorted types
+        if isinstance(e, UsageError):
+            raise
+        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
+            raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
+                             ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
+        raise UsageError(f"cannot make ManiSkill env '{env_id}': {e}")
+
+
+def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tuple[np.ndarray, np.ndarray]:  # shared
+    """The spaces these scripts handle, else one UsageError line; returns the action bounds."""
+    if not isinstance(act_space, gym.spaces.Box):
+        raise UsageError(f"{env_id} has a {type(act_space).__name__} action space; this script needs a continuous (Box) one")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise UsageError(f"{env_id} must have a flat Box observation space (got {obs_space})")
+    low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
+    return low, high
+
+
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:  # shared
     """The run's training or evaluation envs: gymnasium's SyncVectorEnv or ManiSkill's vector env, adapted."""
     if family == "gymnasium":
         return VecEnv(make_gymnasium_env(args.env_id, num_envs, render), args.env_id, family, device)
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-    try:
+    with maniskill_errors(args.env_id):
         cuda = device.type == "cuda"  # render_backend: the default asks for a CUDA renderer
         env = gym.make(args.env_id, num_envs=num_envs, obs_mode="state", control_mode=args.control_mode, render_backend="gpu" if cuda else "cpu",
                        sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
-    except Exception as e:  # ManiSkill raises assorted types: a bad controller name, no Vulkan device, ...
-        if "vk" in str(e).lower() or "vulkan" in str(e).lower():
-            raise UsageError(f"ManiSkill needs a Vulkan device ({e}); on a machine without a GPU install Mesa's lavapipe "
-                             ">= 24.3 (Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers libvulkan1)")  # fmt: skip
-        raise UsageError(f"cannot make ManiSkill env '{args.env_id}': {e}")
     envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
     return VecEnv(envs, args.env_id, family, device)
 
@@ -938,15 +959,8 @@ class VecEnv:  # shared
 
     def __init__(self, envs, env_id: str, family: str, device: torch.device):
         self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
-        obs_space, act_space = envs.single_observation_space, envs.single_action_space  # else one UsageError line:
-        if not isinstance(act_space, gym.spaces.Box):
-            raise UsageError(f"{env_id} has {type(act_space).__name__} actions; this script needs continuous (Box) actions")
-        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-            raise UsageError(f"{env_id} must have a flat Box observation space (got {obs_space})")
-        low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
-        if not (np.isfinite(low).all() and np.isfinite(high).all()):
-            raise UsageError(f"{env_id} has unbounded actions; they cannot be rescaled to [-1, 1]")
-        self.obs_dim, self.act_dim = obs_space.shape[0], len(low)
+        low, high = check_spaces(env_id, envs.single_observation_space, envs.single_action_space)
+        self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], len(low)
         self.act_low, self.act_scale = low, (high - low) / 2
         self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))  # ManiSkill's
         self.returns, self.lengths = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=np.int64)

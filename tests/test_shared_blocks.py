@@ -72,19 +72,8 @@ def test_a_copy_of_a_shared_block_is_marked_shared_or_says_why_it_is_its_own():
                 )
 
 
-# Shared lines outside any shared definition: a script's own version of a definition (or a module-level statement)
-# that holds them must hold them word for word, as the template does.
+# Shared module-level statements (no definition to mark): every script that has them holds them word for word.
 SHARED_LINES = {
-    "the spaces check of VecEnv": (
-        ("td3_accel_mlp", "td3_accel_lstm_pomdp", "sac_accel_state"),
-        "if not isinstance(act_space, gym.spaces.Box):",
-        "self.obs_dim, self.act_dim = obs_space.shape[0], len(low)",
-    ),
-    "ManiSkill's errors in make_vec_env": (
-        ("td3_accel_mlp", "sac_accel_state", "sac_accel_rgb"),
-        "except Exception as e:  # ManiSkill raises",
-        'raise UsageError(f"cannot make ManiSkill env',
-    ),
     "the fused Adam": (tuple(SCRIPTS), "adam = functools.partial(", "adam = functools.partial("),
     "--help's env-family sentence": (("td3_accel_mlp", "sac_accel_state", "sac_accel_rgb"), "Args.__doc__ +=", ")"),
 }

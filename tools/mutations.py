@@ -42,7 +42,7 @@ M64 and M162, caught 21/21. On 2026-12-25 (a later session) the shorter shared m
 maker, the video written in play_episodes, the ManiSkill errors in make_vec_env) rewrote M30, M57, M73, M99, M163,
 M165 and M170 and added M200; then the whole set ran with the baseline, --jobs 2: caught 359/359, survived 0,
 errors 0 in 2112 s (td3_accel_mlp 98, sac_accel_state 99, td3_accel_lstm_pomdp 103, sac_accel_rgb 59). A review
-then added M201 (a copy of the spaces check drifts), M202 and M203 (exact resume trusts a custom env or wrapper):
+then added M201 (the fused Adam line drifts in one script), M202 and M203 (exact resume trusts a custom env or wrapper):
 with M200 and M170 re-run after the review's edits, caught 11/11 (--no-baseline). Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
@@ -1742,9 +1742,9 @@ MUTATIONS = [
     ),
     Mutation(
         "M201",
-        "the LSTM script's copy of the spaces check drifts from the template's (its own VecEnv holds it)",
-        old='raise UsageError(f"{env_id} must have a flat Box observation space (got {obs_space})")',
-        new='raise UsageError(f"{env_id} needs a flat Box observation space (got {obs_space})")',
+        "the fused Adam drifts in one script (a module-level shared statement no definition marks)",
+        old="adam = functools.partial(torch.optim.Adam, fused=True)",
+        new="adam = functools.partial(torch.optim.Adam, fused=False)",
         tests=(SHARED + "test_shared_lines_outside_shared_definitions_are_the_same_words",),
         scripts=("td3_accel_lstm_pomdp",),
     ),
