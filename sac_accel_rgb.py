@@ -36,7 +36,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from torch.utils.tensorboard import SummaryWriter
 
 SCRIPT_NAME = "sac_accel_rgb"
 
@@ -741,6 +740,8 @@ class Logger:  # shared
     EVAL_TAGS = {"return": "_return", "success_once": "_success", "success_at_end": "_success_at_end"}  # eval/<policy><tag>
 
     def __init__(self, run_dir: str, args: Args, run: RunState):
+        from torch.utils.tensorboard import SummaryWriter  # here: --help and bad input need no tensorboard
+
         self.run_dir, self.args, self.writer = run_dir, args, SummaryWriter(run_dir)
         table = "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
         self.writer.add_text("hyperparameters", table)
