@@ -1025,7 +1025,7 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
             raise UsageError(f"{args.env_id} has {len(env.unwrapped._sensors)} cameras; this script reads exactly one")
         env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
     envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
-    return VecEnv(envs, family, device)
+    return VecEnv(envs, device)
 
 
 @dataclass
@@ -1062,8 +1062,10 @@ class Obs:
 class VecEnv:
     """A ManiSkill vector env with one camera as the algorithm sees it (the Environments section above says how)."""
 
-    def __init__(self, envs, family: str, device: torch.device):
-        self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
+    family = "maniskill"
+
+    def __init__(self, envs, device: torch.device):
+        self.envs, self.num_envs, self.device = envs, envs.num_envs, device
         spaces, act_space = envs.single_observation_space, envs.single_action_space
         low, high = np.asarray(act_space.low, np.float32), np.asarray(act_space.high, np.float32)
         self.obs_dim, self.act_dim = int(spaces["state"].shape[0]), int(act_space.shape[0])  # obs_dim: the state's
@@ -1080,27 +1082,22 @@ class VecEnv:
         return self.observation(self.envs.reset(seed=seed)[0])
 
     def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
-        """actions in [-1, 1]; host_actions: unused (ManiSkill takes the device tensor), kept for env_step."""
-        return maniskill_step(self, self.act_low_t + (actions + 1) * self.act_scale_t)
+        """actions in [-1, 1]; host_actions: unused (ManiSkill takes the device tensor). Episode stats from final_info."""
+        obs, reward, terminated, truncated, info = self.envs.step(self.act_low_t + (actions + 1) * self.act_scale_t)
+        obs, done, finished = self.observation(obs), (terminated | truncated).to(self.device), []
+        final_obs = obs
+        if "final_info" in info:
+            final_obs = self.observation(info["final_observation"]).where(done, obs)
+            episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
+            # Tasks without a success signal have no success_* entries: they are evaluated by return.
+            stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
+            stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
+            finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
+        # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
+        return obs, final_obs, self.tensor(reward), self.tensor(terminated), done, finished
 
     def close(self):
         self.envs.close()
-
-
-# own version: observations as Obs
-def maniskill_step(envs: VecEnv, env_actions: torch.Tensor):
-    """VecEnv.step for ManiSkill's vector env: tensors already on the device, episode stats from its final_info."""
-    obs, reward, terminated, truncated, info = envs.envs.step(env_actions)
-    obs, done, final_obs, finished = envs.observation(obs), (terminated | truncated).to(envs.device), envs.observation(obs), []
-    if "final_info" in info:
-        final_obs = envs.observation(info["final_observation"]).where(done, obs)
-        episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
-        # Tasks without a success signal have no success_* entries: they are evaluated by return.
-        stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
-        stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
-        finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
-    # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
-    return obs, final_obs, envs.tensor(reward), envs.tensor(terminated), done, finished
 
 
 @torch.no_grad()

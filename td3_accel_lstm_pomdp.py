@@ -995,19 +995,20 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
             env = mask_observations(env, kept)
         return env
 
-    envs = VecEnv(make_gymnasium_env(args.env_id, num_envs, render, mask), args.env_id, family, device)
+    envs = VecEnv(make_gymnasium_env(args.env_id, num_envs, render, mask), args.env_id, device)
     n = envs.envs.envs[0].env.observation_space.shape[0]
     source = "--obs-indices" if args.obs_indices is not None else f"--pomdp-keep {args.pomdp_keep}"
     envs.note = f"  observation ({source}): entries {','.join(map(str, kept))} of {n}, size {n} -> {len(kept)}"
     return envs
 
 
-# own version: gymnasium envs only (no ManiSkill step)
-class VecEnv:
+class VecEnv:  # shared
     """A gymnasium vector env as the algorithm sees it (the Environments section above says how)."""
 
-    def __init__(self, envs, env_id: str, family: str, device: torch.device):
-        self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
+    family = "gymnasium"
+
+    def __init__(self, envs, env_id: str, device: torch.device):
+        self.envs, self.num_envs, self.device = envs, envs.num_envs, device
         low, high = check_spaces(env_id, envs.single_observation_space, envs.single_action_space)
         self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], len(low)
         self.act_low, self.act_scale = low, (high - low) / 2

@@ -944,7 +944,7 @@ def check_spaces(env_id: str, obs_space: gym.Space, act_space: gym.Space) -> tup
 def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, render: bool = False) -> VecEnv:  # shared
     """The run's training or evaluation envs: gymnasium's SyncVectorEnv or ManiSkill's vector env, adapted."""
     if family == "gymnasium":
-        return VecEnv(make_gymnasium_env(args.env_id, num_envs, render), args.env_id, family, device)
+        return VecEnv(make_gymnasium_env(args.env_id, num_envs, render), args.env_id, device)
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
     with maniskill_errors(args.env_id):
@@ -952,23 +952,23 @@ def make_vec_env(args: Args, family: str, device: torch.device, num_envs: int, r
         env = gym.make(args.env_id, num_envs=num_envs, obs_mode="state", control_mode=args.control_mode, render_backend="gpu" if cuda else "cpu",
                        sim_backend="physx_cuda" if cuda else "physx_cpu", render_mode="rgb_array" if render else None)  # fmt: skip
     envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=True, record_metrics=True)
-    return VecEnv(envs, args.env_id, family, device)
+    return ManiSkillVecEnv(envs, args.env_id, device)
 
 
 class VecEnv:  # shared
-    """A gymnasium or ManiSkill vector env as the algorithm sees it (the Environments section above says how)."""
+    """A gymnasium vector env as the algorithm sees it (the Environments section above says how)."""
 
-    def __init__(self, envs, env_id: str, family: str, device: torch.device):
-        self.envs, self.family, self.num_envs, self.device = envs, family, envs.num_envs, device
+    family = "gymnasium"
+
+    def __init__(self, envs, env_id: str, device: torch.device):
+        self.envs, self.num_envs, self.device = envs, envs.num_envs, device
         low, high = check_spaces(env_id, envs.single_observation_space, envs.single_action_space)
         self.obs_dim, self.act_dim = envs.single_observation_space.shape[0], len(low)
         self.act_low, self.act_scale = low, (high - low) / 2
-        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (low, (high - low) / 2))  # ManiSkill's
         self.returns, self.lengths = np.zeros(self.num_envs), np.zeros(self.num_envs, dtype=np.int64)
 
-    def tensor(self, x) -> torch.Tensor:  # ManiSkill returns tensors, gymnasium arrays
-        x = x if self.family == "maniskill" else torch.as_tensor(np.asarray(x, np.float32))
-        return x.to(self.device, torch.float32)
+    def tensor(self, x) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x, np.float32), device=self.device)
 
     def reset(self, seed: int) -> torch.Tensor:
         self.returns[:], self.lengths[:] = 0, 0
@@ -976,8 +976,6 @@ class VecEnv:  # shared
 
     def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
         """actions in [-1, 1]; host_actions: the same actions already on the host (saves a transfer)."""
-        if self.family == "maniskill":
-            return maniskill_step(self, self.act_low_t + (actions + 1) * self.act_scale_t)
         host_actions = actions.cpu().numpy() if host_actions is None else host_actions
         obs, reward, terminated, truncated, info = self.envs.step(self.act_low + (host_actions + 1) * self.act_scale)
         done, final_obs = terminated | truncated, np.array(obs, dtype=np.float32)
@@ -992,19 +990,31 @@ class VecEnv:  # shared
         self.envs.close()
 
 
-def maniskill_step(envs: VecEnv, env_actions: torch.Tensor):  # shared
-    """VecEnv.step for ManiSkill's vector env: tensors already on the device, episode stats from its final_info."""
-    obs, reward, terminated, truncated, info = envs.envs.step(env_actions)
-    obs, done, final_obs, finished = envs.tensor(obs), (terminated | truncated).to(envs.device), envs.tensor(obs), []
-    if "final_info" in info:
-        final_obs = torch.where(done[:, None], envs.tensor(info["final_observation"]), obs)
-        episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
-        # Tasks without a success signal have no success_* entries: they are evaluated by return.
-        stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
-        stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
-        finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
-    # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
-    return obs, final_obs, envs.tensor(reward), envs.tensor(terminated), done, finished
+class ManiSkillVecEnv(VecEnv):  # shared
+    """ManiSkill's vector env as the algorithm sees it: tensors already on the device, episode stats from final_info."""
+
+    family = "maniskill"
+
+    def __init__(self, envs, env_id: str, device: torch.device):
+        super().__init__(envs, env_id, device)
+        self.act_low_t, self.act_scale_t = (torch.as_tensor(x, device=device) for x in (self.act_low, self.act_scale))
+
+    def tensor(self, x) -> torch.Tensor:
+        return x.to(self.device, torch.float32)
+
+    def step(self, actions: torch.Tensor, host_actions: Optional[np.ndarray] = None):
+        """actions in [-1, 1]; host_actions: unused (ManiSkill takes the device tensor)."""
+        obs, reward, terminated, truncated, info = self.envs.step(self.act_low_t + (actions + 1) * self.act_scale_t)
+        obs, done, final_obs, finished = self.tensor(obs), (terminated | truncated).to(self.device), self.tensor(obs), []
+        if "final_info" in info:
+            final_obs = torch.where(done[:, None], self.tensor(info["final_observation"]), obs)
+            episode, mask = info["final_info"]["episode"], info["_final_info"].cpu().numpy()
+            # Tasks without a success signal have no success_* entries: they are evaluated by return.
+            stats = {k: episode[k].float().cpu().numpy() for k in ("success_once", "success_at_end") if k in episode}
+            stats.update({"return": episode["return"].float().cpu().numpy(), "length": episode["episode_len"].cpu().numpy()})
+            finished = [(int(i), {k: float(v[i]) for k, v in stats.items()}) for i in np.flatnonzero(mask)]
+        # ignore_terminations=True: ManiSkill episodes always bootstrap (terminated is all False).
+        return obs, final_obs, self.tensor(reward), self.tensor(terminated), done, finished
 
 
 def make_gymnasium_env(env_id: str, num_envs: int, render: bool = False, wrap: Callable = lambda env: env):  # shared

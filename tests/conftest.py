@@ -298,7 +298,7 @@ def pytest_terminal_summary(terminalreporter):
 
 def gym_vec_env(module, env_id, num_envs):
     """A script's gymnasium VecEnv on the CPU."""
-    return module.VecEnv(module.make_gymnasium_env(env_id, num_envs), env_id, "gymnasium", torch.device("cpu"))
+    return module.VecEnv(module.make_gymnasium_env(env_id, num_envs), env_id, torch.device("cpu"))
 
 
 def run_script(module, argv, tmp_path, monkeypatch):

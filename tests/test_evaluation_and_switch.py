@@ -22,7 +22,7 @@ def test_evaluation_runs_each_envs_share_fixed_in_advance_not_the_first_episodes
 def test_a_maniskill_task_without_a_success_signal_is_evaluated_by_return(script):
     """ManiSkill's episode metrics hold success_* only for tasks that define success: the stats then carry the
     return and length alone, and the switch rules compare returns."""
-    if script.SCRIPT_NAME == "sac_accel_rgb" or not hasattr(script, "maniskill_step"):
+    if not hasattr(script, "ManiSkillVecEnv"):
         pytest.skip(f"{script.SCRIPT_NAME} steps no state-vector ManiSkill env (tests/test_rgb.py has its own)")
 
     class NoSuccessEnvs:
@@ -32,9 +32,9 @@ def test_a_maniskill_task_without_a_success_signal_is_evaluated_by_return(script
                     "_final_info": done, "final_observation": torch.ones(2, 4)}  # fmt: skip
             return torch.zeros(2, 4), torch.zeros(2), torch.zeros(2, dtype=torch.bool), done, info
 
-    envs = object.__new__(script.VecEnv)
-    envs.envs, envs.device, envs.family = NoSuccessEnvs(), torch.device("cpu"), "maniskill"
-    *_, finished = script.maniskill_step(envs, torch.zeros(2, 1))
+    envs = object.__new__(script.ManiSkillVecEnv)
+    envs.envs, envs.device, envs.act_low_t, envs.act_scale_t = NoSuccessEnvs(), torch.device("cpu"), -1, 1
+    *_, finished = envs.step(torch.zeros(2, 1))
     assert finished == [(0, {"return": 3.0, "length": 50})]
     assert script.eval_metric(finished[0][1]) == 3.0
     assert script.eval_metric({"return": 3.0, "success_once": 0.5}) == 0.5

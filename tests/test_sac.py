@@ -152,7 +152,7 @@ def test_evaluation_is_deterministic_tanh_of_the_mean():
     with torch.no_grad():
         assert torch.equal(policies["transformer"](windows), torch.tanh(learner.transformer(windows)[0]))
         assert torch.equal(policies["accelerator"](windows), torch.tanh(learner.actor(windows[:, -1:])[0]))  # on o_t
-    envs = sac.VecEnv(sac.make_gymnasium_env("Pendulum-v1", 1), "Pendulum-v1", "gymnasium", CPU)
+    envs = sac.VecEnv(sac.make_gymnasium_env("Pendulum-v1", 1), "Pendulum-v1", CPU)
     try:
         for policy in policies.values():
             rng = torch.get_rng_state()
