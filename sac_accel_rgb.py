@@ -954,9 +954,7 @@ def resume_or_start(setup: Setup, envs: VecEnv, learner: Learner, trajectories, 
         getattr(learner, name).compile()
     if checkpoint:
         run.stage1_done = run.stage1_done or run.global_step >= args.stage1_steps  # a budget spent: the hand-over is next
-        if run.stage == 2:
-            learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
-        restore_learner(learner, checkpoint, args.checkpoint)
+        restore_learner(learner, checkpoint, args, run)
         if setup.reseed:  # a --seed given at the resume starts a new RNG stream: branched runs differ in every random number
             torch.manual_seed(args.seed)
         else:  # the saved stream continues: the resumed run replays the uninterrupted one
@@ -1184,8 +1182,10 @@ def resume_command(path: str) -> str:  # shared
     return f"python {shlex.quote(os.path.relpath(__file__))} --checkpoint {shlex.quote(path)}"
 
 
-def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared
-    """Load the saved networks and optimizers; the learning rates stay the resolved args' (a flag at resume wins)."""
+def restore_learner(learner: Learner, checkpoint: dict, args: Args, run: RunState) -> None:  # shared
+    """Put the learner in the saved stage, load its networks and optimizers; learning rates stay the resolved args'."""
+    if run.stage == 2:
+        learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
     try:
         for name in learner.MODULES + learner.OPTIMIZERS:
             if (part := getattr(learner, name)) is not None and name in checkpoint["learner"]:
@@ -1194,7 +1194,7 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # s
                 for group, lr in zip(getattr(part, "param_groups", []), rates):
                     group["lr"] = lr
     except (RuntimeError, KeyError, ValueError) as e:
-        raise UsageError(f"{path} does not match this script's networks ({first_line(e)})")
+        raise UsageError(f"{args.checkpoint} does not match this script's networks ({first_line(e)})")
 
 
 def buffer_state(rb: ReplayBuffer) -> dict:  # shared
@@ -1304,9 +1304,7 @@ def evaluate_checkpoint(setup: Setup) -> None:  # shared
     eval_envs = make_vec_env(args, setup.family, device, args.num_eval_envs, render=args.capture_video)
     with contextlib.closing(eval_envs):
         learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
-        if run.stage == 2:
-            learner.start_stage2(args.stage2_actor_lr)
-        restore_learner(learner, setup.checkpoint, args.checkpoint)
+        restore_learner(learner, setup.checkpoint, args, run)
         for name, policy in learner.policies(run.stage == 1, run.bc_steps).items():
             video = os.path.join(setup.run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
             episodes = play_episodes(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)

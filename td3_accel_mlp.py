@@ -813,8 +813,7 @@ def validate(a: Args) -> None:  # shared
 
 def own_checks(a: Args) -> list[tuple[bool, str]]:  # shared
     """This script's checks beyond validate's: (condition that must hold, the line that says why not)."""
-    on_cpu = a.device == "cpu" or not torch.cuda.is_available()
-    maniskill_cpu = on_cpu and env_family(a.env_id) == "maniskill"
+    maniskill_cpu = (a.device == "cpu" or not torch.cuda.is_available()) and env_family(a.env_id) == "maniskill"
     message = "ManiSkill on CPU (physx_cpu) simulates one env per instance: use --num-envs 1 and --num-eval-envs 1"
     return [(not maniskill_cpu or a.num_envs == a.num_eval_envs == 1, message)]
 
@@ -865,9 +864,7 @@ def resume_or_start(setup: Setup, envs: VecEnv, learner: Learner, trajectories, 
         getattr(learner, name).compile()
     if checkpoint:
         run.stage1_done = run.stage1_done or run.global_step >= args.stage1_steps  # a budget spent: the hand-over is next
-        if run.stage == 2:
-            learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
-        restore_learner(learner, checkpoint, args.checkpoint)
+        restore_learner(learner, checkpoint, args, run)
         if setup.reseed:  # a --seed given at the resume starts a new RNG stream: branched runs differ in every random number
             torch.manual_seed(args.seed)
         else:  # the saved stream continues: the resumed run replays the uninterrupted one
@@ -1112,8 +1109,10 @@ def resume_command(path: str) -> str:  # shared
     return f"python {shlex.quote(os.path.relpath(__file__))} --checkpoint {shlex.quote(path)}"
 
 
-def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # shared
-    """Load the saved networks and optimizers; the learning rates stay the resolved args' (a flag at resume wins)."""
+def restore_learner(learner: Learner, checkpoint: dict, args: Args, run: RunState) -> None:  # shared
+    """Put the learner in the saved stage, load its networks and optimizers; learning rates stay the resolved args'."""
+    if run.stage == 2:
+        learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))
     try:
         for name in learner.MODULES + learner.OPTIMIZERS:
             if (part := getattr(learner, name)) is not None and name in checkpoint["learner"]:
@@ -1122,7 +1121,7 @@ def restore_learner(learner: Learner, checkpoint: dict, path: str) -> None:  # s
                 for group, lr in zip(getattr(part, "param_groups", []), rates):
                     group["lr"] = lr
     except (RuntimeError, KeyError, ValueError) as e:
-        raise UsageError(f"{path} does not match this script's networks ({first_line(e)})")
+        raise UsageError(f"{args.checkpoint} does not match this script's networks ({first_line(e)})")
 
 
 def buffer_state(rb: ReplayBuffer) -> dict:  # shared
@@ -1272,9 +1271,7 @@ def evaluate_checkpoint(setup: Setup) -> None:  # shared
     eval_envs = make_vec_env(args, setup.family, device, args.num_eval_envs, render=args.capture_video)
     with contextlib.closing(eval_envs):
         learner = Learner(args, eval_envs.obs_dim, eval_envs.act_dim, device)
-        if run.stage == 2:
-            learner.start_stage2(args.stage2_actor_lr)
-        restore_learner(learner, setup.checkpoint, args.checkpoint)
+        restore_learner(learner, setup.checkpoint, args, run)
         for name, policy in learner.policies(run.stage == 1, run.bc_steps).items():
             video = os.path.join(setup.run_dir, "videos", f"{name}_step{run.global_step}.mp4") if args.capture_video else None
             episodes = play_episodes(policy, eval_envs, args.eval_episodes, args.context_len, args.seed + 1_000_000, video)

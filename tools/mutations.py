@@ -1762,6 +1762,16 @@ MUTATIONS = [
         new="        if False:",
         tests=(RESUME + "test_episodes_in_flight_are_saved_only_where_the_whole_env_state_can_be_read",),
     ),
+    Mutation(
+        "M204",
+        "a stage-2 checkpoint is restored into a stage-1 learner (the transformer keeps BC's Adam and learning rate)",
+        old="    if run.stage == 2:\n        learner.start_stage2(actor_lr_in_stage2(args, from_scratch=run.switch_step == 0))\n",
+        new="",
+        tests=(
+            RESUME + "test_stage2_resume_takes_a_new_actor_lr",
+            RESUME + "test_sigterm_saves_and_the_printed_command_continues_the_same_run",
+        ),
+    ),
 ]
 
 
