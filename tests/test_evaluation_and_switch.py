@@ -23,7 +23,7 @@ def test_a_maniskill_task_without_a_success_signal_is_evaluated_by_return(script
     """ManiSkill's episode metrics hold success_* only for tasks that define success: the stats then carry the
     return and length alone, and the switch rules compare returns."""
     if not hasattr(script, "ManiSkillVecEnv"):
-        pytest.skip(f"{script.SCRIPT_NAME} steps no state-vector ManiSkill env (tests/test_rgb.py has its own)")
+        pytest.skip(f"{script.SCRIPT_NAME} has no ManiSkillVecEnv (the RGB script's own VecEnv: tests/test_rgb.py)")
 
     class NoSuccessEnvs:
         def step(self, actions):

@@ -1769,7 +1769,7 @@ MUTATIONS = [
         new="",
         tests=(
             RESUME + "test_stage2_resume_takes_a_new_actor_lr",
-            RESUME + "test_sigterm_saves_and_the_printed_command_continues_the_same_run",
+            RESUME + "test_a_run_stopped_twice_mid_episode_and_resumed_is_the_same_run_bit_for_bit",
         ),
     ),
 ]
