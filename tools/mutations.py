@@ -1979,7 +1979,7 @@ def main() -> int:
     parser.add_argument("--scripts", nargs="+", metavar="SCRIPT", help="mutate only these scripts (default: all of SCRIPTS)")
     parser.add_argument("--list", action="store_true", help="list the mutations and whether their text matches")
     parser.add_argument("--jobs", type=int, default=1, help="mutations run in parallel (default 1)")
-    parser.add_argument("--timeout", type=float, default=600, help="seconds per pytest run (default 600)")
+    parser.add_argument("--timeout", type=float, default=600, help="seconds per mutation's pytest run, 3x for the baseline")
     parser.add_argument(
         "--baseline",
         action=argparse.BooleanOptionalAction,
@@ -2033,10 +2033,14 @@ def run_check(mutations: list[Mutation], scripts: list[str], options: argparse.N
             union = tuple(dict.fromkeys(t for m in mutations for t in m.tests))
             with tempfile.TemporaryDirectory(prefix="mutation-baseline-") as workdir:
                 shutil.copytree(template, workdir, dirs_exist_ok=True)
-                base = run_pytest(workdir, union, options.timeout, stop_at_first_failure=False)  # on every script
+                # The union of every mutation's tests, so a longer limit than one mutation's one or two tests get.
+                base = run_pytest(workdir, union, 3 * options.timeout, stop_at_first_failure=False)  # on every script
             print(
                 f"baseline: {summary_line(base.output)} ({len(union)} test ids, unmutated, {base.seconds:.1f} s)", flush=True
             )
+            if base.code is None:
+                print(f"error: the baseline ran past {3 * options.timeout:.0f} s (3 x --timeout): give a longer --timeout")
+                return 1
             if base.code != 0:
                 print(tail(base.output, 40))
                 print("error: the tests fail without any mutation: fix them first (a mutation 'caught' now means nothing)")
