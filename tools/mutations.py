@@ -43,7 +43,11 @@ maker, the video written in play_episodes, the ManiSkill errors in make_vec_env)
 M165 and M170 and added M200; then the whole set ran with the baseline, --jobs 2: caught 359/359, survived 0,
 errors 0 in 2112 s (td3_accel_mlp 98, sac_accel_state 99, td3_accel_lstm_pomdp 103, sac_accel_rgb 59). A review
 then added M201 (the fused Adam line drifts in one script), M202 and M203 (exact resume trusts a custom env or wrapper):
-with M200 and M170 re-run after the review's edits, caught 11/11 (--no-baseline). Each
+with M200 and M170 re-run after the review's edits, caught 11/11 (--no-baseline). On 2026-12-25 (a third session)
+VecEnv became gymnasium's alone with ManiSkill's adapter its subclass (M66's test rewritten) and restore_learner took
+the stage branch (M204 new); then the whole set ran at 4551e85 with the baseline (585 s; 3 x --timeout since), --jobs
+2: caught 369/369, survived 0, errors 0 in 2712 s (td3_accel_mlp 101, sac_accel_state 102, td3_accel_lstm_pomdp 107,
+sac_accel_rgb 59). Each
 mutation costs pytest's start (torch, gymnasium, tensorboard) plus its tests, so the tests of
 a mutation are the one or two that should catch it, not the suite. ManiSkill tests skip where there is no
 Vulkan device, so no mutation relies on them.
