@@ -17,7 +17,7 @@ and a total. The exit code is 0 only if every mutation was caught. Before the mu
 of all their tests on the unmutated copy must pass (a test that fails anyway "catches" every mutation);
 --no-baseline skips it.
 
-    python tools/mutations.py --jobs 2        # everything (about 41 min on 2 cores, the baseline's 9 included)
+    python tools/mutations.py --jobs 2        # everything (about 45 min on 2 cores, the baseline's 10 included)
     python tools/mutations.py --only M3 M12   # some mutations
     python tools/mutations.py --list          # the mutations, and whether each one's text still matches
     python tools/mutations.py --scripts sac_accel_rgb   # one script's runs
